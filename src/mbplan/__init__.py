@@ -1,0 +1,31 @@
+"""mbplan: sampling-based planning and model-based RL over black-box models.
+
+The spine is: task -> model -> rollout -> planner -> MPC -> agent. See the README.
+"""
+
+from mbplan import tasks
+from mbplan.mpc import MPC
+from mbplan.planners import CEM, ICEM, MPPI, Planner, RandomShooting, cem_refit, mppi_weights
+from mbplan.rollout import RolloutCost, rollout_states
+from mbplan.tasks import make_task
+from mbplan.types import IterationStats, PlanningError, PlanResult
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CEM",
+    "ICEM",
+    "MPC",
+    "MPPI",
+    "IterationStats",
+    "PlanResult",
+    "Planner",
+    "PlanningError",
+    "RandomShooting",
+    "RolloutCost",
+    "cem_refit",
+    "make_task",
+    "mppi_weights",
+    "rollout_states",
+    "tasks",
+]

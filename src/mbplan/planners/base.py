@@ -1,0 +1,267 @@
+"""The planner interface: minimise ``objective(actions (N, H, nu)) -> (N,)`` in a box.
+
+A planner never sees a model, only an objective. Bounds live here and only here:
+every sample a planner hands to the objective, and every plan it returns, is inside
+``[low, high]``. Internally samples are kept time-major ``(H, N, nu)`` and contiguous,
+and the objective receives the batch-first ``(N, H, nu)`` *view* of that buffer, so a
+rollout that walks time step by step reads contiguous ``(N, nu)`` slices for free.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mbplan.types import IterationStats, Objective, PlanningError, PlanResult
+
+
+def make_generator(
+    seed: int | None = None,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+) -> torch.Generator:
+    """Return ``generator`` if given, else a fresh one on ``device`` seeded with ``seed``.
+
+    A ``None`` seed draws one from the OS, so two unseeded planners differ; the global
+    torch RNG is never touched.
+    """
+    if generator is not None:
+        return generator
+    g = torch.Generator(device=device)
+    if seed is None:
+        g.seed()
+    else:
+        g.manual_seed(int(seed))
+    return g
+
+
+class Planner(ABC):
+    """Base class of the sampling planners.
+
+    Args:
+        low: ``(nu,)`` lower action bounds.
+        high: ``(nu,)`` upper action bounds.
+        discrete: actions are integers in ``[low, high]`` (inclusive), as in a
+            Gymnasium ``Discrete`` space.
+        seed: seed of the planner's own generator (ignored when ``generator`` is given).
+        generator: an explicit ``torch.Generator`` on ``device``.
+        device: where samples live.
+        dtype: floating dtype of samples and costs.
+    """
+
+    def __init__(
+        self,
+        low: Any,
+        high: Any,
+        *,
+        discrete: bool = False,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.device = torch.device(device)
+        self.dtype = dtype
+        low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=dtype).reshape(-1)
+        high_t = torch.as_tensor(np.asarray(high, dtype=np.float64), dtype=dtype).reshape(-1)
+        if low_t.shape != high_t.shape:
+            raise ValueError(
+                f"action bounds differ in shape: low {tuple(low_t.shape)}, high {tuple(high_t.shape)}"
+            )
+        if low_t.numel() == 0:
+            raise ValueError("action bounds are empty: nu must be at least 1")
+        if not (torch.isfinite(low_t).all() and torch.isfinite(high_t).all()):
+            raise ValueError(
+                f"action bounds must be finite, got low={low_t.tolist()}, high={high_t.tolist()}"
+            )
+        bad = (high_t < low_t) if discrete else (high_t <= low_t)
+        if bad.any():
+            dims = torch.nonzero(bad).flatten().tolist()
+            raise ValueError(
+                f"inverted action bounds in dimension(s) {dims}: low={low_t.tolist()}, high={high_t.tolist()}"
+            )
+        self.low = low_t.to(self.device)
+        self.high = high_t.to(self.device)
+        self.discrete = discrete
+        self.generator = make_generator(seed, generator, self.device)
+
+    @classmethod
+    def from_space(cls, space: Any, **kwargs: Any) -> Planner:
+        """Build a planner whose bounds are those of a Gymnasium ``Box`` or ``Discrete``.
+
+        Args:
+            space: ``gymnasium.spaces.Box`` (1-D) or ``gymnasium.spaces.Discrete``.
+            **kwargs: the planner's other constructor arguments.
+        """
+        from gymnasium import spaces
+
+        if isinstance(space, spaces.Box):
+            if len(space.shape) != 1:
+                raise ValueError(f"only 1-D Box action spaces are supported, got {space.shape}")
+            return cls(space.low, space.high, **kwargs)
+        if isinstance(space, spaces.Discrete):
+            start = int(space.start)
+            return cls([start], [start + int(space.n) - 1], discrete=True, **kwargs)
+        raise TypeError(f"unsupported action space {space!r}: expected Box or Discrete")
+
+    @property
+    def nu(self) -> int:
+        """Action dimension."""
+        return int(self.low.numel())
+
+    @property
+    def center(self) -> Tensor:
+        """``(nu,)`` the middle of the bounds: the default mean and tail padding."""
+        return (self.low + self.high) / 2
+
+    def reset(self) -> None:  # noqa: B027 - optional hook, most planners keep no memory
+        """Forget anything kept between calls (start of an episode)."""
+
+    def advance(self, steps: int = 1) -> None:  # noqa: B027 - optional hook
+        """Tell the planner that ``steps`` actions were executed since the last plan."""
+
+    def plan(
+        self,
+        objective: Objective,
+        warm_start: Tensor | None = None,
+        *,
+        horizon: int | None = None,
+        return_samples: bool = False,
+    ) -> PlanResult:
+        """Minimise ``objective`` over action sequences within the bounds.
+
+        Args:
+            objective: maps ``(N, H, nu)`` actions to ``(N,)`` costs.
+            warm_start: ``(H, nu)`` initial mean (e.g. the shifted previous plan).
+            horizon: ``H``; needed when ``warm_start`` is None.
+            return_samples: keep every sampled sequence and its cost in the result.
+
+        Returns:
+            The chosen plan and diagnostics.
+
+        Raises:
+            ValueError: on a warm start of the wrong shape or a missing horizon.
+            PlanningError: if every candidate of an iteration has a NaN or inf cost.
+        """
+        if warm_start is None:
+            if horizon is None or int(horizon) < 1:
+                raise ValueError(f"horizon must be a positive int when no warm start, got {horizon}")
+            h = int(horizon)
+        else:
+            warm_start = torch.as_tensor(warm_start, device=self.device, dtype=self.dtype)
+            if warm_start.ndim != 2 or warm_start.shape[1] != self.nu:
+                raise ValueError(
+                    f"warm_start must have shape (H, nu={self.nu}), got {tuple(warm_start.shape)}"
+                )
+            if horizon is not None and int(horizon) != warm_start.shape[0]:
+                raise ValueError(f"warm_start has {warm_start.shape[0]} steps but horizon={horizon}")
+            if not torch.isfinite(warm_start).all():
+                raise ValueError("warm_start holds NaN or inf")
+            h = warm_start.shape[0]
+            warm_start = self.clip(warm_start)
+        rec = _Recorder(return_samples)
+        result = self._plan(objective, warm_start, h, rec)
+        result.samples, result.sample_costs = rec.samples, rec.costs
+        return result
+
+    @abstractmethod
+    def _plan(
+        self, objective: Objective, warm_start: Tensor | None, horizon: int, rec: _Recorder
+    ) -> PlanResult:
+        """Planner-specific search; ``warm_start`` is already validated and clipped."""
+
+    # ----------------------------------------------------------------- helpers
+    def clip(self, actions: Tensor) -> Tensor:
+        """Clamp ``(..., nu)`` actions into the bounds."""
+        return torch.clamp(actions, self.low, self.high)
+
+    def randn(self, *shape: int) -> Tensor:
+        """Standard normal samples from the planner's generator."""
+        return torch.randn(*shape, generator=self.generator, device=self.device, dtype=self.dtype)
+
+    def rand(self, *shape: int) -> Tensor:
+        """Uniform ``[0, 1)`` samples from the planner's generator."""
+        return torch.rand(*shape, generator=self.generator, device=self.device, dtype=self.dtype)
+
+    def evaluate(self, objective: Objective, samples_tm: Tensor, rec: _Recorder) -> Tensor:
+        """Score time-major samples ``(H, N, nu)``; NaN and inf costs become ``+inf``.
+
+        Returns:
+            ``(N,)`` costs.
+
+        Raises:
+            PlanningError: if the objective returns the wrong shape or only invalid costs.
+        """
+        batch = samples_tm.transpose(0, 1)
+        n = batch.shape[0]
+        costs = objective(batch)
+        if not isinstance(costs, Tensor):
+            raise PlanningError(f"objective must return a torch.Tensor, got {type(costs).__name__}")
+        if costs.shape != (n,):
+            raise PlanningError(
+                f"objective returned costs of shape {tuple(costs.shape)}, expected ({n},) "
+                "for actions of shape (N, H, nu)"
+            )
+        costs = costs.to(self.dtype)
+        valid = torch.isfinite(costs)
+        costs = torch.where(valid, costs, torch.full_like(costs, math.inf))
+        if not bool(valid.any()):
+            raise PlanningError(
+                f"all {n} candidate costs are NaN or inf: the model or cost produced no "
+                "valid rollout (look for NaN states or an unbounded cost)"
+            )
+        rec.add(batch, costs)
+        return costs
+
+    @staticmethod
+    def stats(
+        costs: Tensor, elite_cost: Tensor | float, std: Tensor, ess: float | None = None
+    ) -> IterationStats:
+        """Summarise one iteration's costs (``inf`` marks invalid ones)."""
+        valid = torch.isfinite(costs)
+        num_valid = int(valid.sum())
+        return IterationStats(
+            best_cost=float(costs.min()),
+            mean_cost=float(costs[valid].mean()) if num_valid else math.inf,
+            elite_cost=float(elite_cost),
+            std=float(std.mean()),
+            num_samples=int(costs.numel()),
+            num_invalid=int(costs.numel() - num_valid),
+            ess=ess,
+        )
+
+    def initial_mean(self, warm_start: Tensor | None, horizon: int) -> Tensor:
+        """``(H, nu)``: the warm start, or the middle of the bounds at every step."""
+        if warm_start is not None:
+            return warm_start.clone()
+        return self.center.expand(horizon, self.nu).clone()
+
+    def std_tensor(self, std: Any, default_fraction: float, horizon: int) -> Tensor:
+        """``(H, nu)`` std from a scalar, a ``(nu,)`` value or None (fraction of the range)."""
+        if std is None:
+            s = (self.high - self.low) * default_fraction
+        else:
+            s = torch.as_tensor(std, device=self.device, dtype=self.dtype)
+            if s.ndim > 1 or (s.ndim == 1 and s.numel() not in (1, self.nu)):
+                raise ValueError(f"std must be a scalar or have shape ({self.nu},), got {tuple(s.shape)}")
+            if (s <= 0).any() or not torch.isfinite(s).all():
+                raise ValueError(f"std must be positive and finite, got {s.tolist()}")
+        return s.expand(horizon, self.nu).clone()
+
+
+class _Recorder:
+    """Keeps every sampled batch and its costs when asked (the demos draw them)."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.samples: list[Tensor] | None = [] if enabled else None
+        self.costs: list[Tensor] | None = [] if enabled else None
+
+    def add(self, batch: Tensor, costs: Tensor) -> None:
+        if self.samples is not None and self.costs is not None:
+            self.samples.append(batch.detach().clone())
+            self.costs.append(costs.detach().clone())

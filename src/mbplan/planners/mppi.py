@@ -1,0 +1,110 @@
+"""Model Predictive Path Integral control (Williams et al. 2017, Algorithm 2).
+
+MPPI replaces CEM's hard elite cut with a soft one: every sample votes with weight
+``w_i = exp(-(C_i - min C) / lambda) / sum_j exp(-(C_j - min C) / lambda)`` and the new
+plan is the weighted average. Subtracting ``min C`` changes nothing mathematically and
+keeps the exponentials from underflowing.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from mbplan.planners.base import Planner, _Recorder
+from mbplan.types import Objective, PlanResult
+
+
+def mppi_weights(costs: Tensor, temperature: float) -> Tensor:
+    """Softmax weights ``softmax(-(C - min C) / lambda)``; ``inf`` costs get weight 0.
+
+    Args:
+        costs: ``(N,)`` costs with at least one finite entry.
+        temperature: lambda > 0. As lambda -> 0 the weight concentrates on the cheapest
+            sample; as lambda -> inf the weights become uniform.
+
+    Returns:
+        ``(N,)`` non-negative weights summing to 1.
+    """
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    shifted = (costs - costs.min()) / temperature
+    return torch.softmax(-shifted, dim=0)
+
+
+class MPPI(Planner):
+    """MPPI over action sequences.
+
+    Each iteration samples ``u_i = clip(mu + eps_i)``, ``eps_i ~ N(0, diag(sigma^2))``,
+    scores ``C_i`` (plus the optional control cost
+    ``gamma * lambda * sum_t mu_t^T Sigma^-1 eps_{i,t}`` of Williams et al.), and sets
+    ``mu <- sum_i w_i u_i``. A convex combination of in-bound samples stays in bounds.
+
+    Args:
+        low: ``(nu,)`` lower action bounds.
+        high: ``(nu,)`` upper action bounds.
+        num_samples: N.
+        noise_std: sigma, scalar or ``(nu,)``; default a quarter of the range.
+        temperature: lambda > 0.
+        iterations: weighted updates per plan (1 is classic MPPI).
+        control_cost_weight: gamma of the control-cost term; 0 turns it off.
+        add_mean: evaluate the current mean as one of the N candidates.
+        **kwargs: ``seed``, ``generator``, ``device``, ``dtype``.
+    """
+
+    def __init__(
+        self,
+        low: Any,
+        high: Any,
+        num_samples: int = 1000,
+        *,
+        noise_std: Any = None,
+        temperature: float = 1.0,
+        iterations: int = 1,
+        control_cost_weight: float = 0.0,
+        add_mean: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(low, high, **kwargs)
+        if self.discrete:
+            raise ValueError("MPPI needs continuous actions; use RandomShooting for Discrete spaces")
+        if int(num_samples) < 1:
+            raise ValueError(f"num_samples must be at least 1, got {num_samples}")
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        if int(iterations) < 1:
+            raise ValueError(f"iterations must be at least 1, got {iterations}")
+        if control_cost_weight < 0:
+            raise ValueError(f"control_cost_weight must be >= 0, got {control_cost_weight}")
+        self.num_samples = int(num_samples)
+        self.noise_std = noise_std
+        self.temperature = float(temperature)
+        self.iterations = int(iterations)
+        self.control_cost_weight = float(control_cost_weight)
+        self.add_mean = add_mean
+
+    def _plan(
+        self, objective: Objective, warm_start: Tensor | None, horizon: int, rec: _Recorder
+    ) -> PlanResult:
+        mean = self.initial_mean(warm_start, horizon)
+        std = self.std_tensor(self.noise_std, 0.25, horizon)
+        stats = []
+        best_cost = float("inf")
+        for _ in range(self.iterations):
+            eps = std.unsqueeze(1) * self.randn(horizon, self.num_samples, self.nu)
+            if self.add_mean:
+                eps[:, 0] = 0.0
+            samples = self.clip(mean.unsqueeze(1) + eps)
+            costs = self.evaluate(objective, samples, rec)
+            if self.control_cost_weight > 0:
+                # gamma * lambda * sum_t mu_t^T Sigma^-1 eps_t, Williams et al. (2017) eq. 8
+                quad = torch.einsum("hd,hnd->n", mean / std**2, eps)
+                costs = costs + self.control_cost_weight * self.temperature * quad
+            w = mppi_weights(costs, self.temperature)
+            mean = torch.einsum("n,hnd->hd", w, samples)
+            ess = float(1.0 / (w**2).sum())
+            best_cost = min(best_cost, float(costs.min()))
+            stats.append(self.stats(costs, (w * torch.nan_to_num(costs, posinf=0.0)).sum(), std, ess))
+        return PlanResult(actions=self.clip(mean), cost=best_cost, mean=mean, std=std, iterations=stats)

@@ -1,0 +1,75 @@
+"""A 1-D cart that must reach a target under random pushes: ``mbplan/Cart1D-v0``.
+
+The MPC-versus-open-loop widget. Observation ``(x, v)``, force ``u`` in ``[-1, 1]``
+on a 1 kg cart with linear friction; ``v' = v + (u - FRICTION v) dt``,
+``x' = x + v' dt``. The real env adds a random push every step: a force drawn from
+``N(0, push^2)``, which the planner's model does not know about. Cost
+``(x' - target)^2 + 0.1 v'^2 + 0.01 u^2``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import Tensor
+
+from mbplan.tasks.base import Task, TorchTaskEnv
+
+
+class Cart1DTask(Task):
+    """Drive the cart from 0 to ``target`` and stop there.
+
+    Args:
+        target: where the cart should stop (m).
+        push: std of the random push force of the real env (N); unknown to the model.
+    """
+
+    env_id = "mbplan/Cart1D-v0"
+    defaults: ClassVar[dict[str, Any]] = dict(
+        horizon=50, samples=500, noise_std=0.5, temperature=0.5, iterations=5, max_steps=50
+    )
+    DT, FRICTION = 0.1, 0.1
+
+    def __init__(self, target: float = 1.0, push: float = 0.5) -> None:
+        super().__init__(target=target, push=push)
+        self.target = float(target)
+        self.push = float(push)
+
+    def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
+        """Nominal (push-free) dynamics ``(B, 2), (B, 1) -> (B, 2)``."""
+        return self.step_with_force(state, action[:, 0])
+
+    def step_with_force(self, state: Tensor, force: Tensor) -> Tensor:
+        """One step under a total force ``(B,)``."""
+        v = state[:, 1] + (force - self.FRICTION * state[:, 1]) * self.DT
+        x = state[:, 0] + v * self.DT
+        return torch.stack([x, v], dim=1)
+
+    def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
+        """Quadratic cost on the reached state and the force."""
+        return (next_state[:, 0] - self.target) ** 2 + 0.1 * next_state[:, 1] ** 2 + 0.01 * action[:, 0] ** 2
+
+
+class Cart1DEnv(TorchTaskEnv):
+    """Gymnasium env of :class:`Cart1DTask`; the push is drawn from the env's own RNG."""
+
+    task: Cart1DTask
+
+    def __init__(self, target: float = 1.0, push: float = 0.5) -> None:
+        super().__init__()
+        if push < 0:
+            raise ValueError(f"push must be >= 0, got {push}")
+        self.task = Cart1DTask(target=target, push=push)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    def _initial_state(self) -> np.ndarray:
+        return np.zeros(2)
+
+    def _transition(self, state: Tensor, action: Tensor) -> tuple[Tensor, dict[str, Any]]:
+        push = float(self.np_random.normal(0.0, self.task.push)) if self.task.push > 0 else 0.0
+        nxt = self.task.step_with_force(state, action[:, 0] + push)
+        return nxt, {"push": push}

@@ -1,0 +1,86 @@
+"""PILCO's cart-pole swing-up (Deisenroth & Rasmussen 2011), as ``mbplan/CartPoleSwingUp-v0``.
+
+Cart 0.5 kg, pole 0.5 kg and 0.5 m long (uniform rod), cart friction 0.1 N/(m/s),
+g = 9.82 m/s^2, force ``|F| <= 10`` N held for dt = 0.1 s, 40 steps (4 s). The
+observation is ``(x, x_dot, theta, theta_dot)`` with ``theta = 0`` hanging down and
+``theta = pi`` upright (not wrapped). The equations of motion are those of PILCO's
+``dynamics_cp.m``; the env integrates them with four RK4 sub-steps per control step.
+The step cost is ``1 - exp(-d^2 / (2 * 0.25^2))`` with ``d`` the distance of the pole
+tip, at ``(x + l sin theta, -l cos theta)``, from its upright position ``(0, l)``,
+evaluated at the state reached by the step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import Tensor
+
+from mbplan.tasks.base import Task, TorchTaskEnv
+
+
+class CartPoleSwingUpTask(Task):
+    """Swing the pole up from hanging down and balance it with the cart near 0."""
+
+    env_id = "mbplan/CartPoleSwingUp-v0"
+    defaults: ClassVar[dict[str, Any]] = dict(
+        horizon=25, samples=500, noise_std=5.0, temperature=0.1, iterations=5, max_steps=40
+    )
+    M_CART, M_POLE, LENGTH, FRICTION, G, DT = 0.5, 0.5, 0.5, 0.1, 9.82, 0.1
+    SUBSTEPS = 4
+    COST_WIDTH = 0.25
+
+    def _derivative(self, s: Tensor, force: Tensor) -> Tensor:
+        m, big_m, l_, b, g = self.M_POLE, self.M_CART, self.LENGTH, self.FRICTION, self.G
+        xd, th, thd = s[:, 1], s[:, 2], s[:, 3]
+        sin, cos = torch.sin(th), torch.cos(th)
+        xdd = (2 * m * l_ * thd**2 * sin + 3 * m * g * sin * cos + 4 * force - 4 * b * xd) / (
+            4 * (big_m + m) - 3 * m * cos**2
+        )
+        thdd = (-3 * m * l_ * thd**2 * sin * cos - 6 * (big_m + m) * g * sin - 6 * (force - b * xd) * cos) / (
+            4 * l_ * (m + big_m) - 3 * m * l_ * cos**2
+        )
+        return torch.stack([xd, xdd, thd, thdd], dim=1)
+
+    def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
+        """RK4 over dt with the force held; ``(B, 4), (B, 1) -> (B, 4)``."""
+        f = action[:, 0]
+        h = self.DT / self.SUBSTEPS
+        s = state
+        for _ in range(self.SUBSTEPS):
+            k1 = self._derivative(s, f)
+            k2 = self._derivative(s + 0.5 * h * k1, f)
+            k3 = self._derivative(s + 0.5 * h * k2, f)
+            k4 = self._derivative(s + h * k3, f)
+            s = s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return s
+
+    def tip_distance_sq(self, state: Tensor) -> Tensor:
+        """``d^2`` of the pole tip from upright, ``(B,)``."""
+        l_ = self.LENGTH
+        dx = state[:, 0] + l_ * torch.sin(state[:, 2])
+        dy = l_ + l_ * torch.cos(state[:, 2])
+        return dx**2 + dy**2
+
+    def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
+        """Saturating cost of the tip distance at ``next_state``, in [0, 1)."""
+        return 1.0 - torch.exp(-self.tip_distance_sq(next_state) / (2 * self.COST_WIDTH**2))
+
+
+class CartPoleSwingUpEnv(TorchTaskEnv):
+    """Gymnasium env of :class:`CartPoleSwingUpTask`; start ``N(0, 0.1^2 I)``, pole down."""
+
+    task: CartPoleSwingUpTask
+
+    def __init__(self, init_std: float = 0.1) -> None:
+        super().__init__()
+        self.task = CartPoleSwingUpTask()
+        self.init_std = float(init_std)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
+        self.action_space = spaces.Box(-10.0, 10.0, shape=(1,), dtype=np.float32)
+
+    def _initial_state(self) -> np.ndarray:
+        return self.np_random.normal(0.0, self.init_std, size=4)

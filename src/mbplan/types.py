@@ -1,0 +1,102 @@
+"""Shared types: callables with documented shapes and the planner's result.
+
+Every tensor is batch-first unless a name says otherwise (``time_major`` buffers are
+``(H, N, ...)``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+#: ``objective(actions (N, H, nu)) -> costs (N,)``; lower is better.
+Objective = Callable[[Tensor], Tensor]
+#: ``dynamics(state (B, nx), action (B, nu)) -> next_state (B, nx)``.
+Dynamics = Callable[[Tensor, Tensor], Tensor]
+#: ``cost(state (B, nx), action (B, nu), next_state (B, nx)) -> (B,)``.
+StepCost = Callable[[Tensor, Tensor, Tensor], Tensor]
+#: ``terminal_cost(state (B, nx)) -> (B,)``, an estimate of the cost-to-go V(x_H).
+TerminalCost = Callable[[Tensor], Tensor]
+#: ``terminated(next_state (B, nx)) -> (B,) bool``.
+Termination = Callable[[Tensor], Tensor]
+
+
+class PlanningError(ValueError):
+    """Raised when a planner cannot return a valid plan (e.g. every cost is NaN)."""
+
+
+@dataclass
+class IterationStats:
+    """Diagnostics of one planner iteration.
+
+    Attributes:
+        best_cost: lowest valid cost among this iteration's samples.
+        mean_cost: mean of the valid costs.
+        elite_cost: mean cost of the samples that drove the update (CEM's elites,
+            MPPI's weighted mean cost, random shooting's best).
+        std: mean of the sampling std over time and action dimensions.
+        num_samples: how many sequences were evaluated.
+        num_invalid: how many costs were NaN or inf.
+        ess: MPPI's effective sample size ``1 / sum(w_i^2)``; ``None`` elsewhere.
+    """
+
+    best_cost: float
+    mean_cost: float
+    elite_cost: float
+    std: float
+    num_samples: int
+    num_invalid: int
+    ess: float | None = None
+
+
+@dataclass
+class PlanResult:
+    """What a planner returns.
+
+    Attributes:
+        actions: ``(H, nu)`` the chosen action sequence, inside the bounds.
+        cost: the objective's value of ``actions`` when it was evaluated (the best
+            sample's cost for planners that return a sample; for planners that return
+            a mean, the cost of the best sample seen, since the mean itself is not
+            re-evaluated).
+        mean: ``(H, nu)`` the final mean of the sampling distribution.
+        std: ``(H, nu)`` the final std of the sampling distribution.
+        iterations: per-iteration diagnostics, oldest first.
+        samples: when requested, one ``(N_i, H, nu)`` tensor per iteration.
+        sample_costs: when requested, the matching ``(N_i,)`` costs (invalid ones as
+            ``inf``).
+    """
+
+    actions: Tensor
+    cost: float
+    mean: Tensor
+    std: Tensor
+    iterations: list[IterationStats] = field(default_factory=list)
+    samples: list[Tensor] | None = None
+    sample_costs: list[Tensor] | None = None
+
+    @property
+    def first_action(self) -> Tensor:
+        """``(nu,)`` the action MPC executes."""
+        return self.actions[0]
+
+
+def as_tensor(x: object, *, device: torch.device | str | None, dtype: torch.dtype, name: str) -> Tensor:
+    """Convert array-like input to a tensor, refusing NaN and inf with a named error.
+
+    Args:
+        x: a tensor, array or nested sequence.
+        device: target device.
+        dtype: target dtype.
+        name: how the error message calls this input.
+
+    Returns:
+        The tensor on ``device`` with ``dtype``.
+    """
+    t = torch.as_tensor(x, device=device, dtype=dtype)
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} holds NaN or inf: {t}")
+    return t

@@ -56,6 +56,15 @@ class Task(ABC):
         """``(B,)`` bool, True where an episode ends at ``next_state``; never by default."""
         return torch.zeros(next_state.shape[0], dtype=torch.bool, device=next_state.device)
 
+    def cost_to_go(self, state: Tensor) -> Tensor:
+        """A heuristic terminal cost ``V(x_H)`` ``(B,)``; raises if the task has none."""
+        raise NotImplementedError(f"{self.env_id} has no cost-to-go heuristic")
+
+    @property
+    def has_cost_to_go(self) -> bool:
+        """Whether :meth:`cost_to_go` is implemented."""
+        return type(self).cost_to_go is not Task.cost_to_go
+
     @property
     def can_terminate(self) -> bool:
         """Whether :meth:`terminated` can ever be True."""

@@ -26,12 +26,13 @@ class PointObstacleTask(Task):
 
     env_id = "mbplan/PointObstacle-v0"
     defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=30, samples=500, noise_std=0.5, temperature=1.0, iterations=5, max_steps=60
+        horizon=30, samples=500, noise_std=1.0, temperature=1.0, iterations=5, max_steps=60
     )
     DT, ACCEL, MAX_SPEED = 0.1, 2.0, 1.0
     WALL_HALF_WIDTH, WALL_HALF_HEIGHT = 0.1, 0.6
     START, GOAL = (-1.0, 0.0), (1.0, 0.0)
     COLLISION_COST, ACTION_COST = 10.0, 0.01
+    COST_TO_GO_STEPS = 5.0
 
     def _proposal(self, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Unblocked next position and velocity, and whether that position is in the wall."""
@@ -56,6 +57,39 @@ class PointObstacleTask(Task):
         """``(B,)`` Euclidean distance of the point from the goal."""
         goal = torch.tensor(self.GOAL, dtype=state.dtype, device=state.device)
         return torch.linalg.vector_norm(state[:, :2] - goal, dim=1)
+
+    def cost_to_go(self, state: Tensor) -> Tensor:
+        """A heuristic terminal cost V(x): squared length of the shortest path to the goal.
+
+        The path goes straight when the segment to the goal clears the (slightly
+        inflated) wall, else over the nearer wall end. Scaled by ``COST_TO_GO_STEPS``
+        so that it is comparable to the step costs it replaces past the horizon.
+
+        Args:
+            state: ``(B, 4)``.
+
+        Returns:
+            ``(B,)``.
+        """
+        p = state[:, :2]
+        gx, gy = self.GOAL
+        margin = 0.05
+        hw, hh = self.WALL_HALF_WIDTH + margin, self.WALL_HALF_HEIGHT + margin
+        dx = torch.clamp(gx - p[:, 0], min=1e-6)
+
+        def y_at(xq: float) -> Tensor:  # height of the segment p -> goal at x = xq
+            xs = torch.clamp(torch.full_like(p[:, 0], xq), min=p[:, 0])
+            return p[:, 1] + (xs - p[:, 0]) / dx * (gy - p[:, 1])
+
+        blocked = (p[:, 0] < hw) & ((y_at(-hw).abs() <= hh) | (y_at(hw).abs() <= hh))
+        cy = torch.where(p[:, 1] >= 0, hh, -hh)
+        to_right_corner = torch.sqrt((gx - hw) ** 2 + (gy - cy) ** 2)
+        from_left = torch.sqrt((p[:, 0] + hw) ** 2 + (p[:, 1] - cy) ** 2) + 2 * hw
+        from_band = torch.sqrt((hw - p[:, 0]) ** 2 + (p[:, 1] - cy) ** 2)
+        via = torch.where(p[:, 0] < -hw, from_left, from_band) + to_right_corner
+        direct = self.goal_distance(state)
+        length = torch.where(blocked, via, direct)
+        return self.COST_TO_GO_STEPS * length**2
 
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Squared goal distance, a small action cost and the collision penalty."""

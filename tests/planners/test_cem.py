@@ -1,0 +1,139 @@
+import math
+
+import pytest
+import torch
+
+from mbplan import CEM, ICEM, cem_refit
+from mbplan.planners import colored_noise
+from tests.conftest import quadratic_objective
+
+
+def test_pencil_example_from_the_lecture():
+    # Samples (-1, 0.5, 1.5, 2.5, 3.5, 4.5) on C(u) = (u - 3)^2 with K = 3 elites:
+    # elites 2.5, 3.5, 1.5 (ties broken by order) -> mean 2.5, population variance 2/3.
+    u = torch.tensor([-1.0, 0.5, 1.5, 2.5, 3.5, 4.5], dtype=torch.float64).unsqueeze(1)
+    costs = (u[:, 0] - 3.0) ** 2
+    mean, var = cem_refit(u, costs, num_elites=3)
+    assert mean.item() == pytest.approx(2.5)
+    assert var.item() == pytest.approx(2.0 / 3.0)
+    # The mean moved toward the optimum and the variance shrank from 4.
+    assert abs(mean.item() - 3.0) < abs(0.0 - 3.0)
+    assert var.item() < 4.0
+
+
+def test_pencil_example_through_the_planner():
+    # One CEM iteration with alpha = 0 whose "random" samples are the pencil numbers.
+    planner = CEM([-10.0], [10.0], num_samples=6, num_elites=3, iterations=1, alpha=0.0, init_std=2.0)
+    samples = torch.tensor([-1.0, 0.5, 1.5, 2.5, 3.5, 4.5])
+    planner.randn = lambda *shape: samples.reshape(1, 6, 1) / 2.0  # mean 0 + 2 * z
+    import mbplan.planners.cem as cem_mod
+
+    original = cem_mod.colored_noise
+    cem_mod.colored_noise = lambda beta, h, n, nu, **kw: samples.reshape(1, 6, 1) / 2.0
+    try:
+        res = planner.plan(lambda a: (a[:, 0, 0] - 3.0) ** 2, horizon=1)
+    finally:
+        cem_mod.colored_noise = original
+    assert res.mean.item() == pytest.approx(2.5)
+    assert res.std.item() ** 2 == pytest.approx(2.0 / 3.0, rel=1e-5)
+    assert res.cost == pytest.approx(0.25)
+
+
+def test_refit_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="num_elites"):
+        cem_refit(torch.zeros(4, 2), torch.zeros(4), 5)
+    with pytest.raises(ValueError, match="costs must have shape"):
+        cem_refit(torch.zeros(4, 2), torch.zeros(3), 2)
+
+
+RAMP = torch.stack([torch.linspace(-0.6, 0.6, 6), torch.linspace(0.8, 0.2, 6)], dim=1)  # (6, 2)
+
+
+def test_cem_converges_on_quadratic_and_stays_in_bounds():
+    planner = CEM([-1.0, -1.0], [1.0, 1.0], num_samples=400, iterations=8, seed=0)
+    res = planner.plan(quadratic_objective(RAMP), horizon=6)
+    assert res.actions.shape == (6, 2)
+    assert torch.allclose(res.actions, RAMP, atol=0.05)
+    assert (res.actions >= -1).all() and (res.actions <= 1).all()
+    assert len(res.iterations) == 8
+    assert res.iterations[-1].std < 0.2 * res.iterations[0].std
+
+
+def test_icem_reduces_cost_twentyfold_with_fewer_samples():
+    start_cost = quadratic_objective(RAMP)(torch.zeros(1, 6, 2)).item()
+    planner = ICEM([-1.0, -1.0], [1.0, 1.0], num_samples=400, iterations=8, seed=0)
+    res = planner.plan(quadratic_objective(RAMP), horizon=6)
+    assert res.cost < start_cost / 20
+    assert sum(it.num_samples for it in res.iterations) < 8 * 400 * 0.6
+
+
+def test_elite_fraction_controls_tightening():
+    target = torch.zeros(5, 1)
+    stds = {}
+    for frac in (0.05, 0.5):
+        planner = CEM([-2.0], [2.0], num_samples=200, elite_fraction=frac, iterations=3, alpha=0.0, seed=1)
+        stds[frac] = planner.plan(quadratic_objective(target), horizon=5).iterations[-1].std
+    assert stds[0.05] < 0.5 * stds[0.5]
+
+
+def test_std_floor_and_return_best():
+    planner = CEM([-1.0], [1.0], num_samples=50, iterations=20, min_std=0.05, return_best=True, seed=0)
+    res = planner.plan(quadratic_objective(torch.zeros(3, 1)), horizon=3)
+    assert (res.std >= 0.05 - 1e-7).all()
+    # return_best gives an evaluated sample whose cost is the reported one.
+    assert quadratic_objective(torch.zeros(3, 1))(res.actions.unsqueeze(0)).item() == pytest.approx(res.cost)
+
+
+def test_seeded_determinism():
+    def run(seed):
+        return ICEM([-1.0], [1.0], num_samples=64, seed=seed).plan(
+            quadratic_objective(torch.full((6, 1), 0.4)), horizon=6
+        )
+
+    a, b, c = run(3), run(3), run(4)
+    assert torch.equal(a.actions, b.actions)
+    assert not torch.equal(a.actions, c.actions)
+
+
+def test_icem_population_decay_keeps_elites_and_adds_mean():
+    planner = ICEM([-1.0], [1.0], num_samples=100, num_elites=10, iterations=3, population_decay=2.0, seed=0)
+    assert [planner.population(i) for i in range(3)] == [100, 50, 25]
+    res = planner.plan(quadratic_objective(torch.zeros(4, 1)), horizon=4, return_samples=True)
+    assert res.samples is not None
+    sizes = [s.shape[0] for s in res.samples]
+    # 30% of 10 elites = 3 kept from iteration 1 on, plus the mean in the last one.
+    assert sizes == [100, 50 + 3, 25 + 3 + 1]
+    # Kept elites are shifted to the next plan call.
+    kept = planner._kept.clone()
+    planner.advance(1)
+    assert torch.equal(planner._kept[:-1], kept[1:])
+    planner.reset()
+    assert planner._kept is None
+
+
+def test_colored_noise_unit_variance_and_smoothness():
+    g = torch.Generator().manual_seed(0)
+    white = colored_noise(0.0, 32, 4000, 1, generator=g)
+    red = colored_noise(3.0, 32, 4000, 1, generator=g)
+    odd = colored_noise(2.0, 31, 4000, 2, generator=g)
+    for x in (white, red, odd):
+        assert x.var().item() == pytest.approx(1.0, rel=0.05)
+
+    # Higher beta: neighbouring steps are strongly correlated.
+    def lag1(x):
+        return torch.corrcoef(torch.stack([x[:-1].flatten(), x[1:].flatten()]))[0, 1].item()
+
+    assert abs(lag1(white)) < 0.05
+    assert lag1(red) > 0.8
+
+
+def test_constructor_errors_name_the_problem():
+    with pytest.raises(ValueError, match="elite_fraction"):
+        CEM([-1.0], [1.0], elite_fraction=0.0)
+    with pytest.raises(ValueError, match="alpha"):
+        CEM([-1.0], [1.0], alpha=1.0)
+    with pytest.raises(ValueError, match="population_decay"):
+        CEM([-1.0], [1.0], population_decay=0.5)
+    with pytest.raises(ValueError, match="continuous"):
+        CEM([0], [3], discrete=True)
+    assert math.isfinite(CEM([-1.0], [1.0]).num_elites)

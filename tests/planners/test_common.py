@@ -1,0 +1,117 @@
+"""Behaviour every planner shares: bounds, shapes, invalid costs, discrete spaces."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from mbplan import CEM, ICEM, MPPI, PlanningError, RandomShooting
+from tests.conftest import quadratic_objective
+
+ALL = [RandomShooting, CEM, ICEM, MPPI]
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_nan_and_inf_costs_rank_last(cls):
+    target = torch.full((3, 1), 0.5)
+    base = quadratic_objective(target)
+
+    def objective(actions):
+        c = base(actions)
+        c[::2] = float("nan")  # half the candidates are broken
+        c[1::4] = float("inf")
+        return c
+
+    res = cls([-1.0], [1.0], num_samples=64, seed=0).plan(objective, horizon=3)
+    assert torch.isfinite(res.actions).all()
+    assert np.isfinite(res.cost)
+    assert res.iterations[0].num_invalid > 0
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_all_invalid_costs_raise(cls):
+    with pytest.raises(PlanningError, match="NaN or inf"):
+        cls([-1.0], [1.0], num_samples=16, seed=0).plan(
+            lambda a: torch.full((a.shape[0],), float("nan")), horizon=2
+        )
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_wrong_shapes_and_bounds_are_named(cls):
+    with pytest.raises(ValueError, match="inverted action bounds"):
+        cls([1.0, 0.0], [-1.0, 1.0])
+    with pytest.raises(ValueError, match="differ in shape"):
+        cls([0.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match="finite"):
+        cls([-np.inf], [1.0])
+    planner = cls([-1.0, -1.0], [1.0, 1.0], num_samples=8, seed=0)
+    with pytest.raises(ValueError, match=r"warm_start must have shape \(H, nu=2\)"):
+        planner.plan(quadratic_objective(torch.zeros(3, 2)), warm_start=torch.zeros(3, 1))
+    with pytest.raises(ValueError, match="horizon"):
+        planner.plan(quadratic_objective(torch.zeros(3, 2)))
+    with pytest.raises(PlanningError, match=r"expected \(8,\)"):
+        planner.plan(lambda a: a.sum(dim=2), horizon=3)
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_samples_handed_to_the_objective_are_in_bounds(cls):
+    low, high = torch.tensor([-0.5, 0.0]), torch.tensor([0.5, 2.0])
+    seen = []
+
+    def objective(actions):
+        seen.append(actions.clone())
+        return ((actions - 5.0) ** 2).sum(dim=(1, 2))  # optimum far outside
+
+    res = cls(low, high, num_samples=32, seed=0).plan(objective, horizon=4, return_samples=True)
+    for a in seen:
+        assert (a >= low).all() and (a <= high).all()
+    assert (res.actions >= low).all() and (res.actions <= high).all()
+    assert res.samples is not None and len(res.samples) == len(seen)
+
+
+def test_random_shooting_keeps_the_argmin_and_the_warm_start():
+    target = torch.full((2, 1), 0.25)
+    planner = RandomShooting([-1.0], [1.0], num_samples=100, seed=0)
+    res = planner.plan(quadratic_objective(target), horizon=2, return_samples=True)
+    costs = res.sample_costs[0]
+    assert torch.equal(res.actions, res.samples[0][torch.argmin(costs)])
+    # A perfect warm start is one of the candidates and therefore returned.
+    res = planner.plan(quadratic_objective(target), warm_start=target)
+    assert torch.equal(res.actions, target)
+    assert res.cost == 0.0
+
+
+def test_random_shooting_best_of_more_samples_is_better():
+    objective = quadratic_objective(torch.full((5, 2), 0.3))
+    costs = {
+        n: np.median(
+            [RandomShooting([-1, -1], [1, 1], n, seed=s).plan(objective, horizon=5).cost for s in range(5)]
+        )
+        for n in (10, 1000)
+    }
+    assert costs[1000] < 0.7 * costs[10]
+
+
+def test_random_shooting_gaussian_sampling_around_the_warm_start():
+    warm = torch.full((4, 1), 0.8)
+    planner = RandomShooting([-1.0], [1.0], num_samples=500, sampling="gaussian", noise_std=0.05, seed=0)
+    res = planner.plan(quadratic_objective(torch.zeros(4, 1)), warm_start=warm, return_samples=True)
+    assert abs(res.samples[0].mean().item() - 0.8) < 0.02
+
+
+def test_discrete_random_shooting_from_a_discrete_space():
+    planner = RandomShooting.from_space(gym.spaces.Discrete(3, start=-1), num_samples=200, seed=0)
+    target = torch.tensor([[1.0], [-1.0], [0.0]])
+    res = planner.plan(quadratic_objective(target), horizon=3, return_samples=True)
+    values = torch.unique(res.samples[0])
+    assert set(values.tolist()) == {-1.0, 0.0, 1.0}
+    assert torch.equal(res.actions, target)
+    with pytest.raises(ValueError, match="gaussian"):
+        RandomShooting([0], [2], discrete=True, sampling="gaussian")
+
+
+def test_from_box_space_and_unsupported_space():
+    space = gym.spaces.Box(-2.0, 2.0, shape=(1,), dtype=np.float32)
+    assert torch.equal(MPPI.from_space(space).high, torch.tensor([2.0]))
+    with pytest.raises(TypeError, match="unsupported action space"):
+        CEM.from_space(gym.spaces.MultiBinary(3))

@@ -1,0 +1,129 @@
+"""Each task's batched torch functions agree with its Gymnasium env."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+import mbplan  # noqa: F401 - registers the envs
+from mbplan.tasks import TASKS, make_task
+
+OWN_ENVS = ["mbplan/CartPoleSwingUp-v0", "mbplan/PointObstacle-v0", "mbplan/Cart1D-v0"]
+
+
+@pytest.mark.parametrize("env_id", OWN_ENVS)
+def test_check_env_passes(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.spec is not None and env.spec.max_episode_steps is not None
+
+
+@pytest.mark.parametrize("env_id", sorted(TASKS))
+def test_batched_model_and_cost_match_the_env(env_id):
+    kwargs = {"push": 0.0} if env_id == "mbplan/Cart1D-v0" else {}
+    task = make_task(env_id, **kwargs)
+    env = task.make_env()
+    env.action_space.seed(0)
+    rng = np.random.default_rng(0)
+    obs_batch, act_batch, next_batch, rew_batch = [], [], [], []
+    obs, _ = env.reset(seed=0)
+    for _ in range(300):
+        a = env.action_space.sample()
+        nxt, r, term, trunc, _ = env.step(a)
+        obs_batch.append(obs)
+        act_batch.append(a)
+        next_batch.append(nxt)
+        rew_batch.append(r)
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
+    x = torch.as_tensor(np.array(obs_batch))
+    u = torch.as_tensor(np.array(act_batch))
+    pred = task.dynamics(x, u)  # float32, batched
+    assert pred.dtype == torch.float32 and pred.shape == x.shape
+    np.testing.assert_allclose(pred.numpy(), np.array(next_batch), rtol=1e-4, atol=1e-4)
+    cost = task.cost(x, u, torch.as_tensor(np.array(next_batch)))
+    np.testing.assert_allclose(-cost.numpy(), np.array(rew_batch), rtol=1e-4, atol=1e-4)
+    assert not task.terminated(pred).any()
+
+
+def test_pendulum_matches_gymnasium_from_exact_states():
+    """From float64 states set by hand (not float32 observations), to 1e-6."""
+    task = make_task("Pendulum-v1")
+    env = gym.make("Pendulum-v1").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        th, thdot, u = rng.uniform(-np.pi, np.pi), rng.uniform(-8, 8), rng.uniform(-2, 2)
+        env.state = np.array([th, thdot])
+        nxt, r, *_ = env.step(np.array([u]))
+        x = torch.tensor([[np.cos(th), np.sin(th), thdot]], dtype=torch.float64)
+        a = torch.tensor([[u]], dtype=torch.float64)
+        np.testing.assert_allclose(task.dynamics(x, a)[0].numpy(), nxt, atol=1e-6)
+        assert -task.cost(x, a, x)[0].item() == pytest.approx(r, abs=1e-6)
+
+
+def test_cartpole_constants_and_physics():
+    task = make_task("mbplan/CartPoleSwingUp-v0")
+    env = task.make_env()
+    assert env.spec.max_episode_steps == 40
+    assert env.action_space.high[0] == 10.0
+    # Hanging down at rest is an equilibrium; upright costs 0, hanging costs almost 1.
+    down = torch.zeros(1, 4, dtype=torch.float64)
+    up = torch.tensor([[0.0, 0.0, np.pi, 0.0]], dtype=torch.float64)
+    zero = torch.zeros(1, 1, dtype=torch.float64)
+    assert torch.allclose(task.dynamics(down, zero), down)
+    assert task.cost(down, zero, up).item() == pytest.approx(0.0, abs=1e-12)
+    assert task.cost(down, zero, down).item() == pytest.approx(1 - np.exp(-1.0 / (2 * 0.0625)))
+    # Pushing the cart right accelerates it right and swings the hanging pole back.
+    nxt = task.dynamics(down, torch.tensor([[10.0]], dtype=torch.float64))
+    assert nxt[0, 1] > 0 and nxt[0, 3] < 0
+    # Resets start near hanging down: N(0, 0.1^2 I).
+    obs, _ = env.reset(seed=3)
+    assert np.all(np.abs(obs) < 0.5)
+
+
+def test_point_obstacle_wall_blocks_and_is_penalised():
+    task = make_task("mbplan/PointObstacle-v0")
+    at_wall = torch.tensor([[-0.15, 0.0, 1.0, 0.0]])
+    push = torch.tensor([[1.0, 0.0]])
+    nxt = task.dynamics(at_wall, push)
+    assert torch.allclose(nxt, torch.tensor([[-0.15, 0.0, 0.0, 0.0]]))
+    assert task.in_collision(at_wall, push).item()
+    moving_away = torch.tensor([[-0.15, 0.0, -1.0, 0.0]])
+    assert not task.in_collision(moving_away, push).item()
+    free = task.cost(moving_away, push, task.dynamics(moving_away, push))
+    assert task.cost(at_wall, push, nxt).item() > free.item() + 9.0
+    env = task.make_env()
+    env.reset(seed=0)
+    env.unwrapped.set_state([-0.15, 0.0, 1.0, 0.0])
+    _, _, _, _, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+    assert info["collision"]
+
+
+def test_cart1d_push_is_seeded_and_unknown_to_the_model():
+    task = make_task("mbplan/Cart1D-v0", push=1.0)
+    assert task.target == 1.0 and task.push == 1.0
+
+    def trajectory(seed):
+        env = task.make_env()
+        env.reset(seed=seed)
+        return [env.step(np.array([0.5], dtype=np.float32))[0] for _ in range(10)]
+
+    a, b, c = trajectory(0), trajectory(0), trajectory(1)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    with pytest.raises(ValueError, match="push"):
+        gym.make("mbplan/Cart1D-v0", push=-1.0)
+
+
+def test_unknown_env_id_and_bad_actions():
+    with pytest.raises(ValueError, match="unknown env id 'Nope-v0'"):
+        make_task("Nope-v0")
+    env = gym.make("mbplan/Cart1D-v0")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.unwrapped.step(np.zeros(1))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan], dtype=np.float32))

@@ -1,0 +1,104 @@
+import numpy as np
+import pytest
+import torch
+
+import mbplan
+from mbplan import CEM, MPC, MPPI, RandomShooting, RolloutCost, rollout_states
+
+
+def integrator(x, u):
+    return x + u
+
+
+def distance_cost(x, u, nxt):
+    return (nxt**2).sum(dim=1)
+
+
+def test_rollout_cost_sums_steps_terminal_and_honours_termination():
+    actions = torch.tensor([[[1.0], [1.0], [1.0]], [[-1.0], [0.0], [0.0]]])  # (2, 3, 1)
+    state = torch.tensor([0.0])
+    rc = RolloutCost(integrator, distance_cost)
+    # x: 1, 2, 3 -> 1 + 4 + 9; x: -1, -1, -1 -> 3.
+    assert torch.allclose(rc(state, actions), torch.tensor([14.0, 3.0]))
+    rc = RolloutCost(integrator, distance_cost, terminal_cost=lambda x: 10 * x[:, 0])
+    assert torch.allclose(rc(state, actions), torch.tensor([44.0, -7.0]))
+    # Terminated once x >= 2: the cost of the step that terminates counts, later ones and
+    # the terminal cost do not.
+    rc = RolloutCost(
+        integrator, distance_cost, terminal_cost=lambda x: 10 * x[:, 0], terminated=lambda x: x[:, 0] >= 2
+    )
+    assert torch.allclose(rc(state, actions), torch.tensor([5.0, -7.0]))
+    states = rollout_states(integrator, state, actions)
+    assert states.shape == (2, 4, 1)
+    assert torch.equal(states[0, :, 0], torch.tensor([0.0, 1.0, 2.0, 3.0]))
+
+
+def test_act_returns_first_action_and_shifts_the_plan():
+    planner = CEM([-1.0], [1.0], num_samples=100, iterations=3, seed=0)
+    mpc = MPC(integrator, distance_cost, planner, horizon=5)
+    a = mpc.act(np.array([3.0], dtype=np.float32))
+    assert isinstance(a, np.ndarray) and a.shape == (1,)
+    first_plan = mpc.last_result.actions
+    assert a[0] == pytest.approx(first_plan[0, 0].item())
+    assert a[0] < -0.8  # heads for 0 at full speed
+    assert torch.equal(mpc.plan[:-1], first_plan[1:])
+    assert torch.equal(mpc.plan[-1], first_plan[-1])  # tail padded with the last action
+    t = mpc.act(torch.tensor([2.0]))
+    assert isinstance(t, torch.Tensor)
+    assert len(mpc.plan_ms) == 2
+
+
+def test_warm_start_is_the_shifted_plan():
+    seen = []
+
+    class Spy(RandomShooting):
+        def plan(self, objective, warm_start=None, **kw):
+            seen.append(None if warm_start is None else warm_start.clone())
+            return super().plan(objective, warm_start, **kw)
+
+    mpc = MPC(integrator, distance_cost, Spy([-1.0], [1.0], 50, seed=0), horizon=4, pad="center")
+    mpc.act(np.array([2.0]))
+    plan0 = mpc.last_result.actions
+    mpc.act(np.array([1.0]))
+    assert seen[0] is None
+    assert torch.equal(seen[1], torch.cat([plan0[1:], torch.zeros(1, 1)]))
+    mpc.reset()
+    mpc.act(np.array([1.0]))
+    assert seen[2] is None
+
+
+def test_replan_every_and_open_loop():
+    calls = []
+    planner = MPPI([-1.0], [1.0], num_samples=64, seed=0)
+    original = planner.plan
+    planner.plan = lambda *a, **k: calls.append(1) or original(*a, **k)
+    mpc = MPC(integrator, distance_cost, planner, horizon=6, replan_every=3)
+    for _ in range(7):
+        mpc.act(np.array([1.0]))
+    assert len(calls) == 3  # steps 0, 3, 6
+    calls.clear()
+    mpc = MPC(integrator, distance_cost, planner, horizon=3, open_loop=True)
+    actions = [mpc.act(np.array([1.0]))[0] for _ in range(5)]
+    assert len(calls) == 1
+    plan = mpc.last_result.actions[:, 0].numpy()
+    np.testing.assert_allclose(actions[:3], plan)
+    assert actions[3] == actions[4] == pytest.approx(plan[-1])
+
+
+def test_bad_arguments_are_named():
+    p = CEM([-1.0], [1.0])
+    with pytest.raises(ValueError, match="horizon"):
+        MPC(integrator, distance_cost, p, horizon=0)
+    with pytest.raises(ValueError, match="replan_every"):
+        MPC(integrator, distance_cost, p, horizon=3, replan_every=0)
+    with pytest.raises(ValueError, match="state holds NaN"):
+        MPC(integrator, distance_cost, p, horizon=3).act(np.array([np.nan]))
+
+
+def test_compiled_rollout_matches_eager():
+    task = mbplan.make_task("Pendulum-v1")
+    actions = torch.rand(64, 10, 1, generator=torch.Generator().manual_seed(0)) * 4 - 2
+    state = torch.tensor([-1.0, 0.0, 0.5])
+    eager = RolloutCost(task.dynamics, task.cost)(state, actions)
+    compiled = RolloutCost(task.dynamics, task.cost, compile=True)(state, actions)
+    assert torch.allclose(eager, compiled, rtol=1e-4, atol=1e-4)

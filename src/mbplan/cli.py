@@ -1,0 +1,205 @@
+"""The ``mbplan`` command line. All argument parsing lives here.
+
+``mbplan plan``: closed-loop MPC with a task's true model in its real env.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mbplan.mpc import MPC
+from mbplan.planners import PLANNERS, make_planner
+from mbplan.plotting import plot_episodes
+from mbplan.runs import RunDir
+from mbplan.tasks import TASKS, make_task
+
+OBS_LABELS = {
+    "Pendulum-v1": ["cos th", "sin th", "th_dot"],
+    "mbplan/CartPoleSwingUp-v0": ["x", "x_dot", "theta", "theta_dot"],
+    "mbplan/PointObstacle-v0": ["px", "py", "vx", "vy"],
+    "mbplan/Cart1D-v0": ["x", "v"],
+}
+
+
+def _env_arg(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--env-arg needs KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _add_plan_parser(sub: Any) -> None:
+    p = sub.add_parser("plan", help="MPC with the true model in the real env")
+    p.add_argument("--env", required=True, help=f"one of: {', '.join(sorted(TASKS))}")
+    p.add_argument("--planner", choices=sorted(PLANNERS), default="cem")
+    p.add_argument("--samples", type=int, help="N sequences per iteration (task default)")
+    p.add_argument("--horizon", type=int, help="H steps planned ahead (task default)")
+    p.add_argument("--iterations", type=int, help="refits per plan (CEM 5, iCEM 4, MPPI 1)")
+    p.add_argument("--temperature", type=float, help="MPPI's lambda (task default)")
+    p.add_argument("--noise-std", type=float, help="CEM's initial / MPPI's noise std (task default)")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--max-steps", type=int, help="steps per episode (the env's time limit)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--open-loop", action="store_true", help="plan once, play the plan out")
+    p.add_argument("--terminal-cost", action="store_true", help="use the task's cost-to-go as V(x_H)")
+    p.add_argument("--replan-every", type=int, default=1)
+    p.add_argument("--compile", action="store_true", help="torch.compile the rollout")
+    p.add_argument(
+        "--env-arg", type=_env_arg, action="append", default=[], help="KEY=VALUE env setting, e.g. push=1.0"
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/plan"), help="run directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or per-episode lines")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full ``mbplan`` parser."""
+    parser = argparse.ArgumentParser(prog="mbplan", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_plan_parser(sub)
+    return parser
+
+
+def _check_device(device: str) -> str:
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda asked for, but torch sees no CUDA device")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise SystemExit(f"error: unknown --device {device!r}; use cpu or cuda")
+    return device
+
+
+def run_plan(args: argparse.Namespace) -> dict[str, Any]:
+    """Run ``mbplan plan``; returns the summary it writes."""
+    try:
+        task = make_task(args.env, **dict(args.env_arg))
+    except (ValueError, TypeError) as err:
+        raise SystemExit(f"error: {err}") from None
+    if not task.has_dynamics:
+        raise SystemExit(f"error: {args.env} has no known dynamics to plan with")
+    if args.terminal_cost and not task.has_cost_to_go:
+        raise SystemExit(f"error: {args.env} has no cost-to-go heuristic for --terminal-cost")
+    device = _check_device(args.device)
+    d = task.defaults
+    settings = dict(
+        env=args.env,
+        env_kwargs=task.env_kwargs,
+        planner=args.planner,
+        samples=args.samples or d.get("samples", 500),
+        horizon=args.horizon or d.get("horizon", 20),
+        iterations=args.iterations or (d.get("iterations") if args.planner == "cem" else None),
+        temperature=args.temperature or d.get("temperature", 1.0),
+        noise_std=args.noise_std or d.get("noise_std"),
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        seed=args.seed,
+        device=device,
+        open_loop=args.open_loop,
+        terminal_cost=args.terminal_cost,
+        replan_every=args.replan_every,
+        compile=args.compile,
+    )
+    env = task.make_env(**({"max_episode_steps": args.max_steps} if args.max_steps else {}))
+    planner = make_planner(
+        args.planner,
+        env.action_space,
+        samples=settings["samples"],
+        iterations=settings["iterations"],
+        noise_std=settings["noise_std"],
+        temperature=settings["temperature"],
+        seed=args.seed,
+        device=device,
+    )
+    mpc = MPC(
+        task.dynamics,
+        task.cost,
+        planner,
+        settings["horizon"],
+        terminal_cost=task.cost_to_go if args.terminal_cost else None,
+        terminated=task.terminated if task.can_terminate else None,
+        replan_every=args.replan_every,
+        open_loop=args.open_loop,
+        compile=args.compile,
+    )
+    run = RunDir(args.out)
+    run.write_config(settings)
+    returns, plan_ms, all_obs, all_costs = [], [], [], []
+    t_start = time.perf_counter()
+    for ep in range(args.episodes):
+        obs, _ = env.reset(seed=args.seed + ep)
+        mpc.reset()
+        observations, costs, done = [obs], [], False
+        limit = env.spec.max_episode_steps if env.spec else None
+        bar = tqdm(total=limit, desc=f"episode {ep}", leave=False, disable=args.quiet)
+        t_ep = time.perf_counter()
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(mpc.act(obs))
+            observations.append(obs)
+            costs.append(-float(reward))
+            done = terminated or truncated
+            bar.update(1)
+        bar.close()
+        ep_return = -float(np.sum(costs))
+        ep_ms = float(np.median(mpc.plan_ms))
+        returns.append(ep_return)
+        plan_ms.extend(mpc.plan_ms)
+        all_obs.append(np.array(observations))
+        all_costs.append(np.array(costs))
+        row = dict(
+            episode=ep,
+            episode_return=ep_return,
+            steps=len(costs),
+            final_step_cost=costs[-1],
+            plan_ms_median=ep_ms,
+            wall_s=time.perf_counter() - t_ep,
+        )
+        run.append_progress(row)
+        if not args.quiet:
+            print(f"episode {ep}: return {ep_return:.2f}, {len(costs)} steps, plan {ep_ms:.1f} ms/step")
+    plot = plot_episodes(
+        all_obs,
+        all_costs,
+        run.path / "trajectory.png",
+        title=f"{args.env}: {args.planner}{' open-loop' if args.open_loop else ' MPC'}",
+        obs_labels=OBS_LABELS.get(args.env),
+    )
+    summary = dict(
+        mean_return=float(np.mean(returns)),
+        episode_returns=returns,
+        plan_ms_median=float(np.median(plan_ms)),
+        episodes=args.episodes,
+        env_steps=int(sum(len(c) for c in all_costs)),
+        wall_s=time.perf_counter() - t_start,
+        plot=plot.name,
+    )
+    run.write_summary(summary)
+    if not args.quiet:
+        print(
+            f"mean return {summary['mean_return']:.2f} over {args.episodes} episode(s); "
+            f"median plan {summary['plan_ms_median']:.1f} ms; results in {run.path}"
+        )
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mbplan`` console script."""
+    args = build_parser().parse_args(argv)
+    if args.command == "plan":
+        run_plan(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

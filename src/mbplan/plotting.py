@@ -1,0 +1,60 @@
+"""Plots of runs, drawn with matplotlib's non-interactive backend."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_episodes(
+    observations: Sequence[np.ndarray],
+    costs: Sequence[np.ndarray],
+    path: str | Path,
+    *,
+    title: str,
+    obs_labels: Sequence[str] | None = None,
+) -> Path:
+    """Plot each episode's observations and step costs over time.
+
+    Args:
+        observations: per episode, ``(T + 1, nx)`` observations.
+        costs: per episode, ``(T,)`` step costs.
+        path: PNG to write.
+        title: figure title.
+        obs_labels: names of the ``nx`` observation dimensions.
+
+    Returns:
+        The written path.
+    """
+    nx = observations[0].shape[1]
+    labels = list(obs_labels) if obs_labels is not None else [f"obs[{i}]" for i in range(nx)]
+    fig, (ax_obs, ax_cost) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ep, (obs, cost) in enumerate(zip(observations, costs, strict=True)):
+        alpha = 1.0 if ep == 0 else 0.35
+        for d in range(nx):
+            ax_obs.plot(
+                obs[:, d],
+                color=colors[d % len(colors)],
+                alpha=alpha,
+                label=labels[d] if ep == 0 else None,
+            )
+        ax_cost.plot(np.arange(1, len(cost) + 1), cost, color="k", alpha=alpha, label=f"episode {ep}")
+    ax_obs.set_ylabel("observation")
+    ax_obs.legend(loc="best", fontsize="small")
+    ax_obs.set_title(title)
+    ax_cost.set_ylabel("step cost")
+    ax_cost.set_xlabel("step")
+    if len(costs) <= 6:
+        ax_cost.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -87,6 +87,10 @@ class Planner(ABC):
             )
         self.low = low_t.to(self.device)
         self.high = high_t.to(self.device)
+        # Clamping to Python scalars is ~10x faster than to broadcast (nu,) tensors on a
+        # CPU, so keep scalars when every dimension shares its bounds.
+        uniform = bool((low_t == low_t[0]).all() and (high_t == high_t[0]).all())
+        self._scalar_bounds = (float(low_t[0]), float(high_t[0])) if uniform else None
         self.discrete = discrete
         self.generator = make_generator(seed, generator, self.device)
 
@@ -177,8 +181,26 @@ class Planner(ABC):
 
     # ----------------------------------------------------------------- helpers
     def clip(self, actions: Tensor) -> Tensor:
-        """Clamp ``(..., nu)`` actions into the bounds."""
+        """Clamp ``(..., nu)`` actions into the bounds (a new tensor)."""
+        if self._scalar_bounds is not None:
+            return torch.clamp(actions, *self._scalar_bounds)
         return torch.clamp(actions, self.low, self.high)
+
+    def sample_gaussian_(self, noise: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+        """Turn standard noise ``(H, N, nu)`` into ``clip(mean + std * noise)`` in place.
+
+        Args:
+            noise: fresh standard-normal (or colored) noise; overwritten.
+            mean: ``(H, nu)``.
+            std: ``(H, nu)``.
+
+        Returns:
+            ``noise``, now the clipped samples.
+        """
+        noise.mul_(std.unsqueeze(1)).add_(mean.unsqueeze(1))
+        if self._scalar_bounds is not None:
+            return noise.clamp_(*self._scalar_bounds)
+        return torch.clamp(noise, self.low, self.high, out=noise)
 
     def randn(self, *shape: int) -> Tensor:
         """Standard normal samples from the planner's generator."""

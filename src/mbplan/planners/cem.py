@@ -213,7 +213,7 @@ class CEM(Planner):
                 self.noise_beta, horizon, n, self.nu,
                 generator=self.generator, device=self.device, dtype=self.dtype,
             )  # fmt: skip
-            parts = [self.clip(mean.unsqueeze(1) + std.unsqueeze(1) * noise)]
+            parts = [self.sample_gaussian_(noise, mean, std)]
             if kept is not None and n_keep > 0:
                 parts.append(kept)
             if self.add_mean and i == self.iterations - 1:

@@ -93,13 +93,14 @@ class MPPI(Planner):
         stats = []
         best_cost = float("inf")
         for _ in range(self.iterations):
-            eps = std.unsqueeze(1) * self.randn(horizon, self.num_samples, self.nu)
+            samples = self.sample_gaussian_(self.randn(horizon, self.num_samples, self.nu), mean, std)
             if self.add_mean:
-                eps[:, 0] = 0.0
-            samples = self.clip(mean.unsqueeze(1) + eps)
+                samples[:, 0] = mean
             costs = self.evaluate(objective, samples, rec)
             if self.control_cost_weight > 0:
-                # gamma * lambda * sum_t mu_t^T Sigma^-1 eps_t, Williams et al. (2017) eq. 8
+                # gamma * lambda * sum_t mu_t^T Sigma^-1 eps_t, Williams et al. (2017) eq. 8,
+                # with eps the in-bound perturbation u_i - mu actually applied.
+                eps = samples - mean.unsqueeze(1)
                 quad = torch.einsum("hd,hnd->n", mean / std**2, eps)
                 costs = costs + self.control_cost_weight * self.temperature * quad
             w = mppi_weights(costs, self.temperature)

@@ -61,7 +61,7 @@ class RandomShooting(Planner):
         n = self.num_samples
         if self.sampling == "gaussian":
             std = self.std_tensor(self.noise_std, 0.25, horizon)
-            samples = self.clip(mean.unsqueeze(1) + std.unsqueeze(1) * self.randn(horizon, n, self.nu))
+            samples = self.sample_gaussian_(self.randn(horizon, n, self.nu), mean, std)
             return samples, std
         span = self.high - self.low
         u = self.rand(horizon, n, self.nu)

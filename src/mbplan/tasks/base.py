@@ -16,6 +16,17 @@ import torch
 from torch import Tensor
 
 
+def stack_columns(columns: list[Tensor]) -> Tensor:
+    """Stack ``nx`` tensors of shape ``(B,)`` into a ``(B, nx)`` state, column-major.
+
+    The result is the transpose of a contiguous ``(nx, B)`` buffer: a valid ``(B, nx)``
+    tensor whose per-dimension slices ``x[:, i]`` are contiguous, so the next step's
+    elementwise maths runs vectorised instead of strided. On a CPU this halves the cost
+    of a rollout step of the small analytic models.
+    """
+    return torch.stack(columns, dim=0).T
+
+
 class Task(ABC):
     """A control task.
 

@@ -16,7 +16,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from mbplan.tasks.base import Task, TorchTaskEnv
+from mbplan.tasks.base import Task, TorchTaskEnv, stack_columns
 
 
 class Cart1DTask(Task):
@@ -46,7 +46,7 @@ class Cart1DTask(Task):
         """One step under a total force ``(B,)``."""
         v = state[:, 1] + (force - self.FRICTION * state[:, 1]) * self.DT
         x = state[:, 0] + v * self.DT
-        return torch.stack([x, v], dim=1)
+        return stack_columns([x, v])
 
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Quadratic cost on the reached state and the force."""

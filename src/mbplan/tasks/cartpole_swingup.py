@@ -19,7 +19,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from mbplan.tasks.base import Task, TorchTaskEnv
+from mbplan.tasks.base import Task, TorchTaskEnv, stack_columns
 
 
 class CartPoleSwingUpTask(Task):
@@ -43,7 +43,7 @@ class CartPoleSwingUpTask(Task):
         thdd = (-3 * m * l_ * thd**2 * sin * cos - 6 * (big_m + m) * g * sin - 6 * (force - b * xd) * cos) / (
             4 * l_ * (m + big_m) - 3 * m * l_ * cos**2
         )
-        return torch.stack([xd, xdd, thd, thdd], dim=1)
+        return stack_columns([xd, xdd, thd, thdd])
 
     def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
         """RK4 over dt with the force held; ``(B, 4), (B, 1) -> (B, 4)``."""

@@ -13,7 +13,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from mbplan.tasks.base import Task
+from mbplan.tasks.base import Task, stack_columns
 
 
 class PendulumTask(Task):
@@ -30,13 +30,18 @@ class PendulumTask(Task):
         self.m, self.l, self.dt, self.max_speed = 1.0, 1.0, 0.05, 8.0
 
     def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
-        """Next observation ``(B, 3)`` from ``(B, 3)`` observations and ``(B, 1)`` torques."""
-        th = torch.atan2(state[:, 1], state[:, 0])
+        """Next observation ``(B, 3)`` from ``(B, 3)`` observations and ``(B, 1)`` torques.
+
+        ``cos`` and ``sin`` of ``th' = th + th_dot' dt`` come from the angle-addition
+        identities, so no ``atan2`` is needed (it is the slowest op on a CPU).
+        """
+        cos, sin = state[:, 0], state[:, 1]
         u = action[:, 0]
-        acc = (3.0 * self.g / (2.0 * self.l)) * torch.sin(th) + (3.0 / (self.m * self.l**2)) * u
+        acc = (3.0 * self.g / (2.0 * self.l)) * sin + (3.0 / (self.m * self.l**2)) * u
         thdot = torch.clamp(state[:, 2] + acc * self.dt, -self.max_speed, self.max_speed)
-        th = th + thdot * self.dt
-        return torch.stack([torch.cos(th), torch.sin(th), thdot], dim=1)
+        dth = thdot * self.dt
+        cd, sd = torch.cos(dth), torch.sin(dth)
+        return stack_columns([cos * cd - sin * sd, sin * cd + cos * sd, thdot])
 
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Gymnasium's cost on the pre-step state; ``atan2`` already wraps to [-pi, pi]."""

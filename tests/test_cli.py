@@ -39,8 +39,8 @@ def test_plan_is_deterministic_for_a_seed(tmp_path):
 
 
 def test_open_loop_and_terminal_cost_flags(tmp_path):
-    main(["plan", "--env", "mbplan/PointObstacle-v0", "--planner", "icem", "--samples", "100",
-          "--horizon", "8", "--terminal-cost", "--max-steps", "5", "--out", str(tmp_path / "t"), "--quiet"])  # fmt: skip
+    main(["plan", "--env", "mbplan/PointObstacle-v0", "--planner", "icem", "--samples", "100", "--horizon",
+          "8", "--terminal-cost", "--max-steps", "5", "--out", str(tmp_path / "t"), "--quiet"])  # fmt: skip
     assert json.loads((tmp_path / "t" / "config.json").read_text())["terminal_cost"] is True
     main(["plan", "--env", "mbplan/Cart1D-v0", "--planner", "random", "--open-loop", "--samples", "50",
           "--out", str(tmp_path / "o"), "--quiet"])  # fmt: skip

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from mbplan.planners.base import Planner
-from mbplan.rollout import RolloutCost
+from mbplan.rollout import RolloutCost, TrajectorySampler
 from mbplan.types import Dynamics, PlanResult, StepCost, TerminalCost, Termination, as_tensor
 
 
@@ -25,7 +25,9 @@ class MPC:
     """Receding-horizon controller around any planner and batched model.
 
     Args:
-        model: known dynamics ``f(state (B, nx), action (B, nu)) -> (B, nx)``.
+        model: known dynamics ``f(state (B, nx), action (B, nu)) -> (B, nx)``, or a
+            learned :class:`~mbplan.models.base.DynamicsModel`, which is planned
+            through by trajectory sampling (:class:`~mbplan.rollout.TrajectorySampler`).
         cost: step cost ``c(state, action, next_state) -> (B,)``.
         planner: any :class:`~mbplan.planners.base.Planner`; it owns the action bounds.
         horizon: H, steps planned ahead.
@@ -37,7 +39,11 @@ class MPC:
             replanning; past the horizon the pad action is returned.
         pad: how the shifted plan's tail is filled: repeat the ``"last"`` action or
             use the ``"center"`` of the bounds.
-        compile: ``torch.compile`` the rollout.
+        compile: ``torch.compile`` the rollout (known dynamics only).
+        num_particles: P, particles per sequence for a learned model.
+        propagation: trajectory-sampling propagation for a learned model.
+        risk: weight of the particles' cost std for a learned model.
+        seed: seed of the trajectory sampler.
     """
 
     def __init__(
@@ -53,6 +59,10 @@ class MPC:
         open_loop: bool = False,
         pad: Literal["last", "center"] = "last",
         compile: bool = False,
+        num_particles: int = 20,
+        propagation: str = "tsinf",
+        risk: float = 0.0,
+        seed: int | None = 0,
     ) -> None:
         if int(horizon) < 1:
             raise ValueError(f"horizon must be at least 1, got {horizon}")
@@ -65,9 +75,22 @@ class MPC:
         self.replan_every = int(replan_every)
         self.open_loop = open_loop
         self.pad = pad
-        self.rollout = RolloutCost(
-            model, cost, terminal_cost=terminal_cost, terminated=terminated, compile=compile
-        )
+        self.rollout: RolloutCost | TrajectorySampler
+        if hasattr(model, "predict") and hasattr(model, "elites"):
+            self.rollout = TrajectorySampler(
+                model,
+                cost,
+                num_particles=num_particles,
+                propagation=propagation,
+                risk=risk,
+                terminal_cost=terminal_cost,
+                terminated=terminated,
+                seed=seed,
+            )
+        else:
+            self.rollout = RolloutCost(
+                model, cost, terminal_cost=terminal_cost, terminated=terminated, compile=compile
+            )
         self.last_result: PlanResult | None = None
         self.plan_ms: list[float] = []
         self._plan: Tensor | None = None

@@ -7,6 +7,8 @@ the planner.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
@@ -98,3 +100,171 @@ def rollout_states(dynamics: Dynamics, state: Tensor, actions: Tensor) -> Tensor
         out.append(x)
     states = torch.stack(out, dim=1)
     return states[0] if single else states
+
+
+PROPAGATIONS = ("mean", "ts1", "tsinf", "expectation")
+
+
+class TrajectorySampler:
+    """Cost of action sequences under a learned ensemble, by propagating particles.
+
+    PETS's trajectory sampling (Chua et al. 2018, section 5): each action sequence is
+    rolled out by P particles from the measured state. Propagation options:
+
+    - ``"tsinf"``: each particle is bound to one ensemble member for the whole
+      horizon and samples its next state from that member's Gaussian (TS-inf);
+    - ``"ts1"``: each particle re-draws its member at every step (TS-1);
+    - ``"expectation"``: each particle samples from the moment-matched mixture of all
+      members (mean of the means, variance = aleatoric + epistemic);
+    - ``"mean"``: deterministic, the mean of the elite members' means (one particle).
+
+    Particle rows are grouped by member so that one batched ensemble forward serves
+    all of them; each sequence's particles are spread evenly over the members. A
+    sequence's cost is the mean of its particles' costs plus ``risk`` times their
+    std: ``risk > 0`` is pessimistic and steers the planner away from where the
+    members disagree.
+
+    Args:
+        model: a :class:`~mbplan.models.base.DynamicsModel`.
+        cost: ``c(state, action, next_state) -> (B,)``.
+        num_particles: P.
+        propagation: one of :data:`PROPAGATIONS`.
+        risk: weight of the particles' cost std.
+        terminal_cost: optional ``V(x_H) -> (B,)``.
+        terminated: optional ``done(next_state) -> (B,) bool``; a particle that
+            terminates stops accumulating cost.
+        seed: seed of the sampler's generator (member assignment and noise).
+        generator: an explicit generator instead of ``seed``.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        cost: StepCost,
+        *,
+        num_particles: int = 20,
+        propagation: str = "tsinf",
+        risk: float = 0.0,
+        terminal_cost: TerminalCost | None = None,
+        terminated: Termination | None = None,
+        seed: int | None = 0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if propagation not in PROPAGATIONS:
+            raise ValueError(f"unknown propagation {propagation!r}; choose one of {PROPAGATIONS}")
+        if int(num_particles) < 1:
+            raise ValueError(f"num_particles must be at least 1, got {num_particles}")
+        self.model = model
+        self.cost = cost
+        self.num_particles = 1 if propagation == "mean" else int(num_particles)
+        self.propagation = propagation
+        self.risk = float(risk)
+        self.terminal_cost = terminal_cost
+        self.terminated = terminated
+        if generator is None:
+            generator = torch.Generator()
+            generator.manual_seed(0 if seed is None else int(seed))
+        self.generator = generator
+
+    def _randn_like(self, t: Tensor) -> Tensor:
+        return torch.randn(t.shape, generator=self.generator, dtype=t.dtype).to(t.device)
+
+    def _members(self, n: int, fixed: bool) -> Tensor:
+        """Member (index into the elites) of each of the ``n * P`` particle rows.
+
+        Particle ``p`` of every sequence gets member ``(p + offset) % E`` for TS-inf
+        (a random offset per plan), or a fresh random permutation of the P particles
+        modulo E at every step for TS-1; either way each sequence's particles are
+        spread evenly over the members, so sequences are compared on equal terms.
+        """
+        p, e = self.num_particles, len(self.model.elites)
+        if fixed:
+            offset = int(torch.randint(0, e, (1,), generator=self.generator))
+            per_seq = (torch.arange(p) + offset) % e
+            return per_seq.repeat(n)
+        perms = torch.argsort(torch.rand(n, p, generator=self.generator), dim=1)
+        return (perms % e).flatten()
+
+    @staticmethod
+    def _groups(members: Tensor, e: int) -> tuple[Tensor, Tensor]:
+        """Row indices ``(E, per)`` of each member's particles, and which are real.
+
+        Groups shorter than the longest are padded with row 0, marked invalid.
+        """
+        order = torch.argsort(members, stable=True)
+        counts = torch.bincount(members, minlength=e)
+        per = int(counts.max())
+        starts = torch.cumsum(counts, 0) - counts
+        sorted_members = members[order]
+        pos = torch.arange(members.numel()) - starts[sorted_members]
+        idx = torch.zeros(e, per, dtype=torch.long)
+        valid = torch.zeros(e, per, dtype=torch.bool)
+        idx[sorted_members, pos] = order
+        valid[sorted_members, pos] = True
+        return idx, valid
+
+    def _step(self, x: Tensor, u: Tensor, members: Tensor | None) -> Tensor:
+        elites = self.model.elites
+        if self.propagation in ("mean", "expectation"):
+            mean, var = self.model.predict(x, u)
+            mean, var = mean[elites], var[elites]
+            mix_mean = mean.mean(dim=0)
+            if self.propagation == "mean":
+                return mix_mean
+            total_var = var.mean(dim=0) + mean.var(dim=0, unbiased=False)
+            return mix_mean + total_var.sqrt() * self._randn_like(mix_mean)
+        e = len(elites)
+        if members is None:
+            members = self._members(x.shape[0] // self.num_particles, fixed=False)
+        idx, valid = self._groups(members, e)
+        idx, valid = idx.to(x.device), valid.to(x.device)
+        xg, ug = x[idx], u[idx]  # (E, per, .)
+        n_all = self.model.num_members
+        if e < n_all:  # members outside the elites get zero rows and are ignored
+            full_x = xg.new_zeros(n_all, *xg.shape[1:])
+            full_u = ug.new_zeros(n_all, *ug.shape[1:])
+            full_x[elites], full_u[elites] = xg, ug
+            mean, var = self.model.predict(full_x, full_u)
+            mean, var = mean[elites], var[elites]
+        else:
+            mean, var = self.model.predict(xg, ug)
+        sample = mean + var.sqrt() * self._randn_like(mean)
+        nxt = torch.empty_like(x)
+        nxt[idx[valid]] = sample[valid]
+        return nxt
+
+    def particle_costs(self, state: Tensor, actions: Tensor) -> Tensor:
+        """Total cost of every particle ``(N, P)`` for actions ``(N, H, nu)``."""
+        if actions.ndim != 3:
+            raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
+        n, h, _ = actions.shape
+        p = self.num_particles
+        x = state.reshape(1, -1).to(actions.dtype).expand(n * p, -1)
+        acts = actions.transpose(0, 1).repeat_interleave(p, dim=1)  # (H, N * P, nu)
+        total = torch.zeros(n * p, device=actions.device, dtype=actions.dtype)
+        alive = torch.ones(n * p, device=actions.device, dtype=torch.bool)
+        fixed = self._members(n, fixed=True) if self.propagation == "tsinf" else None
+        for t in range(h):
+            u = acts[t]
+            nxt = self._step(x, u, fixed)
+            c = self.cost(x, u, nxt)
+            total = total + torch.where(alive, c, torch.zeros_like(c))
+            if self.terminated is not None:
+                alive = alive & ~self.terminated(nxt)
+            x = nxt
+        if self.terminal_cost is not None:
+            v = self.terminal_cost(x)
+            total = total + torch.where(alive, v, torch.zeros_like(v))
+        return total.reshape(n, p)
+
+    def __call__(self, state: Tensor, actions: Tensor) -> Tensor:
+        """Costs ``(N,)``: mean over particles plus ``risk`` times their std."""
+        pc = self.particle_costs(state, actions)
+        cost = pc.mean(dim=1)
+        if self.risk != 0.0 and pc.shape[1] > 1:
+            cost = cost + self.risk * pc.std(dim=1, unbiased=False)
+        return cost
+
+    def objective(self, state: Tensor) -> Objective:
+        """The objective ``actions (N, H, nu) -> (N,)`` from a fixed start state."""
+        return lambda actions: self(state, actions)

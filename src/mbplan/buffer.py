@@ -1,0 +1,179 @@
+"""A replay buffer of transitions, with seeded sampling, bootstraps and exact save/load.
+
+Stored as numpy arrays (the Gymnasium boundary); models convert batches to tensors.
+"""
+
+from __future__ import annotations
+
+import ast
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FIELDS = ("obs", "action", "next_obs", "reward", "terminated", "truncated")
+
+
+@dataclass
+class TransitionBatch:
+    """A batch of transitions, each field batch-first.
+
+    Attributes:
+        obs: ``(B, nx)``.
+        action: ``(B, nu)``.
+        next_obs: ``(B, nx)``.
+        reward: ``(B,)``.
+        terminated: ``(B,)`` bool.
+        truncated: ``(B,)`` bool.
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions.
+
+    Args:
+        obs_dim: nx.
+        action_dim: nu.
+        capacity: the most transitions kept; the oldest are overwritten past it.
+        seed: seed of the buffer's own generator (sampling and bootstraps).
+    """
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, capacity: int = 1_000_000, seed: int | None = None
+    ) -> None:
+        if obs_dim < 1 or action_dim < 0 or capacity < 1:
+            raise ValueError(
+                f"need obs_dim >= 1, action_dim >= 0, capacity >= 1; got {obs_dim}, {action_dim}, {capacity}"
+            )
+        self.obs_dim, self.action_dim, self.capacity = int(obs_dim), int(action_dim), int(capacity)
+        self.obs = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.action = np.zeros((capacity, action_dim), dtype=np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.reward = np.zeros(capacity, dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=bool)
+        self.truncated = np.zeros(capacity, dtype=bool)
+        self._next = 0
+        self._size = 0
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(
+        self,
+        obs: Any,
+        action: Any,
+        next_obs: Any,
+        reward: float,
+        terminated: bool = False,
+        truncated: bool = False,
+    ) -> None:
+        """Add one transition; refuses NaN or inf and wrong shapes with a named error."""
+        self.add_batch(
+            np.asarray(obs, dtype=np.float32).reshape(1, -1),
+            np.asarray(action, dtype=np.float32).reshape(1, -1),
+            np.asarray(next_obs, dtype=np.float32).reshape(1, -1),
+            np.asarray([reward], dtype=np.float32),
+            np.asarray([terminated], dtype=bool),
+            np.asarray([truncated], dtype=bool),
+        )
+
+    def add_batch(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        next_obs: np.ndarray,
+        reward: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
+        """Add ``B`` transitions at once (batch-first arrays)."""
+        obs = np.asarray(obs, dtype=np.float32)
+        action = np.asarray(action, dtype=np.float32).reshape(len(obs), -1)
+        next_obs = np.asarray(next_obs, dtype=np.float32)
+        reward = np.asarray(reward, dtype=np.float32).reshape(-1)
+        terminated = np.asarray(terminated, dtype=bool).reshape(-1)
+        truncated = np.asarray(truncated, dtype=bool).reshape(-1)
+        b = len(obs)
+        shapes = {
+            "obs": (obs.shape, (b, self.obs_dim)),
+            "action": (action.shape, (b, self.action_dim)),
+            "next_obs": (next_obs.shape, (b, self.obs_dim)),
+            "reward": (reward.shape, (b,)),
+            "terminated": (terminated.shape, (b,)),
+            "truncated": (truncated.shape, (b,)),
+        }
+        for name, (got, want) in shapes.items():
+            if got != want:
+                raise ValueError(f"transition field {name!r} has shape {got}, expected {want}")
+        for name, arr in (("obs", obs), ("action", action), ("next_obs", next_obs), ("reward", reward)):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"transition refused: {name} holds NaN or inf")
+        idx = (self._next + np.arange(b)) % self.capacity
+        self.obs[idx], self.action[idx], self.next_obs[idx] = obs, action, next_obs
+        self.reward[idx], self.terminated[idx], self.truncated[idx] = reward, terminated, truncated
+        self._next = int((self._next + b) % self.capacity)
+        self._size = int(min(self.capacity, self._size + b))
+
+    def _order(self) -> np.ndarray:
+        """Indices of the stored transitions, oldest first."""
+        if self._size < self.capacity:
+            return np.arange(self._size)
+        return (self._next + np.arange(self.capacity)) % self.capacity
+
+    def get(self, indices: np.ndarray | None = None) -> TransitionBatch:
+        """The transitions at ``indices`` (positions, oldest first), or all of them."""
+        order = self._order()
+        idx = order if indices is None else order[np.asarray(indices)]
+        return TransitionBatch(*(getattr(self, f)[idx].copy() for f in FIELDS))
+
+    def sample(self, batch_size: int) -> TransitionBatch:
+        """``batch_size`` transitions drawn uniformly with replacement."""
+        if self._size == 0:
+            raise ValueError("cannot sample from an empty buffer")
+        return self.get(self.rng.integers(0, self._size, size=batch_size))
+
+    def bootstrap_indices(self, num_members: int, size: int | None = None) -> np.ndarray:
+        """``(E, size)`` positions drawn with replacement, one resample per member."""
+        if self._size == 0:
+            raise ValueError("cannot bootstrap an empty buffer")
+        n = self._size if size is None else int(size)
+        return self.rng.integers(0, self._size, size=(num_members, n))
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to rebuild the buffer exactly, RNG state included."""
+        data = self.get()
+        out: dict[str, Any] = {f: getattr(data, f) for f in FIELDS}
+        out["meta"] = np.array([self.obs_dim, self.action_dim, self.capacity])
+        out["rng_state"] = np.array(repr(self.rng.bit_generator.state))
+        return out
+
+    def save(self, path: str | Path) -> Path:
+        """Write the buffer to ``path`` (a ``.npz`` file), atomically."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, **self.state_dict())
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> ReplayBuffer:
+        """Read a buffer written by :meth:`save`."""
+        with np.load(Path(path), allow_pickle=False) as z:
+            obs_dim, action_dim, capacity = (int(v) for v in z["meta"])
+            buf = cls(obs_dim, action_dim, capacity)
+            if len(z["obs"]):
+                buf.add_batch(*(z[f] for f in FIELDS))
+            buf.rng.bit_generator.state = ast.literal_eval(str(z["rng_state"]))
+        return buf

@@ -1,0 +1,14 @@
+"""Learned dynamics models with honest uncertainty."""
+
+from mbplan.models.base import DynamicsModel, Regressor, decompose_uncertainty
+from mbplan.models.ensemble import MLPModel, ProbabilisticEnsemble
+from mbplan.models.linear import LinearEnsemble
+
+__all__ = [
+    "DynamicsModel",
+    "LinearEnsemble",
+    "MLPModel",
+    "ProbabilisticEnsemble",
+    "Regressor",
+    "decompose_uncertainty",
+]

@@ -1,0 +1,187 @@
+"""Probabilistic ensemble of neural networks (PETS, Chua et al. 2018), and the single MLP.
+
+All E members are evaluated in one batched forward: layer weights are stacked
+``(E, d_in, d_out)`` and applied with ``baddbmm``, so there is no Python loop over
+members. Each member outputs the mean and log-variance of the (normalised) target; the
+log-variance is squashed between learned soft bounds,
+``logvar = max - softplus(max - raw)``, ``logvar = min + softplus(logvar - min)``
+(PETS appendix A.1), and the bounds themselves are pulled together by a small penalty
+in the loss. Inputs and targets are normalised with statistics of the training data.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mbplan.models.base import Regressor, check_xy
+
+ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+class ProbabilisticEnsemble(nn.Module, Regressor):
+    """E independent MLPs ``in_dim -> out_dim`` trained on bootstraps of the data.
+
+    Args:
+        in_dim: input size.
+        out_dim: target size.
+        num_members: E (PETS: 5).
+        hidden: width of each hidden layer (PETS: 200).
+        depth: number of hidden layers (PETS: 3 for the cart-pole, 4 elsewhere).
+        activation: ``"silu"`` (swish, as in PETS), ``"relu"``, ``"tanh"`` or ``"elu"``.
+        probabilistic: predict a variance and train by Gaussian NLL; if False the
+            members are deterministic, trained by MSE, and report zero variance.
+        num_elites: members kept for prediction after fitting, ranked on the holdout
+            set (default: all).
+        seed: seed for the weight initialisation.
+        device: parameter device.
+        dtype: parameter dtype.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        num_members: int = 5,
+        hidden: int = 200,
+        depth: int = 3,
+        activation: str = "silu",
+        *,
+        probabilistic: bool = True,
+        num_elites: int | None = None,
+        seed: int | None = 0,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__()
+        if in_dim < 1 or out_dim < 1 or num_members < 1 or hidden < 1 or depth < 0:
+            raise ValueError(
+                f"need in_dim, out_dim, num_members, hidden >= 1 and depth >= 0; got "
+                f"{in_dim}, {out_dim}, {num_members}, {hidden}, {depth}"
+            )
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {activation!r}; choose one of {sorted(ACTIVATIONS)}")
+        if num_elites is not None and not 1 <= num_elites <= num_members:
+            raise ValueError(f"num_elites must be in [1, {num_members}], got {num_elites}")
+        self.in_dim, self.out_dim, self.num_members = int(in_dim), int(out_dim), int(num_members)
+        self.probabilistic = probabilistic
+        self.num_elites = num_elites
+        self.act = ACTIVATIONS[activation]()
+        g = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        sizes = [in_dim] + [hidden] * depth + [out_dim * (2 if probabilistic else 1)]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for d_in, d_out in zip(sizes[:-1], sizes[1:], strict=True):
+            # PETS: truncated normal with std 1 / (2 sqrt(d_in)).
+            w = torch.empty(num_members, d_in, d_out)
+            nn.init.trunc_normal_(w, std=1.0 / (2.0 * math.sqrt(d_in)), a=-1.0 / math.sqrt(d_in),
+                                  b=1.0 / math.sqrt(d_in), generator=g)  # fmt: skip
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(num_members, 1, d_out)))
+        self.max_logvar = nn.Parameter(torch.full((1, 1, out_dim), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((1, 1, out_dim), -10.0))
+        self.register_buffer("x_mean", torch.zeros(in_dim))
+        self.register_buffer("x_std", torch.ones(in_dim))
+        self.register_buffer("y_mean", torch.zeros(out_dim))
+        self.register_buffer("y_std", torch.ones(out_dim))
+        self.x_mean: Tensor
+        self.x_std: Tensor
+        self.y_mean: Tensor
+        self.y_std: Tensor
+        self._elites: list[int] = list(range(num_members))
+        self.to(device=device, dtype=dtype)
+
+    # ---------------------------------------------------------------- forward
+    def forward(self, x_norm: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised mean and log-variance ``(E, B, out)`` from normalised ``(E, B, in)``."""
+        h = x_norm
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = self.act(h)
+        if not self.probabilistic:
+            return h, torch.full_like(h, -math.inf)
+        mean, raw = h[..., : self.out_dim], h[..., self.out_dim :]
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+    def _as_members(self, x: Tensor) -> Tensor:
+        if x.ndim == 2:
+            return x.unsqueeze(0).expand(self.num_members, -1, -1)
+        if x.ndim == 3 and x.shape[0] == self.num_members:
+            return x
+        raise ValueError(
+            f"inputs must be (B, {self.in_dim}) or ({self.num_members}, B, {self.in_dim}), "
+            f"got {tuple(x.shape)}"
+        )
+
+    def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Denormalised mean and variance ``(E, B, out)``; no gradient."""
+        xe = self._as_members(x.to(self.x_mean.dtype))
+        if xe.shape[-1] != self.in_dim:
+            raise ValueError(f"inputs must have {self.in_dim} features, got {xe.shape[-1]}")
+        with torch.no_grad():
+            mean_n, logvar_n = self((xe - self.x_mean) / self.x_std)
+            mean = mean_n * self.y_std + self.y_mean
+            var = torch.exp(logvar_n) * self.y_std**2
+        return mean, var
+
+    @property
+    def elites(self) -> list[int]:
+        """Members ranked best on the last fit's holdout set (all before fitting)."""
+        return list(self._elites)
+
+    def set_elites(self, holdout_mse: Tensor) -> None:
+        """Keep the ``num_elites`` members with the lowest holdout MSE ``(E,)``."""
+        k = self.num_elites or self.num_members
+        self._elites = sorted(torch.argsort(holdout_mse)[:k].tolist())
+
+    def set_normalizers(self, x: Tensor, y: Tensor) -> None:
+        """Fit input and target normalisation to training data ``(n, in)``, ``(n, out)``."""
+        for name, data in (("x", x), ("y", y)):
+            mean = data.mean(dim=0)
+            std = data.std(dim=0, unbiased=False)
+            std = torch.where(std < 1e-6, torch.ones_like(std), std)
+            getattr(self, f"{name}_mean").copy_(mean)
+            getattr(self, f"{name}_std").copy_(std)
+
+    def loss(self, x_norm: Tensor, y_norm: Tensor) -> tuple[Tensor, Tensor]:
+        """Training loss and per-member MSE, on normalised ``(E, b, .)`` batches.
+
+        Gaussian NLL ``mean((mu - y)^2 / var + log var)`` summed over members, plus
+        ``0.01 (sum max_logvar - sum min_logvar)``; MSE for deterministic members.
+        """
+        mean, logvar = self(x_norm)
+        sq = (mean - y_norm) ** 2
+        mse = sq.mean(dim=(1, 2))
+        if not self.probabilistic:
+            return mse.sum(), mse.detach()
+        nll = (sq * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
+        return nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum()), mse.detach()
+
+    def fit(self, x: Tensor, y: Tensor, **kwargs: Any) -> Any:
+        """Train on ``(n, in)`` inputs and ``(n, out)`` targets.
+
+        Keyword arguments are :class:`mbplan.training.TrainConfig` fields.
+        """
+        from mbplan.training import TrainConfig, train_ensemble
+
+        check_xy(x, y, self.in_dim, self.out_dim)
+        return train_ensemble(self, x, y, TrainConfig(**kwargs))
+
+
+class MLPModel(ProbabilisticEnsemble):
+    """A single deterministic network: the lecture's "one confident curve".
+
+    It reports zero variance everywhere, so it has no way to say "I don't know".
+    Arguments as :class:`ProbabilisticEnsemble` (without members or variance).
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int = 200, depth: int = 3, **kwargs: Any) -> None:
+        super().__init__(in_dim, out_dim, 1, hidden, depth, probabilistic=False, **kwargs)

@@ -1,0 +1,159 @@
+"""Fitting ensembles: Adam with weight decay, bootstraps, holdout early stopping.
+
+Each member trains on its own bootstrap resample of the training split (PETS); every
+epoch the holdout split scores each member, training stops once the mean holdout MSE
+(the mean holdout NLL for probabilistic members) has not improved for ``patience``
+epochs, and the best weights are restored. The members with the lowest holdout MSE
+become the elites.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+
+@dataclass
+class TrainConfig:
+    """Settings of :func:`train_ensemble`.
+
+    Attributes:
+        epochs: the most passes over the data.
+        batch_size: rows per member per step.
+        lr: Adam's learning rate.
+        weight_decay: L2 penalty on all weights.
+        holdout_ratio: fraction of the rows kept out for early stopping and elites.
+        patience: epochs without holdout improvement before stopping.
+        bootstrap: resample the training rows per member (with replacement).
+        seed: seed of the split, bootstraps and minibatch order.
+        progress: show a progress bar.
+    """
+
+    epochs: int = 200
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 5e-5
+    holdout_ratio: float = 0.1
+    patience: int = 10
+    bootstrap: bool = True
+    seed: int = 0
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
+            raise ValueError(f"invalid training settings: {self}")
+        if not 0.0 <= self.holdout_ratio < 1.0:
+            raise ValueError(f"holdout_ratio must be in [0, 1), got {self.holdout_ratio}")
+
+
+@dataclass
+class TrainingMetrics:
+    """Per-epoch figures of a fit (losses on normalised targets).
+
+    Attributes:
+        train_loss: mean training loss (NLL, or MSE for deterministic members).
+        train_mse: mean training MSE over members.
+        holdout_nll: mean holdout Gaussian NLL over members (nan for deterministic).
+        holdout_mse: mean holdout MSE over members.
+        best_epoch: the epoch whose weights were restored.
+        member_holdout_mse: per member, at the best epoch.
+    """
+
+    train_loss: list[float] = field(default_factory=list)
+    train_mse: list[float] = field(default_factory=list)
+    holdout_nll: list[float] = field(default_factory=list)
+    holdout_mse: list[float] = field(default_factory=list)
+    best_epoch: int = -1
+    member_holdout_mse: list[float] = field(default_factory=list)
+
+    @property
+    def epochs_run(self) -> int:
+        """Epochs actually trained."""
+        return len(self.train_loss)
+
+
+def _holdout_scores(model: Any, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-member MSE and NLL ``(E,)`` on normalised holdout data ``(n, .)``."""
+    with torch.no_grad():
+        xe = x.unsqueeze(0).expand(model.num_members, -1, -1)
+        mean, logvar = model(xe)
+        sq = (mean - y) ** 2
+        mse = sq.mean(dim=(1, 2))
+        if model.probabilistic:
+            nll = (sq * torch.exp(-logvar) + logvar + math.log(2 * math.pi)).mean(dim=(1, 2)) / 2
+        else:
+            nll = torch.full_like(mse, math.nan)
+    return mse, nll
+
+
+def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> TrainingMetrics:
+    """Fit a :class:`~mbplan.models.ensemble.ProbabilisticEnsemble` to ``x (n, in)``, ``y (n, out)``.
+
+    Returns:
+        The per-epoch metrics; the model holds the best weights, its normalisers and
+        its elites afterwards.
+    """
+    device, dtype = model.x_mean.device, model.x_mean.dtype
+    x, y = x.to(device, dtype), y.to(device, dtype)
+    g = torch.Generator().manual_seed(config.seed)
+    n = x.shape[0]
+    perm = torch.randperm(n, generator=g)
+    n_hold = int(round(n * config.holdout_ratio)) if n >= 10 else 0
+    hold_idx, train_idx = perm[:n_hold].to(device), perm[n_hold:].to(device)
+    model.set_normalizers(x[train_idx], y[train_idx])
+    xn, yn = (x - model.x_mean) / model.x_std, (y - model.y_mean) / model.y_std
+    n_train, e = train_idx.numel(), model.num_members
+    if config.bootstrap and e > 1:
+        member_rows = train_idx[torch.randint(0, n_train, (e, n_train), generator=g).to(device)]
+    else:
+        member_rows = train_idx.unsqueeze(0).expand(e, -1)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    metrics = TrainingMetrics()
+    best_score, best_state, since_best = math.inf, copy.deepcopy(model.state_dict()), 0
+    best_member_mse = torch.zeros(e)
+    bar = tqdm(range(config.epochs), desc="fit model", leave=False, disable=not config.progress)
+    for epoch in bar:
+        model.train()
+        order = torch.argsort(torch.rand(e, n_train, generator=g), dim=1).to(device)
+        rows = torch.gather(member_rows, 1, order)
+        losses, mses = [], []
+        for start in range(0, n_train, config.batch_size):
+            idx = rows[:, start : start + config.batch_size]
+            loss, mse = model.loss(xn[idx], yn[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()) / e)
+            mses.append(float(mse.mean()))
+        model.eval()
+        metrics.train_loss.append(sum(losses) / len(losses))
+        metrics.train_mse.append(sum(mses) / len(mses))
+        if n_hold:
+            member_mse, member_nll = _holdout_scores(model, xn[hold_idx], yn[hold_idx])
+        else:
+            member_mse, member_nll = torch.tensor([metrics.train_mse[-1]] * e), torch.full((e,), math.nan)
+        metrics.holdout_mse.append(float(member_mse.mean()))
+        metrics.holdout_nll.append(float(member_nll.mean()))
+        # The NLL also scores the variance head, which keeps improving after the mean
+        # has converged; stopping on MSE alone would leave the variances half-fit.
+        score = metrics.holdout_nll[-1] if model.probabilistic and n_hold else metrics.holdout_mse[-1]
+        bar.set_postfix(holdout_mse=f"{score:.4f}")
+        if score < best_score - 1e-6:
+            best_score, since_best, metrics.best_epoch = score, 0, epoch
+            best_state = copy.deepcopy(model.state_dict())
+            best_member_mse = member_mse.detach().cpu()
+        else:
+            since_best += 1
+            if since_best >= config.patience:
+                break
+    bar.close()
+    model.load_state_dict(best_state)
+    model.set_elites(best_member_mse)
+    metrics.member_holdout_mse = best_member_mse.tolist()
+    return metrics

@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+
+from mbplan.buffer import ReplayBuffer
+
+
+def filled(n=10, capacity=100, seed=0):
+    buf = ReplayBuffer(3, 1, capacity=capacity, seed=seed)
+    rng = np.random.default_rng(1)
+    for i in range(n):
+        buf.add(rng.normal(size=3), rng.normal(size=1), rng.normal(size=3), float(i), i % 4 == 0, i % 5 == 0)
+    return buf
+
+
+def test_ring_keeps_the_newest():
+    buf = filled(n=12, capacity=8)
+    assert len(buf) == 8
+    np.testing.assert_array_equal(buf.get().reward, np.arange(4, 12, dtype=np.float32))
+
+
+def test_seeded_sampling_and_bootstraps():
+    a, b = filled(seed=3), filled(seed=3)
+    np.testing.assert_array_equal(a.sample(5).obs, b.sample(5).obs)
+    idx = a.bootstrap_indices(4)
+    assert idx.shape == (4, 10) and idx.min() >= 0 and idx.max() < 10
+    assert len({tuple(r) for r in idx}) == 4  # members see different resamples
+
+
+def test_save_load_round_trips_exactly(tmp_path):
+    buf = filled(n=12, capacity=8)
+    buf.sample(3)  # advance the RNG
+    path = buf.save(tmp_path / "buf.npz")
+    back = ReplayBuffer.load(path)
+    for field in ("obs", "action", "next_obs", "reward", "terminated", "truncated"):
+        np.testing.assert_array_equal(getattr(back.get(), field), getattr(buf.get(), field))
+    assert back.capacity == 8 and len(back) == 8
+    np.testing.assert_array_equal(back.sample(4).obs, buf.sample(4).obs)  # same RNG state
+    back.add(np.zeros(3), np.zeros(1), np.zeros(3), 99.0)
+    assert back.get().reward[-1] == 99.0
+
+
+def test_bad_transitions_are_refused_with_a_named_error():
+    buf = ReplayBuffer(3, 1)
+    with pytest.raises(ValueError, match="obs holds NaN"):
+        buf.add([np.nan, 0, 0], [0.0], [0, 0, 0], 0.0)
+    with pytest.raises(ValueError, match="reward holds NaN or inf"):
+        buf.add([0, 0, 0], [0.0], [0, 0, 0], float("inf"))
+    with pytest.raises(ValueError, match="'next_obs' has shape"):
+        buf.add([0, 0, 0], [0.0], [0, 0], 0.0)
+    assert len(buf) == 0
+    with pytest.raises(ValueError, match="empty"):
+        buf.sample(1)

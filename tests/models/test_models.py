@@ -1,0 +1,194 @@
+"""The lecture's facts about learned models, as tests."""
+
+import numpy as np
+import pytest
+import torch
+
+import mbplan
+from mbplan.models import (
+    DynamicsModel,
+    LinearEnsemble,
+    MLPModel,
+    ProbabilisticEnsemble,
+    decompose_uncertainty,
+)
+
+
+def interval_data(n=300, low=-1.0, high=1.0, noise=0.05, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g) * (high - low) + low
+    return x, torch.sin(3 * x) + noise * torch.randn(n, 1, generator=g)
+
+
+def test_decompose_uncertainty():
+    mean = torch.tensor([[[1.0]], [[3.0]]])  # (E=2, B=1, d=1)
+    var = torch.tensor([[[0.5]], [[1.5]]])
+    aleatoric, epistemic = decompose_uncertainty(mean, var)
+    assert aleatoric.item() == pytest.approx(1.0)
+    assert epistemic.item() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match=r"\(E, B, d\)"):
+        decompose_uncertainty(mean[0], var[0])
+
+
+def test_epistemic_variance_grows_outside_the_data_and_a_single_mlp_reports_none():
+    x, y = interval_data()  # data on [-1, 1], width 2
+    ens = ProbabilisticEnsemble(1, 1, num_members=5, hidden=64, depth=2, seed=0)
+    ens.fit(x, y, epochs=300, patience=30)
+    inside = torch.tensor([[-0.5], [0.0], [0.5]])
+    outside = torch.tensor([[-5.0], [5.0]])  # two interval-widths beyond each edge
+    _, ep_in = decompose_uncertainty(*ens.predict(inside))
+    _, ep_out = decompose_uncertainty(*ens.predict(outside))
+    assert ep_out.min() >= 10 * ep_in.max()
+    mlp = MLPModel(1, 1, hidden=64, depth=2)
+    mlp.fit(x, y, epochs=100)
+    aleatoric, epistemic = decompose_uncertainty(*mlp.predict(outside))
+    assert torch.all(aleatoric == 0) and torch.all(epistemic == 0)
+
+
+def test_linear_ensemble_disagreement_grows_away_from_the_data():
+    x, y = interval_data(n=100, noise=0.2)
+    lin = LinearEnsemble(1, 1, num_members=8, degree=1, seed=0)
+    lin.fit(x, y)
+    q = torch.tensor([[0.0], [1.0], [3.0], [6.0]])
+    _, ep = decompose_uncertainty(*lin.predict(q))
+    ep = ep.flatten()
+    assert torch.all(ep[1:] > ep[:-1])
+    assert ep[-1] > 20 * ep[0]
+    with pytest.raises(RuntimeError, match="before fit"):
+        LinearEnsemble(1, 1).predict(q)
+
+
+def test_aleatoric_std_matches_known_heteroscedastic_noise():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2000, 1, generator=g) * 4 - 2
+
+    def noise_std(z):
+        return 0.1 + 0.15 * z**2
+
+    y = torch.sin(x) + noise_std(x) * torch.randn(2000, 1, generator=g)
+    ens = ProbabilisticEnsemble(1, 1, num_members=5, hidden=64, depth=2, seed=0)
+    ens.fit(x, y, epochs=400, patience=20)
+    q = torch.linspace(-1.8, 1.8, 9).unsqueeze(1)
+    aleatoric, _ = decompose_uncertainty(*ens.predict(q))
+    ratio = aleatoric.sqrt() / noise_std(q)
+    assert torch.all((ratio > 0.75) & (ratio < 1.25)), ratio.flatten()
+
+
+def _pendulum_transitions(n, seed=0):
+    task = mbplan.make_task("Pendulum-v1")
+    env = task.make_env()
+    env.action_space.seed(seed)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = []
+    while len(rows) < n:
+        a = env.action_space.sample()
+        nxt, _, term, trunc, _ = env.step(a)
+        rows.append((obs, a, nxt))
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
+    return (np.array(c) for c in zip(*rows, strict=True))
+
+
+@pytest.fixture(scope="module")
+def pendulum_model():
+    obs, act, nxt = _pendulum_transitions(2500)
+    model = DynamicsModel(ProbabilisticEnsemble(4, 3, num_members=5, hidden=200, depth=3, seed=0), 3, 1)
+    metrics = model.fit(obs[:2000], act[:2000], nxt[:2000], epochs=100, patience=10)
+    return model, metrics, (obs[2000:], act[2000:], nxt[2000:])
+
+
+def test_pendulum_model_predicts_held_out_deltas(pendulum_model):
+    model, metrics, (obs, act, nxt) = pendulum_model
+    assert metrics.epochs_run >= 5 and metrics.holdout_mse[metrics.best_epoch] < 0.05
+    x, u = torch.as_tensor(obs), torch.as_tensor(act)
+    delta = torch.as_tensor(nxt) - x
+    pred = model(x, u) - x
+    normalised_mse = (((pred - delta) ** 2).mean(dim=0) / delta.var(dim=0)).mean()
+    assert normalised_mse < 0.05
+
+
+def test_pendulum_open_loop_error_grows_with_the_horizon(pendulum_model):
+    model, _, _ = pendulum_model
+    task = mbplan.make_task("Pendulum-v1")
+    errors = np.zeros(20)
+    for seed in range(5):
+        env = task.make_env()
+        env.action_space.seed(seed)
+        obs, _ = env.reset(seed=100 + seed)
+        x = torch.as_tensor(obs).unsqueeze(0)
+        for t in range(20):
+            a = env.action_space.sample()
+            obs, *_ = env.step(a)
+            x = model(x, torch.as_tensor(a).unsqueeze(0))
+            errors[t] += np.linalg.norm(x[0].numpy() - obs) / 5
+    print("open-loop error by step:", np.round(errors, 3))
+    assert errors[0] < 0.05
+    assert errors[19] > 3 * errors[0]
+    assert errors[:5].mean() < errors[15:].mean()
+
+
+def test_a_planner_exploits_a_single_model_and_risk_stops_it():
+    """The lecture's exploitation picture.
+
+    Data cover x in [-3, 0] of f(x) = sin(x); the planner may choose any x in [-3, 4]
+    to maximise the model's prediction. A single network confidently extrapolates and
+    the planner's best point lands in the data desert, where its claim is wrong;
+    penalising the ensemble's disagreement keeps the choice near the data.
+    Tanh networks saturate at levels the data do not pin down, so their members
+    disagree far from the data.
+    """
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(100, 1, generator=g) * 3 - 3
+    y = torch.sin(x) + 0.02 * torch.randn(100, 1, generator=g)
+    for seed in range(3):
+        single = MLPModel(1, 1, hidden=64, depth=2, activation="tanh", seed=seed)
+        single.fit(x, y, epochs=300, patience=30)
+        ens = ProbabilisticEnsemble(1, 1, 5, hidden=64, depth=2, activation="tanh", seed=seed)
+        ens.fit(x, y, epochs=300, patience=30)
+
+        def greedy(actions, model=single):
+            mean, _ = model.predict(actions[:, 0, :])
+            return -mean[0, :, 0]
+
+        def cautious(actions, model=ens, beta=3.0):
+            mean, var = model.predict(actions[:, 0, :])
+            _, epistemic = decompose_uncertainty(mean, var)
+            return -mean.mean(dim=0)[:, 0] + beta * epistemic.sqrt()[:, 0]
+
+        picks = {}
+        for name, objective in (("greedy", greedy), ("cautious", cautious)):
+            res = mbplan.CEM([-3.0], [4.0], 200, iterations=6, seed=seed).plan(objective, horizon=1)
+            picks[name] = (res.actions.item(), -res.cost)
+        u_greedy, claimed = picks["greedy"]
+        assert u_greedy > 1.0, picks  # in the desert
+        assert abs(claimed - np.sin(u_greedy)) > 0.3  # where the single model is confidently wrong
+        assert picks["cautious"][0] < 0.25, picks  # inside the data (edge at 0)
+
+
+def test_ensemble_argument_and_data_errors():
+    with pytest.raises(ValueError, match="activation"):
+        ProbabilisticEnsemble(1, 1, activation="sigmoidish")
+    ens = ProbabilisticEnsemble(2, 1, num_members=2, hidden=8, depth=1)
+    with pytest.raises(ValueError, match=r"inputs must have shape \(n, 2\)"):
+        ens.fit(torch.zeros(10, 3), torch.zeros(10, 1))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ens.fit(torch.full((10, 2), float("nan")), torch.zeros(10, 1))
+    model = DynamicsModel(ens, 1, 1)
+    with pytest.raises(ValueError, match="action must have 1"):
+        model.predict(torch.zeros(4, 1), torch.zeros(4, 2))
+
+
+def test_training_is_seeded_and_restores_the_best_weights():
+    x, y = interval_data(n=200)
+
+    def fit():
+        ens = ProbabilisticEnsemble(1, 1, 3, hidden=16, depth=1, seed=1, num_elites=2)
+        return ens, ens.fit(x, y, epochs=30, patience=5, seed=2)
+
+    (a, ma), (b, mb) = fit(), fit()
+    assert ma.holdout_mse == mb.holdout_mse
+    assert torch.equal(a.predict(x[:5])[0], b.predict(x[:5])[0])
+    assert len(a.elites) == 2
+    assert ma.holdout_nll[ma.best_epoch] == min(ma.holdout_nll)

@@ -1,0 +1,141 @@
+import numpy as np
+import pytest
+import torch
+
+import mbplan
+from mbplan.models import DynamicsModel, Regressor
+from mbplan.rollout import TrajectorySampler
+
+
+class OffsetEnsemble(Regressor):
+    """Member e predicts the delta ``offsets[e]`` (any input) with variance ``variances[e]``."""
+
+    def __init__(self, offsets, variances, elites=None):
+        self.offsets = torch.tensor(offsets, dtype=torch.float32)
+        self.variances = torch.tensor(variances, dtype=torch.float32)
+        self.in_dim, self.out_dim, self.num_members = 2, 1, len(offsets)
+        self._elites = elites
+        self.calls = []
+
+    @property
+    def elites(self):
+        return list(range(self.num_members)) if self._elites is None else self._elites
+
+    def fit(self, x, y, **kwargs):
+        raise NotImplementedError
+
+    def predict(self, x):
+        self.calls.append(tuple(x.shape))
+        if x.ndim == 2:
+            x = x.unsqueeze(0).expand(self.num_members, -1, -1)
+        e, b, _ = x.shape
+        mean = self.offsets.view(e, 1, 1).expand(e, b, 1).clone()
+        return mean, self.variances.view(e, 1, 1).expand(e, b, 1).clone()
+
+
+def final_state_cost(x, u, nxt):
+    return torch.zeros(x.shape[0])
+
+
+def sampler(offsets, variances, propagation, particles=4, **kw):
+    model = DynamicsModel(OffsetEnsemble(offsets, variances, kw.pop("elites", None)), 1, 1)
+    terminal = kw.pop("terminal_cost", lambda x: x[:, 0])  # the final state itself
+    return TrajectorySampler(
+        model,
+        final_state_cost,
+        num_particles=particles,
+        propagation=propagation,
+        terminal_cost=terminal,
+        **kw,
+    )
+
+
+ACTIONS = torch.zeros(3, 5, 1)  # N = 3 sequences, H = 5
+
+
+def test_tsinf_binds_each_particle_to_one_member():
+    pc = sampler([1.0, -1.0], [0.0, 0.0], "tsinf").particle_costs(torch.zeros(1), ACTIONS)
+    assert pc.shape == (3, 4)
+    assert set(pc.flatten().tolist()) <= {5.0, -5.0}
+    assert torch.all((pc == 5.0).sum(dim=1) == 2)  # each sequence: half its particles per member
+
+
+def test_ts1_redraws_the_member_every_step():
+    pc = sampler([1.0, -1.0], [0.0, 0.0], "ts1", particles=50, seed=1).particle_costs(torch.zeros(1), ACTIONS)
+    values = set(pc.flatten().tolist())
+    assert values <= {-5.0, -3.0, -1.0, 1.0, 3.0, 5.0}
+    assert len(values) >= 4
+
+
+def test_mean_and_expectation_propagation():
+    mean = sampler([1.0, -1.0], [0.0, 0.0], "mean", particles=20)
+    assert mean.num_particles == 1
+    assert torch.equal(mean(torch.zeros(1), ACTIONS), torch.zeros(3))
+    exp = sampler([1.0, -1.0], [0.0, 0.0], "expectation", particles=400, seed=0)
+    pc = exp.particle_costs(torch.zeros(1), ACTIONS)
+    # each step adds N(0, 1) (the members' spread): the final state has variance 5
+    assert abs(pc.mean().item()) < 0.3
+    assert pc.var().item() == pytest.approx(5.0, rel=0.15)
+
+
+def test_aleatoric_noise_is_sampled_per_member():
+    pc = sampler([0.0, 0.0], [4.0, 4.0], "tsinf", particles=500, seed=0).particle_costs(
+        torch.zeros(1), ACTIONS
+    )
+    assert pc.var().item() == pytest.approx(4.0 * 5, rel=0.15)
+
+
+def test_risk_penalises_spread_and_elites_are_used():
+    state = torch.zeros(1)
+    plain = sampler([1.0, -1.0], [0.0, 0.0], "tsinf")(state, ACTIONS)
+    risky = sampler([1.0, -1.0], [0.0, 0.0], "tsinf", risk=2.0)(state, ACTIONS)
+    assert torch.allclose(plain, torch.zeros(3))
+    assert torch.allclose(risky, torch.full((3,), 10.0))  # 2 * std of {+5, -5}
+    only_first = sampler([1.0, -1.0, 7.0], [0.0, 0.0, 0.0], "tsinf", elites=[0])(state, ACTIONS)
+    assert torch.allclose(only_first, torch.full((3,), 5.0))
+
+
+def test_particles_not_divisible_by_members_are_padded():
+    s = sampler([1.0, -1.0, 0.0], [0.0, 0.0, 0.0], "tsinf", particles=5)
+    pc = s.particle_costs(torch.zeros(1), torch.zeros(7, 2, 1))  # 35 rows, 3 members
+    assert pc.shape == (7, 5)
+    assert set(pc.flatten().tolist()) <= {2.0, -2.0, 0.0}
+    assert s.model.regressor.calls[-1] == (3, 14, 2)  # 7 sequences x at most 2 particles
+
+
+def test_termination_and_seeded_determinism():
+    s = sampler([1.0, 1.0], [0.0, 0.0], "tsinf", terminated=lambda x: x[:, 0] >= 2, terminal_cost=None)
+    s.cost = lambda x, u, nxt: torch.ones(x.shape[0])
+    assert torch.equal(s(torch.zeros(1), ACTIONS), torch.full((3,), 2.0))  # steps 1 and 2 only
+    a = sampler([1.0, -1.0], [1.0, 1.0], "ts1", seed=5)(torch.zeros(1), ACTIONS)
+    b = sampler([1.0, -1.0], [1.0, 1.0], "ts1", seed=5)(torch.zeros(1), ACTIONS)
+    assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="unknown propagation"):
+        sampler([1.0], [0.0], "ts2")
+
+
+def test_mpc_plans_through_a_learned_model():
+    """MPC with a DynamicsModel uses trajectory sampling and reaches the Cart1D target."""
+    task = mbplan.make_task("mbplan/Cart1D-v0", push=0.0)
+    env = task.make_env()
+    rng = np.random.default_rng(0)
+    obs_l, act_l, next_l = [], [], []
+    for ep in range(20):
+        obs, _ = env.reset(seed=ep)
+        for _ in range(50):
+            a = rng.uniform(-1, 1, size=1).astype(np.float32)
+            nxt, *_ = env.step(a)
+            obs_l.append(obs)
+            act_l.append(a)
+            next_l.append(nxt)
+            obs = nxt
+    lin = mbplan.models.LinearEnsemble(3, 2, num_members=5, degree=1)
+    model = DynamicsModel(lin, 2, 1)
+    model.fit(np.array(obs_l), np.array(act_l), np.array(next_l))
+    planner = mbplan.CEM(env.action_space.low, env.action_space.high, 100, iterations=4, seed=0)
+    mpc = mbplan.MPC(model, task.cost, planner, 30, num_particles=5, propagation="ts1")
+    assert isinstance(mpc.rollout, TrajectorySampler)
+    obs, _ = env.reset(seed=0)
+    for _ in range(50):
+        obs, *_ = env.step(mpc.act(obs))
+    assert abs(obs[0] - 1.0) < 0.1

@@ -7,6 +7,12 @@ log-variance is squashed between learned soft bounds,
 ``logvar = max - softplus(max - raw)``, ``logvar = min + softplus(logvar - min)``
 (PETS appendix A.1), and the bounds themselves are pulled together by a small penalty
 in the loss. Inputs and targets are normalised with statistics of the training data.
+
+Prediction (no gradient) runs a separate path that writes every layer into a buffer
+kept between calls and applies the activation in place: on a CPU, allocating fresh
+multi-megabyte tensors (and faulting their pages in) cost more than the arithmetic.
+It can also run in bfloat16 (``inference_dtype``), which uses the AMX units of recent
+Intel CPUs; ``benchmarks/models.py`` measures the speed and the error.
 """
 
 from __future__ import annotations
@@ -21,6 +27,13 @@ from torch import Tensor, nn
 from mbplan.models.base import Regressor, check_xy
 
 ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+#: In-place versions, used by the inference path, which writes into reused buffers.
+INPLACE_ACTIVATIONS = {
+    "silu": lambda t: F.silu(t, inplace=True),
+    "relu": torch.relu_,
+    "tanh": torch.tanh_,
+    "elu": lambda t: F.elu(t, inplace=True),
+}
 
 
 class ProbabilisticEnsemble(nn.Module, Regressor):
@@ -40,6 +53,8 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         seed: seed for the weight initialisation.
         device: parameter device.
         dtype: parameter dtype.
+        inference_dtype: dtype of :meth:`predict`'s forward (default: ``dtype``);
+            ``torch.bfloat16`` trades about 0.3% of a next-state std for speed.
     """
 
     def __init__(
@@ -56,6 +71,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         seed: int | None = 0,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        inference_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         if in_dim < 1 or out_dim < 1 or num_members < 1 or hidden < 1 or depth < 0:
@@ -71,6 +87,10 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         self.probabilistic = probabilistic
         self.num_elites = num_elites
         self.act = ACTIVATIONS[activation]()
+        self.activation = activation
+        self.inference_dtype = inference_dtype
+        self._cast: list[tuple[Tensor, Tensor]] | None = None  # weights in inference_dtype
+        self._buffers_by_layer: dict[int, Tensor] = {}
         g = torch.Generator().manual_seed(0 if seed is None else int(seed))
         sizes = [in_dim] + [hidden] * depth + [out_dim * (2 if probabilistic else 1)]
         self.weights = nn.ParameterList()
@@ -121,16 +141,59 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
             f"got {tuple(x.shape)}"
         )
 
+    def _inference_weights(self) -> list[tuple[Tensor, Tensor]]:
+        dtype = self.inference_dtype
+        if dtype is None or dtype == self.weights[0].dtype:
+            return [(w.detach(), b.detach()) for w, b in zip(self.weights, self.biases, strict=True)]
+        if self._cast is None:
+            self._cast = [
+                (w.detach().to(dtype), b.detach().to(dtype))
+                for w, b in zip(self.weights, self.biases, strict=True)
+            ]
+        return self._cast
+
+    def _buffer(self, layer: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        buf = self._buffers_by_layer.get(layer)
+        if buf is None or buf.shape != shape or buf.dtype != like.dtype or buf.device != like.device:
+            buf = torch.empty(shape, dtype=like.dtype, device=like.device)
+            self._buffers_by_layer[layer] = buf
+        return buf
+
+    def _infer(self, x_norm: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`forward` without autograd, into reused buffers, in ``inference_dtype``."""
+        weights = self._inference_weights()
+        h = x_norm.to(weights[0][0].dtype)
+        act_ = INPLACE_ACTIVATIONS[self.activation]
+        last = len(weights) - 1
+        for i, (w, b) in enumerate(weights):
+            out = self._buffer(i, (h.shape[0], h.shape[1], w.shape[-1]), h)
+            torch.baddbmm(b, h, w, out=out)
+            if i < last:
+                act_(out)
+            h = out
+        h = h.to(self.max_logvar.dtype)
+        if not self.probabilistic:
+            return h.clone(), torch.full_like(h, -math.inf)
+        raw = h[..., self.out_dim :]
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return h[..., : self.out_dim].clone(), logvar
+
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Denormalised mean and variance ``(E, B, out)``; no gradient."""
         xe = self._as_members(x.to(self.x_mean.dtype))
         if xe.shape[-1] != self.in_dim:
             raise ValueError(f"inputs must have {self.in_dim} features, got {xe.shape[-1]}")
         with torch.no_grad():
-            mean_n, logvar_n = self((xe - self.x_mean) / self.x_std)
+            mean_n, logvar_n = self._infer((xe - self.x_mean) / self.x_std)
             mean = mean_n * self.y_std + self.y_mean
             var = torch.exp(logvar_n) * self.y_std**2
         return mean, var
+
+    def load_state_dict(self, *args: Any, **kwargs: Any) -> Any:
+        """As :meth:`torch.nn.Module.load_state_dict`, refreshing the inference weights."""
+        self._cast = None
+        return super().load_state_dict(*args, **kwargs)
 
     @property
     def elites(self) -> list[int]:
@@ -173,7 +236,11 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         from mbplan.training import TrainConfig, train_ensemble
 
         check_xy(x, y, self.in_dim, self.out_dim)
-        return train_ensemble(self, x, y, TrainConfig(**kwargs))
+        self._cast = None
+        try:
+            return train_ensemble(self, x, y, TrainConfig(**kwargs))
+        finally:
+            self._cast = None
 
 
 class MLPModel(ProbabilisticEnsemble):

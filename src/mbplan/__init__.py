@@ -3,10 +3,11 @@
 The spine is: task -> model -> rollout -> planner -> MPC -> agent. See the README.
 """
 
-from mbplan import tasks
+from mbplan import models, tasks
+from mbplan.buffer import ReplayBuffer
 from mbplan.mpc import MPC
 from mbplan.planners import CEM, ICEM, MPPI, Planner, RandomShooting, cem_refit, mppi_weights
-from mbplan.rollout import RolloutCost, rollout_states
+from mbplan.rollout import RolloutCost, TrajectorySampler, rollout_states
 from mbplan.tasks import make_task
 from mbplan.types import IterationStats, PlanningError, PlanResult
 
@@ -22,10 +23,13 @@ __all__ = [
     "Planner",
     "PlanningError",
     "RandomShooting",
+    "ReplayBuffer",
     "RolloutCost",
+    "TrajectorySampler",
     "cem_refit",
     "make_task",
     "mppi_weights",
     "rollout_states",
+    "models",
     "tasks",
 ]

@@ -1,6 +1,7 @@
 """The ``mbplan`` command line. All argument parsing lives here.
 
 ``mbplan plan``: closed-loop MPC with a task's true model in its real env.
+``mbplan demo``: the lecture's widgets and labs as pictures.
 """
 
 from __future__ import annotations
@@ -65,12 +66,38 @@ def _add_plan_parser(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar or per-episode lines")
 
 
+def _add_demo_parser(sub: Any) -> None:
+    from mbplan.demos import DEMOS
+
+    p = sub.add_parser("demo", help="draw the lecture's widgets and labs")
+    p.add_argument("name", choices=["all", *DEMOS], help="which demo ('all' for every one)")
+    p.add_argument("--out", type=Path, default=Path("runs/demos"), help="folder for the pictures")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--push", type=float, default=None, help="mpc-vs-open-loop: highlighted push std")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full ``mbplan`` parser."""
     parser = argparse.ArgumentParser(prog="mbplan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_plan_parser(sub)
+    _add_demo_parser(sub)
     return parser
+
+
+def run_demo_command(args: argparse.Namespace) -> list[Any]:
+    """Run ``mbplan demo``: draw, then print each picture's path and explanation."""
+    from mbplan.demos import run_demo
+
+    kwargs = {"push": args.push} if args.push is not None and args.name == "mpc-vs-open-loop" else {}
+    if args.push is not None and args.name != "mpc-vs-open-loop":
+        raise SystemExit("error: --push belongs to the mpc-vs-open-loop demo")
+    t0 = time.perf_counter()
+    demos = run_demo(args.name, args.out, seed=args.seed, **kwargs)
+    for d in demos:
+        print(f"\n== {d.name}: {', '.join(str(p) for p in d.paths)}\n{d.explanation}")
+    print(f"\n{len(demos)} demo(s) drawn in {time.perf_counter() - t0:.1f} s into {args.out}")
+    return demos
 
 
 def _check_device(device: str) -> str:
@@ -198,6 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "plan":
         run_plan(args)
+    elif args.command == "demo":
+        run_demo_command(args)
     return 0
 
 

@@ -142,17 +142,21 @@ def test_a_planner_exploits_a_single_model_and_risk_stops_it():
     g = torch.Generator().manual_seed(0)
     x = torch.rand(100, 1, generator=g) * 3 - 3
     y = torch.sin(x) + 0.02 * torch.randn(100, 1, generator=g)
+    fit = dict(epochs=500, patience=50, batch_size=16)
     for seed in range(3):
         single = MLPModel(1, 1, hidden=64, depth=2, activation="tanh", seed=seed)
-        single.fit(x, y, epochs=300, patience=30)
+        single.fit(x, y, **fit)
         ens = ProbabilisticEnsemble(1, 1, 5, hidden=64, depth=2, activation="tanh", seed=seed)
-        ens.fit(x, y, epochs=300, patience=30)
+        ens.fit(x, y, **fit)
+        # Both models fit the data they have: the difference is only in the desert.
+        assert (single.predict(x)[0][0] - torch.sin(x)).abs().max() < 0.1
+        assert (ens.predict(x)[0].mean(dim=0) - torch.sin(x)).abs().max() < 0.1
 
         def greedy(actions, model=single):
             mean, _ = model.predict(actions[:, 0, :])
             return -mean[0, :, 0]
 
-        def cautious(actions, model=ens, beta=3.0):
+        def cautious(actions, model=ens, beta=6.0):
             mean, var = model.predict(actions[:, 0, :])
             _, epistemic = decompose_uncertainty(mean, var)
             return -mean.mean(dim=0)[:, 0] + beta * epistemic.sqrt()[:, 0]
@@ -162,9 +166,11 @@ def test_a_planner_exploits_a_single_model_and_risk_stops_it():
             res = mbplan.CEM([-3.0], [4.0], 200, iterations=6, seed=seed).plan(objective, horizon=1)
             picks[name] = (res.actions.item(), -res.cost)
         u_greedy, claimed = picks["greedy"]
-        assert u_greedy > 1.0, picks  # in the desert
-        assert abs(claimed - np.sin(u_greedy)) > 0.3  # where the single model is confidently wrong
-        assert picks["cautious"][0] < 0.25, picks  # inside the data (edge at 0)
+        u_cautious = picks["cautious"][0]
+        assert u_greedy > 2.0, picks  # deep in the desert
+        assert claimed - np.sin(u_greedy) > 0.5, picks  # promising far more than the truth gives
+        assert u_cautious < 0.25, picks  # at the data (which end at 0)
+        assert np.sin(u_cautious) > np.sin(u_greedy) + 0.5  # and truly better off
 
 
 def test_ensemble_argument_and_data_errors():

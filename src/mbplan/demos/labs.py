@@ -1,0 +1,104 @@
+"""The lecture's three labs as functions that return their numbers.
+
+Each lab runs the library's own planners and models; the tests assert the lesson and
+the demos draw it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mbplan.models import LinearEnsemble, decompose_uncertainty
+from mbplan.planners import RandomShooting, cem_refit
+
+#: The noisy 1-D system of the random-shooting lab: ``x' = x0 + u + eps``.
+SHOOTING_START, SHOOTING_TARGET, SHOOTING_NOISE, SHOOTING_BOUND = 0.0, 2.0, 0.3, 5.0
+
+
+def noisy_outcome(u: Tensor, generator: torch.Generator) -> Tensor:
+    """Where the noisy system lands for actions ``u (N,)``: ``x0 + u + N(0, 0.3^2)``."""
+    return SHOOTING_START + u + SHOOTING_NOISE * torch.randn(u.shape, generator=generator)
+
+
+def lab_random_shooting(
+    sample_counts: tuple[int, ...] = (1, 2, 5, 10, 50, 200), trials: int = 400, seed: int = 0
+) -> dict[int, dict[str, float]]:
+    """Best-of-N random shooting against one random guess, on a noisy 1-D system.
+
+    For each N, ``trials`` times: random shooting draws N actions uniformly in
+    ``[-5, 5]``, rolls each once through the noisy system, keeps the one that landed
+    closest to the target (the one line that matters: an argmin), then executes it for
+    real; guessing once executes a single random action (its mean cost is pooled over
+    ``trials * len(sample_counts)`` guesses, since it does not depend on N).
+
+    Returns:
+        ``{N: {"shooting": mean realised cost, "guess": mean realised cost}}`` with
+        cost ``(x' - target)^2``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    # Guessing once does not depend on N: one pooled estimate serves every N, so the
+    # gap below measures shooting alone.
+    u0 = (torch.rand(trials * len(sample_counts), generator=g) * 2 - 1) * SHOOTING_BOUND
+    guess = float(((noisy_outcome(u0, g) - SHOOTING_TARGET) ** 2).mean())
+    out: dict[int, dict[str, float]] = {}
+    for n in sample_counts:
+        planner = RandomShooting([-SHOOTING_BOUND], [SHOOTING_BOUND], n, generator=g)
+
+        def objective(actions: Tensor) -> Tensor:
+            return (noisy_outcome(actions[:, 0, 0], g) - SHOOTING_TARGET) ** 2
+
+        shoot = []
+        for _ in range(trials):
+            u = planner.plan(objective, horizon=1).actions[0, 0]
+            shoot.append(float((noisy_outcome(u.reshape(1), g) - SHOOTING_TARGET) ** 2))
+        out[n] = {"shooting": sum(shoot) / trials, "guess": guess}
+    return out
+
+
+@dataclass
+class PencilResult:
+    """One CEM refit by hand: the lecture's numbers."""
+
+    samples: Tensor
+    costs: Tensor
+    elites: Tensor
+    mean_before: float
+    var_before: float
+    mean_after: float
+    var_after: float
+
+
+def lab_cem_pencil() -> PencilResult:
+    """One CEM iteration on ``C(u) = (u - 3)^2`` from ``N(0, 4)`` with six samples, K = 3."""
+    samples = torch.tensor([-1.0, 0.5, 1.5, 2.5, 3.5, 4.5], dtype=torch.float64).unsqueeze(1)
+    costs = (samples[:, 0] - 3.0) ** 2
+    mean, var = cem_refit(samples, costs, num_elites=3)
+    elites = samples[torch.argsort(costs, stable=True)[:3], 0]
+    return PencilResult(samples[:, 0], costs, elites, 0.0, 4.0, float(mean), float(var))
+
+
+def lab_ensemble_disagreement(
+    distances: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0),
+    num_members: int = 5,
+    seed: int = 0,
+) -> dict[float, float]:
+    """Disagreement of a linear ensemble as a query leaves the data.
+
+    Five linear models are fit by least squares on bootstraps of 40 noisy points of
+    ``y = 0.5 x + sin(2x)`` drawn on ``[0, 2]``; their disagreement (the variance of
+    their predictions) is measured at ``2 + d`` for each distance ``d`` past the data.
+
+    Returns:
+        ``{d: epistemic variance}``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(40, 1, generator=g, dtype=torch.float64) * 2.0
+    y = 0.5 * x + torch.sin(2 * x) + 0.1 * torch.randn(40, 1, generator=g, dtype=torch.float64)
+    ens = LinearEnsemble(1, 1, num_members=num_members, degree=1, seed=seed)
+    ens.fit(x, y)
+    q = torch.tensor([[2.0 + d] for d in distances], dtype=torch.float64)
+    _, epistemic = decompose_uncertainty(*ens.predict(q))
+    return {d: float(v) for d, v in zip(distances, epistemic[:, 0], strict=True)}

@@ -2,6 +2,7 @@
 
 ``mbplan plan``: closed-loop MPC with a task's true model in its real env.
 ``mbplan demo``: the lecture's widgets and labs as pictures.
+``mbplan train pets``: PETS, learning a probabilistic ensemble and planning through it.
 """
 
 from __future__ import annotations
@@ -76,12 +77,78 @@ def _add_demo_parser(sub: Any) -> None:
     p.add_argument("--push", type=float, default=None, help="mpc-vs-open-loop: highlighted push std")
 
 
+def _add_train_parser(sub: Any) -> None:
+    p = sub.add_parser("train", help="model-based learning loops")
+    algos = p.add_subparsers(dest="algo", required=True)
+    pets = algos.add_parser("pets", help="probabilistic ensemble + trajectory sampling + CEM inside MPC")
+    pets.add_argument("--env", required=True, help="Pendulum-v1 or mbplan/CartPoleSwingUp-v0")
+    pets.add_argument(
+        "--episodes", type=int, default=10, help="total episodes, random seed episodes included"
+    )
+    pets.add_argument("--seed-episodes", type=int, default=None, help="random-action episodes first (1)")
+    pets.add_argument("--seed", type=int, default=0)
+    pets.add_argument("--horizon", type=int, help="H (per-env default)")
+    pets.add_argument("--population", type=int, help="planner samples per iteration (500)")
+    pets.add_argument("--iterations", type=int, help="planner iterations per step (5)")
+    pets.add_argument("--particles", type=int, help="P particles per sequence (20)")
+    pets.add_argument("--ensemble-size", type=int, help="E members (5)")
+    pets.add_argument("--hidden", type=int, help="hidden units per layer (200)")
+    pets.add_argument("--depth", type=int, help="hidden layers (3)")
+    pets.add_argument("--epochs", type=int, help="most epochs per model refit (100)")
+    pets.add_argument("--planner", choices=["cem", "icem", "mppi"], default=None)
+    pets.add_argument("--propagation", choices=["tsinf", "ts1", "expectation", "mean"], default=None)
+    pets.add_argument("--max-steps", type=int, help="steps per episode (the env's limit)")
+    pets.add_argument("--bfloat16", action="store_true", default=None, help="plan with a bfloat16 forward")
+    pets.add_argument("--device", default="cpu")
+    pets.add_argument("--out", type=Path, default=Path("runs/pets"))
+    pets.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    pets.add_argument("--quiet", action="store_true")
+
+
+def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
+    """Run ``mbplan train pets``; returns the summary."""
+    from mbplan.agents import PETS, PETSConfig
+
+    _check_device(args.device)
+    try:
+        config = PETSConfig.for_env(
+            args.env,
+            episodes=args.episodes,
+            seed_episodes=args.seed_episodes,
+            seed=args.seed,
+            horizon=args.horizon,
+            population=args.population,
+            iterations=args.iterations,
+            particles=args.particles,
+            ensemble_size=args.ensemble_size,
+            hidden=args.hidden,
+            depth=args.depth,
+            epochs=args.epochs,
+            planner=args.planner,
+            propagation=args.propagation,
+            max_steps=args.max_steps,
+            bfloat16=args.bfloat16,
+            device=args.device,
+        )
+        agent = PETS(config, args.out, quiet=args.quiet)
+        summary = agent.train(resume=args.resume)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    if not args.quiet:
+        final, best = summary["final_return"], summary["best_return"]
+        print(f"final return {final:.1f}, best {best:.1f}; results in {args.out}")
+    return summary
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full ``mbplan`` parser."""
     parser = argparse.ArgumentParser(prog="mbplan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_plan_parser(sub)
     _add_demo_parser(sub)
+    _add_train_parser(sub)
     return parser
 
 
@@ -227,6 +294,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_plan(args)
     elif args.command == "demo":
         run_demo_command(args)
+    elif args.command == "train" and args.algo == "pets":
+        run_train_pets(args)
     return 0
 
 

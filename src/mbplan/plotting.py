@@ -58,3 +58,30 @@ def plot_episodes(
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_learning_curve(
+    returns: Sequence[float], path: str | Path, *, title: str, seed_episodes: int = 0
+) -> Path:
+    """Episode return against episode, random seed episodes marked.
+
+    Args:
+        returns: one return per episode.
+        path: PNG to write.
+        title: figure title.
+        seed_episodes: how many leading episodes used random actions.
+    """
+    fig, ax = plt.subplots(figsize=(7, 4))
+    eps = np.arange(len(returns))
+    ax.plot(eps, returns, "o-", color="#e8590c", label="episode return")
+    if seed_episodes:
+        ax.axvspan(-0.5, seed_episodes - 0.5, color="#dee2e6", label="random seed episodes")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("return")
+    ax.set_title(title)
+    ax.legend(loc="best")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -95,6 +95,9 @@ def _holdout_scores(model: Any, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
 def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> TrainingMetrics:
     """Fit a :class:`~mbplan.models.ensemble.ProbabilisticEnsemble` to ``x (n, in)``, ``y (n, out)``.
 
+    The Adam state is kept on the model (``model.optimizer_state``) and continued by
+    the next fit, as a learning loop that refits every episode expects.
+
     Returns:
         The per-epoch metrics; the model holds the best weights, its normalisers and
         its elites afterwards.
@@ -114,6 +117,8 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
     else:
         member_rows = train_idx.unsqueeze(0).expand(e, -1)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if getattr(model, "optimizer_state", None) is not None:
+        opt.load_state_dict(model.optimizer_state)
     metrics = TrainingMetrics()
     best_score, best_state, since_best = math.inf, copy.deepcopy(model.state_dict()), 0
     best_member_mse = torch.zeros(e)
@@ -154,6 +159,7 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
                 break
     bar.close()
     model.load_state_dict(best_state)
+    model.optimizer_state = copy.deepcopy(opt.state_dict())
     model.set_elites(best_member_mse)
     metrics.member_holdout_mse = best_member_mse.tolist()
     return metrics

@@ -91,6 +91,8 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         self.inference_dtype = inference_dtype
         self._cast: list[tuple[Tensor, Tensor]] | None = None  # weights in inference_dtype
         self._buffers_by_layer: dict[int, Tensor] = {}
+        #: Adam's state after the last fit, continued by the next one (and checkpointed).
+        self.optimizer_state: dict[str, Any] | None = None
         g = torch.Generator().manual_seed(0 if seed is None else int(seed))
         sizes = [in_dim] + [hidden] * depth + [out_dim * (2 if probabilistic else 1)]
         self.weights = nn.ParameterList()
@@ -199,6 +201,16 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
     def elites(self) -> list[int]:
         """Members ranked best on the last fit's holdout set (all before fitting)."""
         return list(self._elites)
+
+    def checkpoint(self) -> dict[str, Any]:
+        """Weights, normalisers, elites and optimiser state, for :meth:`restore`."""
+        return {"state": self.state_dict(), "elites": self.elites, "optimizer": self.optimizer_state}
+
+    def restore(self, ckpt: dict[str, Any]) -> None:
+        """Load what :meth:`checkpoint` returned."""
+        self.load_state_dict(ckpt["state"])
+        self._elites = list(ckpt["elites"])
+        self.optimizer_state = ckpt["optimizer"]
 
     def set_elites(self, holdout_mse: Tensor) -> None:
         """Keep the ``num_elites`` members with the lowest holdout MSE ``(E,)``."""

@@ -67,6 +67,17 @@ class Task(ABC):
         """``(B,)`` bool, True where an episode ends at ``next_state``; never by default."""
         return torch.zeros(next_state.shape[0], dtype=torch.bool, device=next_state.device)
 
+    def preprocess(self, state: Tensor) -> Tensor:
+        """Model input features of observations ``(..., nx) -> (..., feature_dim)``.
+
+        Identity by default; tasks with unbounded angles give their sin and cos.
+        """
+        return state
+
+    def feature_dim(self, obs_dim: int) -> int:
+        """Size of :meth:`preprocess`'s output for ``obs_dim`` observations."""
+        return int(self.preprocess(torch.zeros(1, obs_dim)).shape[-1])
+
     def cost_to_go(self, state: Tensor) -> Tensor:
         """A heuristic terminal cost ``V(x_H)`` ``(B,)``; raises if the task has none."""
         raise NotImplementedError(f"{self.env_id} has no cost-to-go heuristic")

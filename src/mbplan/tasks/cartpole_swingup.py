@@ -58,6 +58,11 @@ class CartPoleSwingUpTask(Task):
             s = s + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
         return s
 
+    def preprocess(self, state: Tensor) -> Tensor:
+        """``(x, x_dot, theta_dot, sin theta, cos theta)``: the angle is unbounded."""
+        th = state[..., 2:3]
+        return torch.cat([state[..., :2], state[..., 3:4], torch.sin(th), torch.cos(th)], dim=-1)
+
     def tip_distance_sq(self, state: Tensor) -> Tensor:
         """``d^2`` of the pole tip from upright, ``(B,)``."""
         l_ = self.LENGTH

@@ -1,0 +1,336 @@
+"""PETS: probabilistic ensembles with trajectory sampling (Chua et al. 2018).
+
+The loop, top to bottom:
+
+1. ``seed_episodes`` episodes with uniformly random actions fill the replay buffer;
+2. every following episode starts by refitting the ensemble on *all* transitions
+   (bootstraps, holdout early stopping, elites), continuing the previous weights and
+   Adam state;
+3. the episode is played with MPC whose objective is trajectory sampling through the
+   ensemble (P particles, TS-inf by default) and whose planner is CEM (or iCEM, MPPI);
+4. its transitions join the buffer, a row goes to ``progress.csv`` and a checkpoint is
+   written.
+
+Nothing collected is lost: the checkpoint after every episode holds the ensemble
+(weights, normalisers, elites, Adam state), the replay buffer, the generators and the
+counters, written atomically; SIGINT and SIGTERM write one (with the partial episode's
+transitions) before exiting, and ``resume`` continues from the last one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+import torch
+
+from mbplan.buffer import ReplayBuffer
+from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.mpc import MPC
+from mbplan.planners import make_planner
+from mbplan.rollout import TrajectorySampler
+from mbplan.runs import RunDir
+from mbplan.tasks import make_task
+
+#: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
+#: iterations, 10% elites, 20 particles, 5 members) it is used; horizons are chosen
+#: for these envs' time steps (the cart-pole here steps 0.1 s, PETS's 0.05 s).
+ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3, epochs=100),
+    "Pendulum-v1": dict(horizon=25, hidden=200, depth=3, epochs=100),
+}
+
+
+@dataclass
+class PETSConfig:
+    """Every setting of a PETS run (written to ``config.json``).
+
+    Attributes:
+        env: Gymnasium id of a task with a torch cost.
+        episodes: total episodes, the random seed episodes included.
+        seed: seeds the env resets, the planner, the sampler, the model and the buffer.
+        seed_episodes: episodes of random actions before the first model.
+        horizon: H.
+        population: CEM's N (MPPI's samples).
+        iterations: planner iterations per step.
+        elite_fraction: CEM's K / N.
+        particles: P per action sequence.
+        ensemble_size: members E.
+        hidden: width of the members' hidden layers.
+        depth: number of hidden layers.
+        planner: ``"cem"``, ``"icem"`` or ``"mppi"``.
+        propagation: ``"tsinf"``, ``"ts1"``, ``"expectation"`` or ``"mean"``.
+        epochs: the most epochs per refit (holdout early stopping ends most sooner).
+        patience: early-stopping patience.
+        max_steps: steps per episode (the env's limit if None).
+        device: ``"cpu"`` or ``"cuda"``.
+        bfloat16: run the ensemble's planning forward in bfloat16.
+    """
+
+    env: str
+    episodes: int = 10
+    seed: int = 0
+    seed_episodes: int = 1
+    horizon: int = 25
+    population: int = 500
+    iterations: int = 5
+    elite_fraction: float = 0.1
+    particles: int = 20
+    ensemble_size: int = 5
+    hidden: int = 200
+    depth: int = 3
+    planner: str = "cem"
+    propagation: str = "tsinf"
+    epochs: int = 100
+    patience: int = 5
+    max_steps: int | None = None
+    device: str = "cpu"
+    bfloat16: bool = False
+
+    @classmethod
+    def for_env(cls, env: str, **overrides: Any) -> PETSConfig:
+        """The env's defaults, then ``overrides`` (``None`` values ignored)."""
+        values = {**ENV_DEFAULTS.get(env, {}), **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(env=env, **values)
+
+
+class _Interrupted(Exception):
+    pass
+
+
+class PETS:
+    """A PETS run writing to ``out``.
+
+    Args:
+        config: the run's settings.
+        out: run directory (config, progress, summary, checkpoint, learning curve).
+        quiet: no per-episode lines.
+    """
+
+    def __init__(self, config: PETSConfig, out: str | Path, quiet: bool = False) -> None:
+        if config.episodes < 1 or config.seed_episodes < 0:
+            raise ValueError(f"need episodes >= 1 and seed_episodes >= 0, got {config}")
+        self.config = config
+        self.quiet = quiet
+        self.task = make_task(config.env)
+        self.env = self.task.make_env(**({"max_episode_steps": config.max_steps} if config.max_steps else {}))
+        obs_space, act_space = self.env.observation_space, self.env.action_space
+        assert obs_space.shape is not None and act_space.shape is not None
+        self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
+        self.run = RunDir(out)
+        self.ckpt_dir = self.run.path / "checkpoint"
+        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, seed=config.seed)
+        ensemble = ProbabilisticEnsemble(
+            self.task.feature_dim(self.obs_dim) + self.act_dim,
+            self.obs_dim,
+            config.ensemble_size,
+            config.hidden,
+            config.depth,
+            seed=config.seed,
+            device=config.device,
+            inference_dtype=torch.bfloat16 if config.bfloat16 else None,
+        )
+        self.ensemble = ensemble
+        self.model = DynamicsModel(ensemble, self.obs_dim, self.act_dim, preprocess=self.task.preprocess)
+        self.planner = make_planner(
+            config.planner,
+            act_space,
+            samples=config.population,
+            iterations=config.iterations,
+            seed=config.seed,
+            device=config.device,
+        )
+        if config.planner in ("cem", "icem"):
+            self.planner.num_elites = max(1, round(config.elite_fraction * config.population))  # type: ignore[attr-defined]
+        mpc = MPC(
+            self.model,
+            self.task.cost,
+            self.planner,
+            config.horizon,
+            terminated=self.task.terminated if self.task.can_terminate else None,
+            num_particles=config.particles,
+            propagation=config.propagation,
+            seed=config.seed,
+        )
+        assert isinstance(mpc.rollout, TrajectorySampler)
+        self.mpc, self.sampler = mpc, mpc.rollout
+        self.action_rng = np.random.default_rng(config.seed + 7919)
+        self.episodes_done = 0
+        self.env_steps = 0
+        self.returns: list[float] = []
+        self.plan_ms: list[float] = []
+        self.wall_s = 0.0
+        self._stop_signal: int | None = None
+
+    # ------------------------------------------------------------ checkpoints
+    def save_checkpoint(self) -> Path:
+        """Write everything needed to continue, atomically (a temp folder, then rename)."""
+        tmp = self.run.path / "checkpoint.tmp"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        self.buffer.save(tmp / "buffer.npz")
+        state = {
+            "ensemble": self.ensemble.checkpoint(),
+            "planner_rng": self.planner.generator.get_state(),
+            "sampler_rng": self.sampler.generator.get_state(),
+            "action_rng": self.action_rng.bit_generator.state,
+            "episodes_done": self.episodes_done,
+            "env_steps": self.env_steps,
+            "returns": self.returns,
+            "plan_ms": self.plan_ms,
+            "wall_s": self.wall_s,
+            "config": dataclasses.asdict(self.config),
+        }
+        torch.save(state, tmp / "state.pt")
+        old = self.run.path / "checkpoint.old"
+        if self.ckpt_dir.exists():
+            os.replace(self.ckpt_dir, old)
+        os.replace(tmp, self.ckpt_dir)
+        if old.exists():
+            shutil.rmtree(old)
+        return self.ckpt_dir
+
+    def load_checkpoint(self) -> bool:
+        """Restore the last checkpoint if there is one; returns whether one was found."""
+        path = self.ckpt_dir
+        if not (path / "state.pt").exists() and (self.run.path / "checkpoint.old" / "state.pt").exists():
+            path = self.run.path / "checkpoint.old"  # killed between the two renames
+        if not (path / "state.pt").exists():
+            return False
+        state = torch.load(path / "state.pt", weights_only=False)
+        saved = {k: v for k, v in state["config"].items() if k not in ("episodes", "device")}
+        mine = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in ("episodes", "device")}
+        if saved != mine:
+            diff = sorted(k for k in saved if saved[k] != mine.get(k))
+            raise ValueError(f"--resume with settings that differ from the checkpoint's: {diff}")
+        self.buffer = ReplayBuffer.load(path / "buffer.npz")
+        self.ensemble.restore(state["ensemble"])
+        self.planner.generator.set_state(state["planner_rng"])
+        self.sampler.generator.set_state(state["sampler_rng"])
+        self.action_rng.bit_generator.state = state["action_rng"]
+        self.episodes_done = state["episodes_done"]
+        self.env_steps = state["env_steps"]
+        self.returns = list(state["returns"])
+        self.plan_ms = list(state["plan_ms"])
+        self.wall_s = float(state["wall_s"])
+        self._trim_progress()
+        return True
+
+    def _trim_progress(self) -> None:
+        """Drop progress rows of episodes the checkpoint does not hold (a kill in between)."""
+        csv_path = self.run.path / "progress.csv"
+        if not csv_path.exists():
+            return
+        lines = csv_path.read_text().splitlines()
+        if not lines:
+            return
+        kept = [lines[0]] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) < self.episodes_done]
+        csv_path.write_text("\n".join(kept) + "\n")
+        self.run._progress_fields = lines[0].split(",")
+
+    # ------------------------------------------------------------------ loop
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self._stop_signal = signum
+
+    def _episode(self, episode: int) -> tuple[float, float | None, list[float]]:
+        """Play one episode; returns its return, the refit's holdout NLL and plan times."""
+        random_actions = episode < self.config.seed_episodes
+        holdout_nll: float | None = None
+        if not random_actions:
+            cfg = self.config
+            metrics = self.model.fit_buffer(
+                self.buffer, epochs=cfg.epochs, patience=cfg.patience, seed=cfg.seed + episode
+            )
+            holdout_nll = metrics.holdout_nll[metrics.best_epoch]
+        obs, _ = self.env.reset(seed=self.config.seed + episode)
+        self.mpc.reset()
+        total, done = 0.0, False
+        space = self.env.action_space
+        while not done:
+            if self._stop_signal is not None:
+                raise _Interrupted
+            if random_actions:
+                action = self.action_rng.uniform(space.low, space.high).astype(np.float32)  # type: ignore[attr-defined]
+            else:
+                action = self.mpc.act(obs)
+            nxt, reward, terminated, truncated, _ = self.env.step(action)
+            self.buffer.add(obs, action, nxt, float(reward), bool(terminated), bool(truncated))
+            self.env_steps += 1
+            total += float(reward)
+            obs, done = nxt, terminated or truncated
+        return total, holdout_nll, list(self.mpc.plan_ms)
+
+    def train(self, resume: bool = False) -> dict[str, Any]:
+        """Run (or continue) the loop; returns the summary it writes."""
+        if resume and self.load_checkpoint() and not self.quiet:
+            print(f"resumed after episode {self.episodes_done} with {len(self.buffer)} transitions")
+        elif not resume and self.ckpt_dir.exists():
+            raise ValueError(
+                f"{self.run.path} already holds a run; pass resume=True (--resume) or a new --out"
+            )
+        self.run.write_config(dataclasses.asdict(self.config))
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            while self.episodes_done < self.config.episodes:
+                ep = self.episodes_done
+                t0 = time.perf_counter()
+                ret, nll, ms = self._episode(ep)
+                self.wall_s += time.perf_counter() - t0
+                self.returns.append(ret)
+                self.plan_ms.extend(ms)
+                self.episodes_done += 1
+                self.save_checkpoint()
+                row = dict(
+                    episode=ep,
+                    episode_return=ret,
+                    env_steps=self.env_steps,
+                    holdout_nll=nll if nll is not None else math.nan,
+                    plan_ms_median=float(np.median(ms)) if ms else math.nan,
+                    wall_s=self.wall_s,
+                )
+                self.run.append_progress(row)
+                if not self.quiet:
+                    kind = "random" if ep < self.config.seed_episodes else "PETS"
+                    nll_s = f"{nll:.3f}" if nll is not None else "-"
+                    ms_s = f"{np.median(ms):.0f}" if ms else "-"
+                    print(f"episode {ep} ({kind}): return {ret:.1f}, holdout NLL {nll_s}, "
+                          f"plan {ms_s} ms/step, {self.wall_s:.0f} s")  # fmt: skip
+        except _Interrupted:
+            self.save_checkpoint()
+            if not self.quiet:
+                n = len(self.buffer)
+                print(f"stopped by signal {self._stop_signal}: checkpoint written with {n} transitions")
+            raise KeyboardInterrupt from None
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+        return self._finish()
+
+    def _finish(self) -> dict[str, Any]:
+        from mbplan.plotting import plot_learning_curve
+
+        curve = self.run.path / "learning_curve.png"
+        plot_learning_curve(
+            self.returns, curve, title=f"PETS on {self.config.env}", seed_episodes=self.config.seed_episodes
+        )
+        summary = dict(
+            final_return=self.returns[-1],
+            best_return=max(self.returns),
+            episode_returns=self.returns,
+            episodes=self.episodes_done,
+            env_steps=self.env_steps,
+            plan_ms_median=float(np.median(self.plan_ms)) if self.plan_ms else None,
+            wall_s=self.wall_s,
+        )
+        self.run.write_summary(summary)
+        return summary

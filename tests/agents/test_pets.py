@@ -1,0 +1,122 @@
+"""PETS: the loop, its checkpoints, and nothing lost across kills."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mbplan.agents import PETS, PETSConfig
+from mbplan.buffer import ReplayBuffer
+
+TINY = dict(
+    population=40, iterations=2, particles=4, horizon=5, ensemble_size=2, hidden=16, depth=1, epochs=5
+)
+
+
+def tiny_config(**kw):
+    return PETSConfig.for_env("Pendulum-v1", **{**TINY, "max_steps": 20, "episodes": 3, **kw})
+
+
+def test_loop_writes_the_run_directory_and_is_seeded(tmp_path):
+    a = PETS(tiny_config(), tmp_path / "a", quiet=True).train()
+    b = PETS(tiny_config(), tmp_path / "b", quiet=True).train()
+    assert a["episode_returns"] == b["episode_returns"]
+    assert a["episodes"] == 3 and a["env_steps"] == 60
+    for key in ("final_return", "best_return", "plan_ms_median", "wall_s"):
+        assert key in a
+    rows = (tmp_path / "a" / "progress.csv").read_text().splitlines()
+    assert len(rows) == 4 and rows[0].startswith("episode,episode_return,env_steps,holdout_nll")
+    assert (tmp_path / "a" / "learning_curve.png").stat().st_size > 5000
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["population"] == 40
+    buf = ReplayBuffer.load(tmp_path / "a" / "checkpoint" / "buffer.npz")
+    assert len(buf) == 60
+
+
+def test_resume_continues_and_refuses_other_settings(tmp_path):
+    out = tmp_path / "run"
+    PETS(tiny_config(episodes=2), out, quiet=True).train()
+    with pytest.raises(ValueError, match="already holds a run"):
+        PETS(tiny_config(episodes=3), out, quiet=True).train()
+    with pytest.raises(ValueError, match=r"differ from the checkpoint's: \['population'\]"):
+        PETS(tiny_config(episodes=3, population=50), out, quiet=True).train(resume=True)
+    summary = PETS(tiny_config(episodes=3), out, quiet=True).train(resume=True)
+    assert summary["episodes"] == 3 and summary["env_steps"] == 60
+    # resuming gives what an uninterrupted run gives
+    straight = PETS(tiny_config(episodes=3), tmp_path / "straight", quiet=True).train()
+    assert summary["episode_returns"] == straight["episode_returns"]
+
+
+def _launch(out: Path, episodes: int, max_steps: int = 40) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "mbplan.cli", "train", "pets", "--env", "Pendulum-v1",
+           "--episodes", str(episodes), "--population", "40", "--iterations", "2", "--particles", "4",
+           "--horizon", "5", "--ensemble-size", "2", "--hidden", "16", "--depth", "1", "--epochs", "5",
+           "--max-steps", str(max_steps), "--out", str(out), "--quiet"]  # fmt: skip
+    if (out / "checkpoint").exists():
+        cmd.append("--resume")
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _wait_for(predicate, proc, timeout=120.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if predicate():
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"run ended early: {proc.communicate()}")
+        time.sleep(0.05)
+    raise AssertionError("timed out")
+
+
+def _episodes_in_checkpoint(out: Path) -> int:
+    rows = out / "progress.csv"
+    return max(0, len(rows.read_text().splitlines()) - 1) if rows.exists() else 0
+
+
+@pytest.mark.slow
+def test_sigkill_mid_run_then_resume_loses_nothing(tmp_path):
+    out = tmp_path / "run"
+    proc = _launch(out, episodes=6)
+    _wait_for(lambda: _episodes_in_checkpoint(out) >= 2, proc)
+    time.sleep(0.3)  # somewhere inside the next episode
+    proc.kill()
+    proc.wait()
+    saved = ReplayBuffer.load(out / "checkpoint" / "buffer.npz")
+    n_saved = len(saved)
+    assert n_saved >= 80 and n_saved % 40 == 0  # whole episodes only: the kill hit mid-episode
+    proc = _launch(out, episodes=6)
+    out_, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err.decode()
+    final = ReplayBuffer.load(out / "checkpoint" / "buffer.npz")
+    assert len(final) == 6 * 40
+    for field in ("obs", "action", "next_obs", "reward"):
+        np.testing.assert_array_equal(
+            getattr(final.get(np.arange(n_saved)), field), getattr(saved.get(), field)
+        )
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 6 and len(summary["episode_returns"]) == 6
+    rows = (out / "progress.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == list(range(6))
+
+
+@pytest.mark.slow
+def test_sigterm_writes_a_checkpoint_with_the_partial_episode(tmp_path):
+    import torch
+
+    out = tmp_path / "run"
+    steps = 2000  # long episodes (tens of seconds), so the signal lands inside one
+    proc = _launch(out, episodes=50, max_steps=steps)
+    _wait_for(lambda: _episodes_in_checkpoint(out) >= 1, proc)
+    time.sleep(5.0)  # past the refit (well under a second unloaded), into the steps
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=60)
+    assert proc.returncode == 130
+    done = torch.load(out / "checkpoint" / "state.pt", weights_only=False)["episodes_done"]
+    buf = ReplayBuffer.load(out / "checkpoint" / "buffer.npz")
+    assert done == _episodes_in_checkpoint(out)
+    assert len(buf) > steps * done  # the interrupted episode's transitions were kept
+    assert not (out / "checkpoint.tmp").exists()

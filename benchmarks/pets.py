@@ -8,6 +8,10 @@ of at least -200.
 
 Run: ``python benchmarks/pets.py --env mbplan/CartPoleSwingUp-v0 --seeds 0 1 2 3 4
 [--episodes 10] [--bfloat16] [--out runs/bench_pets]``.
+
+``--speed`` instead times one planning step at mbrl-lib's cart-pole PETS settings
+(5 x 200 x 3 ensemble, population 500, 5 CEM iterations, 20 particles, horizon 15), in
+float32 and bfloat16, with a per-op breakdown from ``torch.profiler``.
 """
 
 from __future__ import annotations
@@ -53,8 +57,41 @@ def run_seed(env: str, seed: int, episodes: int, out: Path, **overrides: Any) ->
     )
 
 
+def plan_step_speed(reps: int = 5) -> None:
+    """Median seconds per MPC step through an ensemble at mbrl-lib's cart-pole settings."""
+    import time
+
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    import mbplan
+    from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+
+    task = mbplan.make_task("mbplan/CartPoleSwingUp-v0")
+    x = np.zeros(4, dtype=np.float32)
+    for bf16 in (False, True):
+        ens = ProbabilisticEnsemble(
+            5 + 1, 4, 5, 200, 3, seed=0, inference_dtype=torch.bfloat16 if bf16 else None
+        )
+        model = DynamicsModel(ens, 4, 1, preprocess=task.preprocess)
+        planner = mbplan.CEM([-10.0], [10.0], 500, iterations=5, seed=0)
+        mpc = mbplan.MPC(model, task.cost, planner, 15, num_particles=20)
+        mpc.act(x)
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            mpc.act(x)
+            times.append(time.perf_counter() - t0)
+        name = "bfloat16" if bf16 else "float32"
+        print(f"{name}: {np.median(times):.3f} s per planning step (median of {reps})")
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            mpc.act(x)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=6))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--speed", action="store_true", help="time one planning step and stop")
     parser.add_argument("--env", default="mbplan/CartPoleSwingUp-v0")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--episodes", type=int, default=10)
@@ -62,6 +99,9 @@ def main() -> None:
     parser.add_argument("--planner", default=None)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_pets"))
     args = parser.parse_args()
+    if args.speed:
+        plan_step_speed()
+        return
     results = []
     for seed in args.seeds:
         results.append(run_seed(args.env, seed, args.episodes, args.out, bfloat16=args.bfloat16,

@@ -120,3 +120,19 @@ def test_sigterm_writes_a_checkpoint_with_the_partial_episode(tmp_path):
     assert done == _episodes_in_checkpoint(out)
     assert len(buf) > steps * done  # the interrupted episode's transitions were kept
     assert not (out / "checkpoint.tmp").exists()
+
+
+@pytest.mark.slow
+def test_pets_learns_to_lift_the_cartpole(tmp_path):
+    """A small seeded learning run (about half a minute): the learned model is good for
+    something. A pole that never rises costs ~1 per step (return -40); after one
+    random episode and five of PETS with a small ensemble and planner, the pole is
+    lifted: the last three episodes beat the random one by at least 5.
+    """
+    config = PETSConfig.for_env(
+        "mbplan/CartPoleSwingUp-v0", episodes=6, seed=0, population=200, iterations=3, particles=10,
+        horizon=20, hidden=64, depth=2, epochs=50,
+    )  # fmt: skip
+    returns = PETS(config, tmp_path / "run", quiet=True).train()["episode_returns"]
+    assert returns[0] < -39.0  # the random seed episode
+    assert np.mean(returns[-3:]) > returns[0] + 5.0, returns

@@ -146,11 +146,10 @@ class PETS:
             act_space,
             samples=config.population,
             iterations=config.iterations,
+            elite_fraction=config.elite_fraction,
             seed=config.seed,
             device=config.device,
         )
-        if config.planner in ("cem", "icem"):
-            self.planner.num_elites = max(1, round(config.elite_fraction * config.population))  # type: ignore[attr-defined]
         mpc = MPC(
             self.model,
             self.task.cost,

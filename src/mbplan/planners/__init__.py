@@ -35,6 +35,7 @@ def make_planner(
     iterations: int | None = None,
     noise_std: float | None = None,
     temperature: float = 1.0,
+    elite_fraction: float = 0.1,
     seed: int | None = None,
     device: str = "cpu",
 ) -> Planner:
@@ -47,6 +48,7 @@ def make_planner(
         iterations: refits per plan; CEM defaults to 5, iCEM to 4, MPPI to 1.
         noise_std: CEM's initial std or MPPI's noise std (default: a quarter of the range).
         temperature: MPPI's lambda.
+        elite_fraction: CEM's and iCEM's K / N.
         seed: the planner's generator seed.
         device: ``"cpu"`` or ``"cuda"``.
 
@@ -59,7 +61,14 @@ def make_planner(
     if name in ("cem", "icem"):
         cls = CEM if name == "cem" else ICEM
         extra = {} if iterations is None else {"iterations": iterations}
-        return cls.from_space(action_space, num_samples=samples, init_std=noise_std, **extra, **common)
+        return cls.from_space(
+            action_space,
+            num_samples=samples,
+            init_std=noise_std,
+            elite_fraction=elite_fraction,
+            **extra,
+            **common,
+        )
     if name == "mppi":
         return MPPI.from_space(
             action_space,

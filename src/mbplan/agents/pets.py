@@ -43,10 +43,13 @@ from mbplan.tasks import make_task
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
 #: iterations, 10% elites, 20 particles, 5 members) it is used; horizons are chosen
-#: for these envs' time steps (the cart-pole here steps 0.1 s, PETS's 0.05 s).
+#: for these envs' time steps (the cart-pole here steps 0.1 s, PETS's 0.05 s). With
+#: 40-step episodes the data are few, and a holdout patience of 5 epochs stopped the
+#: refits long before the model was good (the cart-pole never rose in 10 episodes);
+#: patience 25 with up to 300 epochs solved it (BENCHMARKS.md).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3, epochs=100),
-    "Pendulum-v1": dict(horizon=25, hidden=200, depth=3, epochs=100),
+    "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3),
+    "Pendulum-v1": dict(horizon=25, hidden=200, depth=3),
 }
 
 
@@ -90,8 +93,8 @@ class PETSConfig:
     depth: int = 3
     planner: str = "cem"
     propagation: str = "tsinf"
-    epochs: int = 100
-    patience: int = 5
+    epochs: int = 300
+    patience: int = 25
     max_steps: int | None = None
     device: str = "cpu"
     bfloat16: bool = False

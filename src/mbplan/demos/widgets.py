@@ -64,6 +64,15 @@ def _draw_world(ax: plt.Axes, task: PointObstacleTask) -> None:
     ax.set_yticks([])
 
 
+def _draw_refit(ax: plt.Axes, task: PointObstacleTask, xy: np.ndarray, elite: np.ndarray) -> None:
+    """The world, every other sampled path ``xy (N, H + 1, 2)`` faint, the elites bright."""
+    _draw_world(ax, task)
+    for k in range(0, xy.shape[0], 2):
+        ax.plot(xy[k, :, 0], xy[k, :, 1], color=FAINT, lw=0.5, alpha=0.35)
+    for k in elite:
+        ax.plot(xy[k, :, 0], xy[k, :, 1], color=ELITE, lw=1.2, alpha=0.9)
+
+
 def obstacle(out: Path, seed: int = 0, iterations: int = 6) -> Demo:
     """CEM reaching a goal past a wall: sampled trajectories, elites, refits."""
     task = make_task("mbplan/PointObstacle-v0")
@@ -90,11 +99,7 @@ def obstacle(out: Path, seed: int = 0, iterations: int = 6) -> Demo:
             ax.axis("off")
             continue
         xy, elite, costs = paths_per_iter[i]
-        _draw_world(ax, task)
-        for k in range(0, xy.shape[0], 2):
-            ax.plot(xy[k, :, 0], xy[k, :, 1], color=FAINT, lw=0.5, alpha=0.35)
-        for k in elite:
-            ax.plot(xy[k, :, 0], xy[k, :, 1], color=ELITE, lw=1.2, alpha=0.9)
+        _draw_refit(ax, task, xy, elite)
         ax.plot([], [], color=FAINT, label="sampled")
         ax.plot([], [], color=ELITE, label=f"{len(elite)} elites")
         ax.set_title(f"refit {i + 1}: best cost {costs.min():.1f}")
@@ -107,12 +112,8 @@ def obstacle(out: Path, seed: int = 0, iterations: int = 6) -> Demo:
 
     def frame(i: int) -> None:
         ax.clear()
-        _draw_world(ax, task)
         xy, elite, costs = paths_per_iter[i]
-        for k in range(0, xy.shape[0], 2):
-            ax.plot(xy[k, :, 0], xy[k, :, 1], color=FAINT, lw=0.5, alpha=0.35)
-        for k in elite:
-            ax.plot(xy[k, :, 0], xy[k, :, 1], color=ELITE, lw=1.2)
+        _draw_refit(ax, task, xy, elite)
         ax.set_title(f"refit {i + 1} of {iterations}: best cost {costs.min():.1f}")
 
     anim = FuncAnimation(fig, frame, frames=iterations)

@@ -203,7 +203,12 @@ class TrajectorySampler:
         valid[sorted_members, pos] = True
         return idx, valid
 
-    def _step(self, x: Tensor, u: Tensor, members: Tensor | None) -> Tensor:
+    def _device_groups(self, members: Tensor, like: Tensor) -> tuple[Tensor, Tensor]:
+        idx, valid = self._groups(members, len(self.model.elites))
+        return idx.to(like.device), valid.to(like.device)
+
+    def _step(self, x: Tensor, u: Tensor, groups: tuple[Tensor, Tensor] | None) -> Tensor:
+        """One propagation step; ``groups`` is TS-inf's fixed grouping (None: draw anew)."""
         elites = self.model.elites
         if self.propagation in ("mean", "expectation"):
             mean, var = self.model.predict(x, u)
@@ -214,10 +219,9 @@ class TrajectorySampler:
             total_var = var.mean(dim=0) + mean.var(dim=0, unbiased=False)
             return mix_mean + total_var.sqrt() * self._randn_like(mix_mean)
         e = len(elites)
-        if members is None:
-            members = self._members(x.shape[0] // self.num_particles, fixed=False)
-        idx, valid = self._groups(members, e)
-        idx, valid = idx.to(x.device), valid.to(x.device)
+        if groups is None:
+            groups = self._device_groups(self._members(x.shape[0] // self.num_particles, fixed=False), x)
+        idx, valid = groups
         xg, ug = x[idx], u[idx]  # (E, per, .)
         n_all = self.model.num_members
         if e < n_all:  # members outside the elites get zero rows and are ignored
@@ -243,7 +247,8 @@ class TrajectorySampler:
         acts = actions.transpose(0, 1).repeat_interleave(p, dim=1)  # (H, N * P, nu)
         total = torch.zeros(n * p, device=actions.device, dtype=actions.dtype)
         alive = torch.ones(n * p, device=actions.device, dtype=torch.bool)
-        fixed = self._members(n, fixed=True) if self.propagation == "tsinf" else None
+        # TS-inf's member assignment, and so its grouping, holds for the whole horizon.
+        fixed = self._device_groups(self._members(n, fixed=True), x) if self.propagation == "tsinf" else None
         for t in range(h):
             u = acts[t]
             nxt = self._step(x, u, fixed)

@@ -1,6 +1,7 @@
 """The ``mbplan`` command line. All argument parsing lives here.
 
-``mbplan plan``: closed-loop MPC with a task's true model in its real env.
+``mbplan plan``: closed-loop MPC in a real env, with the task's true equations or the
+MuJoCo simulator itself as the model.
 ``mbplan demo``: the lecture's widgets and labs as pictures.
 ``mbplan train pets``: PETS, learning a probabilistic ensemble and planning through it.
 """
@@ -19,11 +20,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from mbplan.models.simulator import MujocoSimulator
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
 from mbplan.plotting import plot_episodes
 from mbplan.runs import RunDir
-from mbplan.tasks import TASKS, make_task
+from mbplan.tasks import MUJOCO_TASKS, TASKS, MujocoTask, make_task
 
 OBS_LABELS = {
     "Pendulum-v1": ["cos th", "sin th", "th_dot"],
@@ -44,8 +46,16 @@ def _env_arg(text: str) -> tuple[str, Any]:
 
 
 def _add_plan_parser(sub: Any) -> None:
-    p = sub.add_parser("plan", help="MPC with the true model in the real env")
+    p = sub.add_parser("plan", help="MPC with the true model (or the simulator) in the real env")
     p.add_argument("--env", required=True, help=f"one of: {', '.join(sorted(TASKS))}")
+    p.add_argument(
+        "--model",
+        choices=["auto", "true", "simulator"],
+        default="auto",
+        help="the task's torch equations ('true') or MuJoCo's own rollouts ('simulator'); "
+        "auto picks whichever the env has",
+    )
+    p.add_argument("--threads", type=int, help="simulator rollout threads (torch's thread count)")
     p.add_argument("--planner", choices=sorted(PLANNERS), default="cem")
     p.add_argument("--samples", type=int, help="N sequences per iteration (task default)")
     p.add_argument("--horizon", type=int, help="H steps planned ahead (task default)")
@@ -181,15 +191,27 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
         task = make_task(args.env, **dict(args.env_arg))
     except (ValueError, TypeError) as err:
         raise SystemExit(f"error: {err}") from None
-    if not task.has_dynamics:
-        raise SystemExit(f"error: {args.env} has no known dynamics to plan with")
-    if args.terminal_cost and not task.has_cost_to_go:
+    model_kind = args.model
+    if model_kind == "auto":
+        model_kind = "simulator" if isinstance(task, MujocoTask) else "true"
+    if model_kind == "simulator" and not isinstance(task, MujocoTask):
+        mujoco_ids = ", ".join(t.env_id for t in MUJOCO_TASKS)
+        raise SystemExit(f"error: --model simulator needs a MuJoCo env ({mujoco_ids}), got {args.env}")
+    if model_kind == "true" and not task.has_dynamics:
+        raise SystemExit(f"error: {args.env} has no known dynamics to plan with; try --model simulator")
+    has_v = (
+        task.has_physics_cost_to_go
+        if isinstance(task, MujocoTask) and model_kind == "simulator"
+        else (task.has_cost_to_go)
+    )
+    if args.terminal_cost and not has_v:
         raise SystemExit(f"error: {args.env} has no cost-to-go heuristic for --terminal-cost")
     device = _check_device(args.device)
     d = task.defaults
     settings = dict(
         env=args.env,
         env_kwargs=task.env_kwargs,
+        model=model_kind,
         planner=args.planner,
         samples=args.samples or d.get("samples", 500),
         horizon=args.horizon or d.get("horizon", 20),
@@ -215,18 +237,35 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
         temperature=settings["temperature"],
         seed=args.seed,
         device=device,
+        keep_nominal=model_kind == "simulator",
     )
-    mpc = MPC(
-        task.dynamics,
-        task.cost,
-        planner,
-        settings["horizon"],
-        terminal_cost=task.cost_to_go if args.terminal_cost else None,
-        terminated=task.terminated if task.can_terminate else None,
-        replan_every=args.replan_every,
-        open_loop=args.open_loop,
-        compile=args.compile,
-    )
+    sim = None
+    if model_kind == "simulator":
+        assert isinstance(task, MujocoTask)
+        sim = MujocoSimulator(env, nthread=args.threads)
+        settings["threads"] = sim.nthread
+        mpc = MPC(
+            sim,
+            task.physics_cost,
+            planner,
+            settings["horizon"],
+            terminal_cost=task.physics_cost_to_go if args.terminal_cost else None,
+            terminated=task.physics_terminated if task.can_terminate else None,
+            replan_every=args.replan_every,
+            open_loop=args.open_loop,
+        )
+    else:
+        mpc = MPC(
+            task.dynamics,
+            task.cost,
+            planner,
+            settings["horizon"],
+            terminal_cost=task.cost_to_go if args.terminal_cost else None,
+            terminated=task.terminated if task.can_terminate else None,
+            replan_every=args.replan_every,
+            open_loop=args.open_loop,
+            compile=args.compile,
+        )
     run = RunDir(args.out)
     run.write_config(settings)
     returns, plan_ms, all_obs, all_costs = [], [], [], []
@@ -239,7 +278,9 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
         bar = tqdm(total=limit, desc=f"episode {ep}", leave=False, disable=args.quiet)
         t_ep = time.perf_counter()
         while not done:
-            obs, reward, terminated, truncated, _ = env.step(mpc.act(obs))
+            # the simulator plans from the env's full physics state, not the observation
+            measured = sim.get_state(env) if sim is not None else obs
+            obs, reward, terminated, truncated, _ = env.step(mpc.act(measured))
             observations.append(obs)
             costs.append(-float(reward))
             done = terminated or truncated
@@ -278,6 +319,9 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
         wall_s=time.perf_counter() - t_start,
         plot=plot.name,
     )
+    if sim is not None:
+        summary["physics_steps"] = sim.physics_steps
+        summary["physics_steps_per_s"] = sim.physics_steps / max(1e-9, float(np.sum(plan_ms)) / 1e3)
     run.write_summary(summary)
     if not args.quiet:
         print(

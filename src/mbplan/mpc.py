@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from mbplan.planners.base import Planner
-from mbplan.rollout import RolloutCost, TrajectorySampler
+from mbplan.rollout import RolloutCost, SequenceRolloutCost, TrajectorySampler
 from mbplan.types import Dynamics, PlanResult, StepCost, TerminalCost, Termination, as_tensor
 
 
@@ -25,9 +25,13 @@ class MPC:
     """Receding-horizon controller around any planner and batched model.
 
     Args:
-        model: known dynamics ``f(state (B, nx), action (B, nu)) -> (B, nx)``, or a
+        model: known dynamics ``f(state (B, nx), action (B, nu)) -> (B, nx)``; a
             learned :class:`~mbplan.models.base.DynamicsModel`, which is planned
-            through by trajectory sampling (:class:`~mbplan.rollout.TrajectorySampler`).
+            through by trajectory sampling (:class:`~mbplan.rollout.TrajectorySampler`);
+            or a sequence model with ``rollout_sequences`` such as
+            :class:`~mbplan.models.simulator.MujocoSimulator`
+            (:class:`~mbplan.rollout.SequenceRolloutCost`), whose states are kept in
+            float64.
         cost: step cost ``c(state, action, next_state) -> (B,)``.
         planner: any :class:`~mbplan.planners.base.Planner`; it owns the action bounds.
         horizon: H, steps planned ahead.
@@ -75,8 +79,12 @@ class MPC:
         self.replan_every = int(replan_every)
         self.open_loop = open_loop
         self.pad = pad
-        self.rollout: RolloutCost | TrajectorySampler
-        if hasattr(model, "predict") and hasattr(model, "elites"):
+        self.rollout: RolloutCost | TrajectorySampler | SequenceRolloutCost
+        if hasattr(model, "rollout_sequences"):
+            self.rollout = SequenceRolloutCost(
+                model, cost, terminal_cost=terminal_cost, terminated=terminated
+            )
+        elif hasattr(model, "predict") and hasattr(model, "elites"):
             self.rollout = TrajectorySampler(
                 model,
                 cost,
@@ -124,7 +132,8 @@ class MPC:
             ``(nu,)`` action, a numpy array when ``state`` was one, else a tensor.
         """
         planner = self.planner
-        x = as_tensor(state, device=planner.device, dtype=planner.dtype, name="state").reshape(-1)
+        dtype = getattr(self.rollout, "state_dtype", planner.dtype)
+        x = as_tensor(state, device=planner.device, dtype=dtype, name="state").reshape(-1)
         if self._needs_plan():
             t0 = time.perf_counter()
             result = planner.plan(self.rollout.objective(x), warm_start=self._plan, horizon=self.horizon)

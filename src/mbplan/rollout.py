@@ -80,6 +80,67 @@ class RolloutCost:
         return lambda actions: self(state, actions)
 
 
+class SequenceRolloutCost:
+    """Total cost of action sequences under a model that rolls whole sequences at once.
+
+    For models such as :class:`~mbplan.models.simulator.MujocoSimulator`, whose
+    ``rollout_sequences(state (nx,), actions (N, H, nu)) -> (N, H, nx)`` returns every
+    visited state in one call. The step cost is then evaluated for all ``N * H``
+    steps in one batch; termination masks later steps as in :class:`RolloutCost`.
+    Costs are computed in the model's state dtype (float64 for MuJoCo) and returned
+    in the actions' dtype.
+
+    Args:
+        model: anything with ``rollout_sequences``.
+        cost: ``c(state, action, next_state) -> (B,)``.
+        terminal_cost: optional ``V(state (B, nx)) -> (B,)``.
+        terminated: optional ``done(next_state (B, nx)) -> (B,) bool``.
+    """
+
+    state_dtype = torch.float64
+
+    def __init__(
+        self,
+        model: Any,
+        cost: StepCost,
+        *,
+        terminal_cost: TerminalCost | None = None,
+        terminated: Termination | None = None,
+    ) -> None:
+        self.model = model
+        self.cost = cost
+        self.terminal_cost = terminal_cost
+        self.terminated = terminated
+
+    def __call__(self, state: Tensor, actions: Tensor) -> Tensor:
+        """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``."""
+        if actions.ndim != 3:
+            raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
+        n, h, nu = actions.shape
+        nxt = self.model.rollout_sequences(state, actions)  # (N, H, nx)
+        nx = nxt.shape[-1]
+        start = state.reshape(1, 1, nx).to(nxt.dtype).expand(n, 1, nx)
+        prev = torch.cat([start, nxt[:, :-1]], dim=1)
+        acts = actions.to(nxt.dtype)
+        c = self.cost(prev.reshape(n * h, nx), acts.reshape(n * h, nu), nxt.reshape(n * h, nx)).reshape(n, h)
+        alive: Tensor | None = None
+        if self.terminated is not None:
+            done = self.terminated(nxt.reshape(n * h, nx)).reshape(n, h)
+            # a step counts if no earlier step terminated; the terminating step itself counts
+            ended_before = torch.cumsum(done.to(torch.int32), dim=1) - done.to(torch.int32)
+            c = torch.where(ended_before == 0, c, torch.zeros_like(c))
+            alive = ~done.any(dim=1)
+        total = c.sum(dim=1)
+        if self.terminal_cost is not None:
+            v = self.terminal_cost(nxt[:, -1])
+            total = total + (v if alive is None else torch.where(alive, v, torch.zeros_like(v)))
+        return total.to(actions.dtype)
+
+    def objective(self, state: Tensor) -> Objective:
+        """The objective ``actions (N, H, nu) -> (N,)`` from a fixed start state."""
+        return lambda actions: self(state, actions)
+
+
 def rollout_states(dynamics: Dynamics, state: Tensor, actions: Tensor) -> Tensor:
     """States visited by action sequences.
 

@@ -68,6 +68,9 @@ class PlanResult:
         samples: when requested, one ``(N_i, H, nu)`` tensor per iteration.
         sample_costs: when requested, the matching ``(N_i,)`` costs (invalid ones as
             ``inf``).
+        nominal_cost: with ``keep_nominal``, the cost of the warm start it was
+            compared with (``cost`` is then the chosen plan's evaluated cost).
+        kept_nominal: whether the warm start won that comparison and was returned.
     """
 
     actions: Tensor
@@ -77,6 +80,8 @@ class PlanResult:
     iterations: list[IterationStats] = field(default_factory=list)
     samples: list[Tensor] | None = None
     sample_costs: list[Tensor] | None = None
+    nominal_cost: float | None = None
+    kept_nominal: bool = False
 
     @property
     def first_action(self) -> Tensor:

@@ -38,6 +38,7 @@ def make_planner(
     elite_fraction: float = 0.1,
     seed: int | None = None,
     device: str = "cpu",
+    keep_nominal: bool = False,
 ) -> Planner:
     """Build a planner by name with the settings the CLI and benchmarks share.
 
@@ -51,11 +52,13 @@ def make_planner(
         elite_fraction: CEM's and iCEM's K / N.
         seed: the planner's generator seed.
         device: ``"cpu"`` or ``"cuda"``.
+        keep_nominal: keep the warm start when it beats the new plan (see
+            :class:`~mbplan.planners.base.Planner`).
 
     Raises:
         ValueError: for an unknown planner name.
     """
-    common: dict = dict(seed=seed, device=device)
+    common: dict = dict(seed=seed, device=device, keep_nominal=keep_nominal)
     if name == "random":
         return RandomShooting.from_space(action_space, num_samples=samples, **common)
     if name in ("cem", "icem"):

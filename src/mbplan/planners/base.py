@@ -52,6 +52,11 @@ class Planner(ABC):
         generator: an explicit ``torch.Generator`` on ``device``.
         device: where samples live.
         dtype: floating dtype of samples and costs.
+        keep_nominal: score the warm start (the shifted previous plan, the "nominal")
+            beside the new plan and keep whichever costs less, as MuJoCo MPC's
+            predictive sampling does. With a deterministic objective a replan then
+            never scores worse than the plan it replaces. Costs one extra objective
+            call of two sequences per plan.
     """
 
     def __init__(
@@ -64,7 +69,9 @@ class Planner(ABC):
         generator: torch.Generator | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        keep_nominal: bool = False,
     ) -> None:
+        self.keep_nominal = bool(keep_nominal)
         self.device = torch.device(device)
         self.dtype = dtype
         low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=dtype).reshape(-1)
@@ -171,7 +178,19 @@ class Planner(ABC):
         rec = _Recorder(return_samples)
         result = self._plan(objective, warm_start, h, rec)
         result.samples, result.sample_costs = rec.samples, rec.costs
+        if self.keep_nominal and warm_start is not None:
+            self._keep_nominal(objective, warm_start, result)
         return result
+
+    def _keep_nominal(self, objective: Objective, nominal: Tensor, result: PlanResult) -> None:
+        """Replace ``result``'s plan by ``nominal`` when the nominal costs less."""
+        pair = torch.stack([result.actions, nominal], dim=1)  # time-major (H, 2, nu)
+        costs = self.evaluate(objective, pair, _Recorder(False))
+        result.nominal_cost = float(costs[1])
+        if bool(costs[1] < costs[0]):
+            result.actions = nominal.clone()
+            result.kept_nominal = True
+        result.cost = float(costs.min())
 
     @abstractmethod
     def _plan(

@@ -2,6 +2,8 @@
 
 Importing this package registers mbplan's own envs with Gymnasium:
 ``mbplan/CartPoleSwingUp-v0``, ``mbplan/PointObstacle-v0`` and ``mbplan/Cart1D-v0``.
+Gymnasium's MuJoCo envs (``HalfCheetah-v5``, ``Hopper-v5``, ``InvertedPendulum-v5``,
+``Reacher-v5``) have tasks too, with rewards from observations and from physics states.
 """
 
 from __future__ import annotations
@@ -13,12 +15,19 @@ import gymnasium as gym
 from mbplan.tasks.base import Task, TorchTaskEnv
 from mbplan.tasks.cart1d import Cart1DEnv, Cart1DTask
 from mbplan.tasks.cartpole_swingup import CartPoleSwingUpEnv, CartPoleSwingUpTask
+from mbplan.tasks.mujoco_tasks import (
+    MUJOCO_TASKS,
+    HalfCheetahTask,
+    HopperTask,
+    InvertedPendulumTask,
+    MujocoTask,
+    ReacherTask,
+)
 from mbplan.tasks.pendulum import PendulumTask
 from mbplan.tasks.point_obstacle import PointObstacleEnv, PointObstacleTask
 
-TASKS: dict[str, type[Task]] = {
-    t.env_id: t for t in (PendulumTask, CartPoleSwingUpTask, PointObstacleTask, Cart1DTask)
-}
+_ALL: tuple[type[Task], ...] = (PendulumTask, CartPoleSwingUpTask, PointObstacleTask, Cart1DTask)
+TASKS: dict[str, type[Task]] = {t.env_id: t for t in (*_ALL, *MUJOCO_TASKS)}
 
 _REGISTRATIONS = {
     "mbplan/CartPoleSwingUp-v0": ("mbplan.tasks.cartpole_swingup:CartPoleSwingUpEnv", 40),
@@ -45,14 +54,20 @@ def make_task(env_id: str, **env_kwargs: Any) -> Task:
 
 
 __all__ = [
+    "MUJOCO_TASKS",
     "TASKS",
     "Cart1DEnv",
     "Cart1DTask",
     "CartPoleSwingUpEnv",
     "CartPoleSwingUpTask",
+    "HalfCheetahTask",
+    "HopperTask",
+    "InvertedPendulumTask",
+    "MujocoTask",
     "PendulumTask",
     "PointObstacleEnv",
     "PointObstacleTask",
+    "ReacherTask",
     "Task",
     "TorchTaskEnv",
     "make_task",

@@ -27,7 +27,10 @@ from mbplan import CEM, MPC
 from mbplan.models import MujocoSimulator
 from mbplan.tasks import make_task
 
-BUDGETS = {"small": dict(num_samples=32, horizon=15, iterations=2), "large": dict(num_samples=128, horizon=20, iterations=3)}
+BUDGETS = {
+    "small": dict(num_samples=32, horizon=15, iterations=2),
+    "large": dict(num_samples=128, horizon=20, iterations=3),
+}
 
 
 def python_loop(env: gym.Env, sim: MujocoSimulator, start: np.ndarray, actions: np.ndarray) -> None:
@@ -56,7 +59,8 @@ def throughput(env_id: str, n: int, h: int, rounds: int, seed: int) -> dict[str,
         for t, sim in sims.items():
             t0 = time.perf_counter()
             sim.rollout_numpy(start, actions)
-            times[f"rollout_{t}thread" + ("s" if t > 1 else "")].append((time.perf_counter() - t0) / (n * h * fs))
+            key = f"rollout_{t}thread" + ("s" if t > 1 else "")
+            times[key].append((time.perf_counter() - t0) / (n * h * fs))
         t0 = time.perf_counter()
         python_loop(peer_env, sims[1], start, actions[:n_peer])
         times["python_env_loop"].append((time.perf_counter() - t0) / (n_peer * h * fs))

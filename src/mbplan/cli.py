@@ -4,6 +4,7 @@
 MuJoCo simulator itself as the model.
 ``mbplan demo``: the lecture's widgets and labs as pictures.
 ``mbplan train pets``: PETS, learning a probabilistic ensemble and planning through it.
+``mbplan train pilco``: PILCO, a GP model and an analytically optimised policy.
 """
 
 from __future__ import annotations
@@ -114,6 +115,20 @@ def _add_train_parser(sub: Any) -> None:
     pets.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     pets.add_argument("--quiet", action="store_true")
 
+    pilco = algos.add_parser("pilco", help="GP dynamics, moment matching, analytic policy gradients")
+    pilco.add_argument("--env", required=True, help="mbplan/CartPoleSwingUp-v0 or Pendulum-v1")
+    pilco.add_argument("--trials", type=int, default=10, help="policy trials after the random one")
+    pilco.add_argument("--seed", type=int, default=0)
+    pilco.add_argument("--horizon", type=int, help="steps per trial (cart-pole 40, pendulum 60)")
+    pilco.add_argument("--basis-functions", type=int, default=50, help="RBF policy centres")
+    pilco.add_argument("--policy", choices=["rbf", "linear"], default="rbf")
+    pilco.add_argument("--opt-iterations", type=int, default=100, help="L-BFGS iterations per trial")
+    pilco.add_argument("--restarts", type=int, default=0, help="extra L-BFGS runs from random policies")
+    pilco.add_argument("--stop-when-solved", action="store_true")
+    pilco.add_argument("--out", type=Path, default=Path("runs/pilco"))
+    pilco.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    pilco.add_argument("--quiet", action="store_true")
+
 
 def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
     """Run ``mbplan train pets``; returns the summary."""
@@ -149,6 +164,33 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
     if not args.quiet:
         final, best = summary["final_return"], summary["best_return"]
         print(f"final return {final:.1f}, best {best:.1f}; results in {args.out}")
+    return summary
+
+
+def run_train_pilco(args: argparse.Namespace) -> dict[str, Any]:
+    """Run ``mbplan train pilco``; returns the summary."""
+    from mbplan.agents import PILCO, PILCOConfig
+
+    config = PILCOConfig(
+        env=args.env,
+        trials=args.trials,
+        seed=args.seed,
+        horizon=args.horizon,
+        policy=args.policy,
+        basis_functions=args.basis_functions,
+        opt_iterations=args.opt_iterations,
+        restarts=args.restarts,
+        stop_when_solved=args.stop_when_solved,
+    )
+    try:
+        summary = PILCO(config, args.out, quiet=args.quiet).train(resume=args.resume)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    if not args.quiet:
+        result = f"solved at trial {summary['trials_to_solve']}" if summary["solved"] else "not solved"
+        print(f"{result}; {summary['experience_s']:.1f} s of experience; results in {args.out}")
     return summary
 
 
@@ -340,6 +382,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_demo_command(args)
     elif args.command == "train" and args.algo == "pets":
         run_train_pets(args)
+    elif args.command == "train" and args.algo == "pilco":
+        run_train_pilco(args)
     return 0
 
 

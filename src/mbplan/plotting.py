@@ -85,3 +85,63 @@ def plot_learning_curve(
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_prediction(
+    means: np.ndarray,
+    covs: np.ndarray,
+    costs: np.ndarray,
+    cost_vars: np.ndarray,
+    real_states: np.ndarray,
+    real_costs: np.ndarray,
+    path: str | Path,
+    *,
+    dt: float,
+    title: str,
+    state_labels: Sequence[str] | None = None,
+) -> Path:
+    """PILCO's picture of a trial: predicted mean ± 2σ of each state and the cost, with the real run.
+
+    Args:
+        means: ``(H + 1, d)`` predicted state means.
+        covs: ``(H + 1, d, d)`` predicted covariances.
+        costs: ``(H,)`` predicted expected costs of ``x_1 .. x_H``.
+        cost_vars: ``(H,)`` their variances.
+        real_states: ``(T + 1, d)`` the real trajectory (``T <= H``).
+        real_costs: ``(T,)`` its step costs.
+        path: PNG to write.
+        dt: seconds per step.
+        title: figure title.
+        state_labels: names of the ``d`` state dimensions.
+
+    Returns:
+        The written path.
+    """
+    d = means.shape[1]
+    labels = list(state_labels) if state_labels is not None else [f"x[{i}]" for i in range(d)]
+    fig, axes = plt.subplots(d + 1, 1, figsize=(8, 1.8 * (d + 1)), sharex=True)
+    t = np.arange(means.shape[0]) * dt
+    tr = np.arange(real_states.shape[0]) * dt
+    for i in range(d):
+        ax = axes[i]
+        sd = np.sqrt(np.clip(covs[:, i, i], 0, None))
+        ax.fill_between(t, means[:, i] - 2 * sd, means[:, i] + 2 * sd, alpha=0.25, label="predicted ± 2σ")
+        ax.plot(t, means[:, i], lw=1.5, label="predicted mean")
+        ax.plot(tr, real_states[:, i], "k.-", ms=3, lw=1, label="real")
+        ax.set_ylabel(labels[i])
+    axes[0].legend(loc="best", fontsize=7)
+    ax = axes[-1]
+    tc = t[1:]
+    sd = np.sqrt(np.clip(cost_vars, 0, None))
+    ax.fill_between(tc, costs - 2 * sd, costs + 2 * sd, alpha=0.25)
+    ax.plot(tc, costs, lw=1.5)
+    ax.plot(tr[1:], real_costs, "k.-", ms=3, lw=1)
+    ax.set_ylabel("cost")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("time (s)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out

@@ -1,0 +1,543 @@
+"""PILCO: probabilistic inference for learning control (Deisenroth & Rasmussen 2011).
+
+Each trial, top to bottom:
+
+1. fit the GP dynamics (:class:`~mbplan.models.gp.GaussianProcess`) on every
+   transition so far: inputs ``(policy features of x_t, u_t)``, targets
+   ``x_{t+1} - x_t``;
+2. evaluate the policy analytically: push ``x_0 ~ N(mu_0, S_0)`` through policy and GP
+   by moment matching (:func:`propagate`) and sum the closed-form expected costs over
+   the horizon; its gradient comes from autograd through the whole cascade, and
+   L-BFGS minimises it;
+3. run the policy on the real env for the horizon, record predicted against actual,
+   add the transitions, checkpoint.
+
+The first trial applies uniformly random actions. The checkpoint after each real
+trial holds the data, the GP, the policy, the generator states and the per-trial
+record, so a stopped run loses at most the optimisation in progress; ``resume``
+continues after the last trial.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mbplan.agents.pilco_math import (
+    LinearPolicy,
+    RBFPolicy,
+    augment_trig,
+    saturating_cost_moments,
+    squash,
+    squash_moments,
+)
+from mbplan.models.gp import GaussianProcess
+from mbplan.runs import RunDir
+from mbplan.tasks import make_task
+
+
+@dataclass
+class PILCOSpec:
+    """What PILCO needs to know of a task; states are the env's own float64 state.
+
+    Attributes:
+        env: Gymnasium id.
+        angles: state dimensions that are angles (get sin/cos features).
+        policy_inputs: indices into the augmented state ``(x, sin angles, cos angles)``.
+        dyn_inputs: the GP's input features (the action is appended).
+        cost_inputs: features of the saturating cost.
+        cost_target: ``z`` in feature space.
+        cost_matrix: ``C`` with ``W = C^T C / width^2``: ``C (y - z)`` is the distance vector.
+        cost_width: the saturating cost's width.
+        u_max: action bounds ``(nu,)``.
+        horizon: steps per trial (and of the policy evaluation).
+        init_mean: ``mu_0``.
+        init_std: ``S_0 = init_std^2 I``.
+        dt: seconds per step.
+    """
+
+    env: str
+    angles: list[int]
+    policy_inputs: list[int]
+    dyn_inputs: list[int]
+    cost_inputs: list[int]
+    cost_target: list[float]
+    cost_matrix: list[list[float]]
+    cost_width: float
+    u_max: list[float]
+    horizon: int
+    init_mean: list[float]
+    init_std: float
+    dt: float
+
+    @property
+    def state_dim(self) -> int:
+        """Dimension of the state."""
+        return len(self.init_mean)
+
+    def cost_weight(self) -> Tensor:
+        """``W = C^T C / width^2``."""
+        c = torch.tensor(self.cost_matrix, dtype=torch.float64)
+        return c.T @ c / self.cost_width**2
+
+    def features(self, x: Tensor) -> Tensor:
+        """Augmented states ``(B, d) -> (B, d + 2a)`` of deterministic states."""
+        if not self.angles:
+            return x
+        a = x[:, self.angles]
+        return torch.cat([x, torch.sin(a), torch.cos(a)], dim=1)
+
+    def cost(self, x: Tensor) -> Tensor:
+        """Saturating cost ``(B,)`` of deterministic states ``(B, d)``."""
+        y = self.features(x)[:, self.cost_inputs] - torch.tensor(self.cost_target, dtype=x.dtype)
+        w = self.cost_weight().to(x.dtype)
+        return 1 - torch.exp(-0.5 * ((y @ w) * y).sum(-1))
+
+
+#: PILCO's cart-pole (dt 0.1 s, 4 s, x_0 ~ N(0, 0.1^2 I) hanging down, |F| <= 10 N, cost
+#: width 0.25 on the tip's distance from upright) and Gymnasium's pendulum started
+#: hanging down (|u| <= 2, 3 s at 0.05 s, cost width 0.5 on the tip of the 1 m pole).
+SPECS: dict[str, PILCOSpec] = {
+    "mbplan/CartPoleSwingUp-v0": PILCOSpec(
+        env="mbplan/CartPoleSwingUp-v0",
+        angles=[2],
+        policy_inputs=[0, 1, 3, 4, 5],
+        dyn_inputs=[0, 1, 3, 4, 5],
+        cost_inputs=[0, 4, 5],
+        cost_target=[0.0, 0.0, -1.0],
+        cost_matrix=[[1.0, 0.5, 0.0], [0.0, 0.0, -0.5]],
+        cost_width=0.25,
+        u_max=[10.0],
+        horizon=40,
+        init_mean=[0.0, 0.0, 0.0, 0.0],
+        init_std=0.1,
+        dt=0.1,
+    ),
+    "Pendulum-v1": PILCOSpec(
+        env="Pendulum-v1",
+        angles=[0],
+        policy_inputs=[1, 2, 3],
+        dyn_inputs=[1, 2, 3],
+        cost_inputs=[2, 3],
+        cost_target=[0.0, 1.0],
+        cost_matrix=[[1.0, 0.0], [0.0, 1.0]],
+        cost_width=0.5,
+        u_max=[2.0],
+        horizon=60,
+        init_mean=[math.pi, 0.0],
+        init_std=0.1,
+        dt=0.05,
+    ),
+}
+
+
+def propagate(
+    m: Tensor, s: Tensor, policy: LinearPolicy | RBFPolicy, gp: GaussianProcess, spec: PILCOSpec
+) -> tuple[Tensor, Tensor]:
+    """One moment-matched step ``N(m, s) -> N(m', s')`` under policy and GP.
+
+    Args:
+        m: ``(d,)`` state mean.
+        s: ``(d, d)`` state covariance.
+        policy: the controller (its pre-action is squashed into ``u_max``).
+        gp: the fitted dynamics GP over ``(dyn features, u)`` predicting ``x' - x``.
+        spec: the task's indices and bounds.
+    """
+    d = m.shape[0]
+    u_max = torch.tensor(spec.u_max, dtype=m.dtype)
+    ma, sa = augment_trig(m, s, spec.angles)
+    pi = spec.policy_inputs
+    mp, sp = ma[pi], sa[pi][:, pi]
+    mt, st, vt = policy.moments(mp, sp)  # pre-action
+    cov_a_t = sa[:, pi] @ vt  # Cov[aug, pre-action]
+    mu, su, vu = squash_moments(mt, st, u_max)
+    cov_a_u = cov_a_t @ vu  # Cov[aug, u] = Cov[aug, pre] s_pre^-1 Cov[pre, u]
+    # joint (aug, u)
+    mj = torch.cat([ma, mu])
+    sj = torch.cat([torch.cat([sa, cov_a_u], 1), torch.cat([cov_a_u.T, su], 1)], 0)
+    gi = list(spec.dyn_inputs) + list(range(ma.shape[0], ma.shape[0] + mu.shape[0]))
+    mg, sg = mj[gi], sj[gi][:, gi]
+    md, sd, vd = gp.moment_match(mg, sg)
+    cov_x_d = sj[:d][:, gi] @ vd  # Cov[x, delta]
+    m_next = m + md
+    s_next = s + sd + cov_x_d + cov_x_d.T
+    return m_next, 0.5 * (s_next + s_next.T)
+
+
+def predict_trajectory(
+    policy: LinearPolicy | RBFPolicy, gp: GaussianProcess, spec: PILCOSpec, horizon: int | None = None
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Moment-matched rollout from ``N(mu_0, S_0)``.
+
+    Returns:
+        means ``(H + 1, d)``, covariances ``(H + 1, d, d)``, expected costs ``(H,)`` and
+        their variances ``(H,)`` (costs of ``x_1 .. x_H``).
+    """
+    h = spec.horizon if horizon is None else horizon
+    m = torch.tensor(spec.init_mean, dtype=torch.float64)
+    s = spec.init_std**2 * torch.eye(spec.state_dim, dtype=torch.float64)
+    w = spec.cost_weight()
+    z = torch.tensor(spec.cost_target, dtype=torch.float64)
+    ci = spec.cost_inputs
+    means, covs, costs, cost_vars = [m], [s], [], []
+    for _ in range(h):
+        m, s = propagate(m, s, policy, gp, spec)
+        ma, sa = augment_trig(m, s, spec.angles)
+        c, cv = saturating_cost_moments(ma[ci], sa[ci][:, ci], z, w)
+        means.append(m)
+        covs.append(s)
+        costs.append(c)
+        cost_vars.append(cv)
+    return torch.stack(means), torch.stack(covs), torch.stack(costs), torch.stack(cost_vars)
+
+
+@dataclass
+class PILCOConfig:
+    """Every setting of a PILCO run (written to ``config.json``).
+
+    Attributes:
+        env: a key of :data:`SPECS`.
+        trials: real trials after the random one.
+        seed: seeds the env, the initial policy and the GP's subsets.
+        horizon: steps per trial (the spec's by default).
+        policy: ``"rbf"`` or ``"linear"``.
+        basis_functions: RBF centres.
+        opt_iterations: L-BFGS iterations per trial.
+        restarts: extra L-BFGS runs per trial from fresh random policies; the best is kept.
+        gp_iterations: L-BFGS iterations of the GP fit.
+        sparse_threshold: data size beyond which the GP is sparse (FITC).
+        num_inducing: inducing inputs of the sparse GP.
+        stop_when_solved: end the run at the first solved trial.
+    """
+
+    env: str = "mbplan/CartPoleSwingUp-v0"
+    trials: int = 10
+    seed: int = 0
+    horizon: int | None = None
+    policy: str = "rbf"
+    basis_functions: int = 50
+    opt_iterations: int = 100
+    restarts: int = 0
+    gp_iterations: int = 100
+    sparse_threshold: int = 240
+    num_inducing: int = 120
+    stop_when_solved: bool = False
+
+
+@dataclass
+class TrialRecord:
+    """One real trial: what was predicted, what happened, how long it took."""
+
+    trial: int
+    predicted_cost: float
+    actual_cost: float
+    last_second_cost: float
+    solved: bool
+    gp_s: float
+    opt_s: float
+    env_return: float
+    num_points: int
+    sparse: bool
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class PILCO:
+    """The PILCO loop with checkpoints (see the module docstring).
+
+    Args:
+        config: the run's settings.
+        out: the run directory.
+        quiet: no per-trial lines.
+
+    Raises:
+        ValueError: for an env PILCO has no spec for, or a bad policy name.
+    """
+
+    def __init__(self, config: PILCOConfig, out: str | Path, quiet: bool = False) -> None:
+        if config.env not in SPECS:
+            raise ValueError(f"PILCO knows {sorted(SPECS)}, not {config.env!r}")
+        if config.policy not in ("rbf", "linear"):
+            raise ValueError(f"policy must be 'rbf' or 'linear', got {config.policy!r}")
+        if config.trials < 1:
+            raise ValueError(f"trials must be at least 1, got {config.trials}")
+        self.config = config
+        base = SPECS[config.env]
+        self.spec = PILCOSpec(**{**asdict(base), "horizon": config.horizon or base.horizon})
+        self.run = RunDir(out)
+        self.quiet = quiet
+        self.task = make_task(config.env)
+        self.env = self.task.make_env(max_episode_steps=self.spec.horizon)
+        self.gp = GaussianProcess(
+            sparse_threshold=config.sparse_threshold,
+            num_inducing=config.num_inducing,
+            iterations=config.gp_iterations,
+            seed=config.seed,
+        )
+        self.policy = self._new_policy(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.inputs: list[np.ndarray] = []
+        self.targets: list[np.ndarray] = []
+        self.records: list[TrialRecord] = []
+        self.trial = 0  # next trial to run; trial 0 is the random one
+        self.wall_s = 0.0
+        self.ckpt = self.run.path / "checkpoint.pt"
+
+    # ------------------------------------------------------------------ parts
+    def _new_policy(self, seed: int) -> LinearPolicy | RBFPolicy:
+        spec = self.spec
+        n_in = len(spec.policy_inputs)
+        nu = len(spec.u_max)
+        if self.config.policy == "linear":
+            return LinearPolicy(n_in, nu, seed=seed)
+        m0 = torch.tensor(spec.init_mean, dtype=torch.float64).unsqueeze(0)
+        feat = spec.features(m0)[0, spec.policy_inputs]
+        return RBFPolicy(
+            n_in, nu, self.config.basis_functions, center_mean=feat, center_std=torch.ones(n_in), seed=seed
+        )
+
+    def _reset_env(self) -> np.ndarray:
+        seed = int(self.rng.integers(2**31))
+        self.env.reset(seed=seed)
+        raw: Any = self.env.unwrapped
+        spec = self.spec
+        x0 = np.asarray(spec.init_mean) + spec.init_std * self.rng.standard_normal(spec.state_dim)
+        if spec.env == "Pendulum-v1":
+            raw.state = x0.copy()  # Gymnasium keeps (theta, theta_dot) unwrapped
+        else:
+            raw.set_state(x0)
+        return x0
+
+    def _state(self) -> np.ndarray:
+        raw: Any = self.env.unwrapped
+        return np.array(raw.state, dtype=np.float64)
+
+    def _act(self, x: np.ndarray) -> np.ndarray:
+        spec = self.spec
+        with torch.no_grad():
+            xt = torch.as_tensor(x, dtype=torch.float64).unsqueeze(0)
+            phi = spec.features(xt)[:, spec.policy_inputs]
+            u = squash(self.policy(phi), torch.tensor(spec.u_max, dtype=torch.float64))
+        return u[0].numpy()
+
+    def rollout(self, random: bool) -> dict[str, Any]:
+        """One real trial: the policy (or uniform random actions) for the horizon."""
+        spec = self.spec
+        x = self._reset_env()
+        states, actions, env_return = [x], [], 0.0
+        u_max = np.asarray(spec.u_max)
+        for _ in range(spec.horizon):
+            u = self.rng.uniform(-u_max, u_max) if random else self._act(x)
+            _, reward, terminated, truncated, _ = self.env.step(u.astype(np.float32))
+            x = self._state()
+            states.append(x)
+            actions.append(np.asarray(u, dtype=np.float64))
+            env_return += float(reward)
+            if terminated:
+                break
+        xs, us = np.array(states), np.array(actions)
+        feats = spec.features(torch.as_tensor(xs[:-1]))[:, spec.dyn_inputs].numpy()
+        self.inputs.append(np.concatenate([feats, us], axis=1))
+        self.targets.append(xs[1:] - xs[:-1])
+        costs = spec.cost(torch.as_tensor(xs[1:])).numpy()
+        return dict(states=xs, actions=us, costs=costs, env_return=env_return)
+
+    def expected_cost(self) -> Tensor:
+        """The policy's expected total cost over the horizon, differentiable."""
+        return predict_trajectory(self.policy, self.gp, self.spec)[2].sum()
+
+    def optimise_policy(self) -> float:
+        """L-BFGS on the expected cost (plus restarts from random policies); returns it."""
+        best_state, best = None, math.inf
+        for r in range(self.config.restarts + 1):
+            if r > 0:
+                self.policy = self._new_policy(self.config.seed * 1000 + self.trial * 10 + r)
+            opt = torch.optim.LBFGS(
+                self.policy.parameters(), max_iter=self.config.opt_iterations, line_search_fn="strong_wolfe"
+            )
+            opt.step(self._closure(opt))
+            with torch.no_grad():
+                j = float(self.expected_cost())
+            if math.isfinite(j) and j < best:
+                best, best_state = j, {k: v.clone() for k, v in self.policy.state_dict().items()}
+        if best_state is not None:
+            self.policy.load_state_dict(best_state)
+        return best
+
+    def _closure(self, opt: torch.optim.Optimizer) -> Any:
+        def closure() -> Tensor:
+            opt.zero_grad()
+            j = self.expected_cost()
+            j.backward()
+            return j
+
+        return closure
+
+    # ------------------------------------------------------------- persistence
+    def save_checkpoint(self) -> None:
+        """Everything needed to continue, written atomically."""
+        state = dict(
+            config=asdict(self.config),
+            inputs=self.inputs,
+            targets=self.targets,
+            records=[asdict(r) for r in self.records],
+            trial=self.trial,
+            wall_s=self.wall_s,
+            policy=self.policy.state_dict(),
+            gp=self.gp.state_dict(),
+            rng=self.rng.bit_generator.state,
+        )
+        tmp = self.ckpt.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.ckpt)
+
+    def load_checkpoint(self) -> bool:
+        """Restore the last checkpoint; False if there is none.
+
+        Raises:
+            ValueError: if the checkpoint was written with other settings.
+        """
+        if not self.ckpt.exists():
+            return False
+        state = torch.load(self.ckpt, weights_only=False)
+        saved = state["config"]
+        mine = asdict(self.config)
+        changed = {k for k in mine if k != "trials" and saved.get(k) != mine[k]}
+        if changed:
+            raise ValueError(f"--resume with changed settings {sorted(changed)}; use the run's own")
+        self.inputs, self.targets = state["inputs"], state["targets"]
+        self.records = [TrialRecord(**r) for r in state["records"]]
+        self.trial, self.wall_s = state["trial"], state["wall_s"]
+        self.policy.load_state_dict(state["policy"])
+        self.gp.load_state_dict(state["gp"])
+        self.rng.bit_generator.state = state["rng"]
+        return True
+
+    # ------------------------------------------------------------------- loop
+    def _plot(self, trial: int, pred: tuple[Tensor, ...], real: dict[str, Any]) -> Path:
+        from mbplan.plotting import plot_prediction
+
+        means, covs, costs, cost_vars = (t.detach().numpy() for t in pred)
+        return plot_prediction(
+            means,
+            covs,
+            costs,
+            cost_vars,
+            real["states"],
+            real["costs"],
+            self.run.path / f"trial_{trial:02d}.png",
+            dt=self.spec.dt,
+            title=f"PILCO {self.config.env}, trial {trial}: predicted mean ± 2σ and the real run",
+        )
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    def train(self, resume: bool = False) -> dict[str, Any]:
+        """Run (or continue) the trials; returns the summary."""
+        if resume:
+            if not self.load_checkpoint():
+                raise ValueError(f"--resume: no checkpoint in {self.run.path}")
+        elif self.ckpt.exists():
+            raise ValueError(f"{self.run.path} already holds a run; pass --resume or another --out")
+        self.run.write_config(asdict(self.config))
+        old = signal.signal(signal.SIGTERM, self._on_signal)
+        try:
+            t_start = time.perf_counter() - self.wall_s
+            if self.trial == 0:
+                real = self.rollout(random=True)
+                self.trial = 1
+                self.wall_s = time.perf_counter() - t_start
+                self.save_checkpoint()
+                self._log(0, real, math.nan, 0.0, 0.0)
+            while self.trial <= self.config.trials:
+                if self.config.stop_when_solved and any(r.solved for r in self.records):
+                    break
+                self._one_trial(t_start)
+        finally:
+            signal.signal(signal.SIGTERM, old)
+        return self._finish()
+
+    def _one_trial(self, t_start: float) -> None:
+        t0 = time.perf_counter()
+        report = self.gp.fit(np.concatenate(self.inputs), np.concatenate(self.targets))
+        gp_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self.optimise_policy()
+        opt_s = time.perf_counter() - t0
+        with torch.no_grad():
+            pred = predict_trajectory(self.policy, self.gp, self.spec)
+        real = self.rollout(random=False)
+        trial = self.trial
+        self._plot(trial, pred, real)
+        self.trial += 1
+        self.wall_s = time.perf_counter() - t_start
+        rec = self._log(trial, real, float(pred[2].sum()), gp_s, opt_s, report.sparse, report.num_points)
+        rec.extra["gp"] = asdict(report)
+        self.save_checkpoint()
+
+    def _log(
+        self,
+        trial: int,
+        real: dict[str, Any],
+        predicted: float,
+        gp_s: float,
+        opt_s: float,
+        sparse: bool = False,
+        num_points: int = 0,
+    ) -> TrialRecord:
+        costs = real["costs"]
+        last = int(round(1.0 / self.spec.dt))
+        last_cost = float(np.mean(costs[-last:]))
+        rec = TrialRecord(
+            trial=trial,
+            predicted_cost=predicted,
+            actual_cost=float(np.sum(costs)),
+            last_second_cost=last_cost,
+            solved=bool(trial > 0 and last_cost < 0.1),
+            gp_s=gp_s,
+            opt_s=opt_s,
+            env_return=real["env_return"],
+            num_points=num_points,
+            sparse=sparse,
+        )
+        self.records.append(rec)
+        row = {k: v for k, v in asdict(rec).items() if k != "extra"}
+        row["wall_s"] = self.wall_s
+        self.run.append_progress(row)
+        if not self.quiet:
+            kind = "random" if trial == 0 else f"GP {gp_s:.1f} s, policy {opt_s:.1f} s"
+            print(
+                f"trial {trial:2d} ({kind}): cost {rec.actual_cost:6.2f} (predicted {predicted:6.2f}), "
+                f"last second {last_cost:.3f}{'  SOLVED' if rec.solved else ''}",
+                flush=True,
+            )
+        return rec
+
+    def _finish(self) -> dict[str, Any]:
+        solved = [r.trial for r in self.records if r.solved]
+        spec = self.spec
+        summary = dict(
+            solved=bool(solved),
+            trials_to_solve=solved[0] if solved else None,
+            experience_s=(solved[0] + 1 if solved else len(self.records)) * spec.horizon * spec.dt,
+            total_experience_s=len(self.records) * spec.horizon * spec.dt,
+            wall_s=self.wall_s,
+            trial_costs=[r.actual_cost for r in self.records],
+            predicted_costs=[r.predicted_cost for r in self.records],
+            last_second_costs=[r.last_second_cost for r in self.records],
+            gp_s=[r.gp_s for r in self.records],
+            opt_s=[r.opt_s for r in self.records],
+            trials=len(self.records) - 1,
+        )
+        self.run.write_summary(summary)
+        return summary

@@ -1,0 +1,59 @@
+"""The PILCO loop: files, checkpoints, resume, and its CLI."""
+
+import csv
+import json
+
+import pytest
+import torch
+
+from mbplan.agents import PILCO, PILCOConfig
+from mbplan.cli import main
+
+SMALL = dict(horizon=10, basis_functions=5, opt_iterations=3, gp_iterations=20)
+
+
+def test_a_short_run_writes_everything(tmp_path):
+    out = tmp_path / "run"
+    summary = PILCO(PILCOConfig(trials=2, seed=0, **SMALL), out, quiet=True).train()
+    for key in ("solved", "trials_to_solve", "experience_s", "wall_s", "trial_costs"):
+        assert key in summary
+    assert len(summary["trial_costs"]) == 3  # the random trial and two policy trials
+    assert summary["experience_s"] == pytest.approx(3 * 10 * 0.1)
+    rows = list(csv.DictReader((out / "progress.csv").open()))
+    assert [int(r["trial"]) for r in rows] == [0, 1, 2]
+    assert float(rows[1]["opt_s"]) > 0 and float(rows[1]["gp_s"]) > 0
+    assert (out / "trial_01.png").stat().st_size > 10_000
+    assert (out / "checkpoint.pt").exists()
+
+
+def test_resume_continues_with_every_transition(tmp_path):
+    out = tmp_path / "run"
+    first = PILCO(PILCOConfig(trials=1, seed=1, **SMALL), out, quiet=True)
+    first.train()
+    data = torch.load(out / "checkpoint.pt", weights_only=False)["inputs"]
+    assert len(data) == 2
+    again = PILCO(PILCOConfig(trials=3, seed=1, **SMALL), out, quiet=True)
+    summary = again.train(resume=True)
+    assert len(summary["trial_costs"]) == 4
+    for old, new in zip(data, again.inputs, strict=False):
+        assert (old == new).all()  # nothing collected before the stop was lost or changed
+    with pytest.raises(ValueError, match="already holds a run"):
+        PILCO(PILCOConfig(trials=3, seed=1, **SMALL), out, quiet=True).train()
+    with pytest.raises(ValueError, match="changed settings"):
+        PILCO(PILCOConfig(trials=3, seed=2, **SMALL), out, quiet=True).train(resume=True)
+
+
+def test_the_pendulum_starts_hanging_down(tmp_path):
+    agent = PILCO(PILCOConfig(env="Pendulum-v1", trials=1, seed=0, **SMALL), tmp_path, quiet=True)
+    real = agent.rollout(random=True)
+    assert abs(real["states"][0][0] - 3.14159) < 0.5  # theta = pi is down in Gymnasium's pendulum
+    assert real["costs"][0] > 0.9
+
+
+def test_cli_and_its_errors(tmp_path):
+    out = tmp_path / "cli"
+    main(["train", "pilco", "--env", "mbplan/CartPoleSwingUp-v0", "--trials", "1", "--horizon", "8",
+          "--basis-functions", "4", "--opt-iterations", "2", "--out", str(out), "--quiet"])  # fmt: skip
+    assert json.loads((out / "summary.json").read_text())["trials"] == 1
+    with pytest.raises(SystemExit, match="PILCO knows"):
+        main(["train", "pilco", "--env", "HalfCheetah-v5", "--out", str(tmp_path / "x"), "--quiet"])

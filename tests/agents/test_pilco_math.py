@@ -1,0 +1,209 @@
+"""Every moment-matching piece of PILCO against Monte Carlo (>= 1e5 samples), and
+autograd gradients against finite differences."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mbplan.agents.pilco import PILCO, SPECS, PILCOConfig, predict_trajectory, propagate
+from mbplan.agents.pilco_math import (
+    LinearPolicy,
+    RBFPolicy,
+    augment_trig,
+    saturating_cost_moments,
+    squash,
+    squash_moments,
+)
+
+N_MC = 200_000
+F64 = torch.float64
+
+
+def gaussian(d, seed, scale=0.3, jitter=0.02):
+    g = torch.Generator().manual_seed(seed)
+    m = torch.randn(d, generator=g, dtype=F64)
+    a = scale * torch.randn(d, d, generator=g, dtype=F64)
+    return m, a @ a.T + jitter * torch.eye(d, dtype=F64)
+
+
+def sample(m, s, seed=0, n=N_MC):
+    torch.manual_seed(seed)
+    return torch.distributions.MultivariateNormal(m, s).sample((n,))
+
+
+def cov_xy(x, y):
+    return (x - x.mean(0)).T @ (y - y.mean(0)) / x.shape[0]
+
+
+def assert_close(actual, mc, mc_samples, what, k=5.0, floor=1e-4):
+    """Within k Monte Carlo standard errors (of the sampled quantity) plus a floor."""
+    se = mc_samples.std(0) / math.sqrt(mc_samples.shape[0]) if mc_samples is not None else 0.0
+    err = (actual - mc).abs()
+    assert torch.all(err < k * se + floor), f"{what}: {actual} vs MC {mc}"
+
+
+def assert_cov_close(actual, mc, what, rel=0.02, floor=1e-6):
+    """Each entry within ``rel`` of the MC scale ``sqrt(var_i var_j)`` (MC error ~ 1/sqrt(N))."""
+    d = torch.diagonal(mc).clamp_min(0)
+    scale = torch.sqrt(torch.outer(d, d))
+    assert torch.all((actual - mc).abs() < rel * scale + floor), f"{what}: {actual} vs MC {mc}"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_trig_features_are_exact(seed):
+    m, s = gaussian(3, seed, scale=0.8)
+    ma, sa = augment_trig(m, s, [0, 2])
+    x = sample(m, s, seed)
+    y = torch.cat([x, torch.sin(x[:, [0, 2]]), torch.cos(x[:, [0, 2]])], 1)
+    assert_close(ma, y.mean(0), y, "mean")
+    assert_cov_close(sa, torch.cov(y.T), "cov")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_squashed_controller_outputs(seed):
+    m, s = gaussian(2, seed, scale=1.0)
+    u_max = torch.tensor([10.0, 2.0], dtype=F64)
+    mu, su, v = squash_moments(m, s, u_max)
+    x = sample(m, s, seed)
+    u = squash(x, u_max)
+    assert float(u.abs().max()) <= 10.0 + 1e-9  # the squash stays in the bounds
+    assert_close(mu, u.mean(0), u, "mean")
+    assert_cov_close(su, torch.cov(u.T), "cov")
+    joint = torch.cov(torch.cat([x, u], 1).T)
+    assert_cov_close(torch.cat([torch.cat([s, s @ v], 1), torch.cat([(s @ v).T, su], 1)]), joint, "cross")
+
+
+@pytest.mark.parametrize("policy_kind", ["linear", "rbf"])
+def test_controller_moments(policy_kind):
+    m, s = gaussian(4, 3, scale=0.4)
+    policy = LinearPolicy(4, 2, seed=1) if policy_kind == "linear" else RBFPolicy(4, 2, 20, seed=1)
+    with torch.no_grad():
+        mt, st, vt = policy.moments(m, s)
+        x = sample(m, s, 1)
+        t = policy(x)
+    assert_close(mt, t.mean(0), t, "mean")
+    assert_cov_close(st, torch.cov(t.T), "cov")
+    joint = torch.cov(torch.cat([x, t], 1).T)
+    assert_cov_close(torch.cat([torch.cat([s, s @ vt], 1), torch.cat([(s @ vt).T, st], 1)]), joint, "cross")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_expected_saturating_cost(seed):
+    m, s = gaussian(3, seed, scale=0.3)
+    z = torch.tensor([0.2, -0.1, 0.5], dtype=F64)
+    c = torch.tensor([[1.0, 0.5, 0.0], [0.0, 0.0, -0.5]], dtype=F64)
+    w = c.T @ c / 0.25**2
+    mean, var = saturating_cost_moments(m, s, z, w)
+    y = sample(m, s, seed) - z
+    cost = 1 - torch.exp(-0.5 * ((y @ w) * y).sum(-1))
+    assert abs(float(mean - cost.mean())) < 5 * float(cost.std()) / math.sqrt(N_MC) + 1e-4
+    assert abs(float(var - cost.var())) < 0.02 * float(cost.var()) + 1e-5
+
+
+def fitted_cartpole_gp(seed=0, trials=2):
+    """A GP fitted to random cart-pole trials, as PILCO's first one would be."""
+    agent = PILCO(
+        PILCOConfig(trials=1, seed=seed, basis_functions=10), out="/tmp/unused_pilco_test", quiet=True
+    )
+    for _ in range(trials):
+        agent.rollout(random=True)
+    agent.gp.fit(np.concatenate(agent.inputs), np.concatenate(agent.targets))
+    return agent
+
+
+def mc_step(x, agent):
+    """Sample one step of the same model: real features, policy, and a GP draw per particle."""
+    spec = agent.spec
+    with torch.no_grad():
+        feats = spec.features(x)
+        u = squash(agent.policy(feats[:, spec.policy_inputs]), torch.tensor(spec.u_max, dtype=F64))
+        mu, var = agent.gp.predict(torch.cat([feats[:, spec.dyn_inputs], u], 1))
+        return x + mu + var.sqrt() * torch.randn_like(mu)
+
+
+@pytest.fixture(scope="module")
+def agent(tmp_path_factory):
+    return fitted_cartpole_gp()
+
+
+def test_one_full_step_agrees_with_monte_carlo(agent):
+    m = torch.tensor([0.1, -0.2, 0.3, 0.5], dtype=F64)
+    s = torch.diag(torch.tensor([0.05, 0.1, 0.05, 0.1], dtype=F64)) ** 2
+    with torch.no_grad():
+        m1, s1 = propagate(m, s, agent.policy, agent.gp, agent.spec)
+    torch.manual_seed(0)
+    x1 = mc_step(sample(m, s, 0), agent)
+    sd = torch.sqrt(torch.diagonal(torch.cov(x1.T)))
+    # PILCO's one approximation (a joint Gaussian over state, features and action)
+    # leaves the mean within 2% of a std and the covariance within 5% of its scale.
+    assert torch.all((m1 - x1.mean(0)).abs() < 0.02 * sd + 1e-4), (m1, x1.mean(0))
+    scale = torch.outer(sd, sd)
+    assert torch.all((s1 - torch.cov(x1.T)).abs() < 0.05 * scale), (s1, torch.cov(x1.T))
+
+
+def test_ten_step_cascade_agrees_with_monte_carlo(agent):
+    spec = agent.spec
+    with torch.no_grad():
+        means, covs, costs, _ = predict_trajectory(agent.policy, agent.gp, spec, horizon=10)
+    torch.manual_seed(1)
+    x = sample(torch.tensor(spec.init_mean, dtype=F64), spec.init_std**2 * torch.eye(4, dtype=F64), 1)
+    mc_costs = []
+    for _ in range(10):
+        x = mc_step(x, agent)
+        mc_costs.append(float(spec.cost(x).mean()))
+    sd = torch.sqrt(torch.diagonal(torch.cov(x.T)))
+    # ten Gaussian approximations compound: means within 10% of a std, stds within 15%
+    assert torch.all((means[-1] - x.mean(0)).abs() < 0.1 * sd + 1e-3), (means[-1], x.mean(0))
+    assert torch.allclose(torch.sqrt(torch.diagonal(covs[-1])), sd, rtol=0.15)
+    assert np.allclose(costs.numpy(), mc_costs, atol=0.01)
+
+
+def test_autograd_gradient_matches_central_differences(agent):
+    spec = agent.spec
+    # a policy that pushes hard, so the cost depends on every parameter
+    policy = RBFPolicy(5, 1, 10, seed=3)
+    with torch.no_grad():
+        policy.weights.mul_(30.0)
+    params = list(policy.parameters())
+
+    def total():
+        return predict_trajectory(policy, agent.gp, spec, horizon=8)[2].sum()
+
+    j = total()
+    grads = torch.autograd.grad(j, params)
+    checked = 0
+    # The cascade's value carries rounding noise of ~5e-12 relative (the GP's latent
+    # variance sf^2 - tr(K^-1 Q) is a difference of nearly equal numbers), which swamps
+    # difference quotients with small steps. So: steps of 1e-3 and 2e-3 combined by
+    # Richardson extrapolation (error O(h^4)), and the error measured relative to the
+    # gradient's largest entry. Each tensor's 4 steepest entries are checked.
+    scale = max(float(g.abs().max()) for g in grads)
+
+    def central(flat, idx, h):
+        old = float(flat[idx])
+        with torch.no_grad():
+            flat[idx] = old + h
+            up = float(total())
+            flat[idx] = old - h
+            down = float(total())
+            flat[idx] = old
+        return (up - down) / (2 * h)
+
+    for p, grad in zip(params, grads, strict=True):
+        flat, gflat = p.data.view(-1), grad.view(-1)
+        for idx in torch.argsort(gflat.abs(), descending=True)[:4].tolist():
+            fd = (4 * central(flat, idx, 1e-3) - central(flat, idx, 2e-3)) / 3
+            assert abs(fd - float(gflat[idx])) <= 1e-5 * scale, (p.shape, idx, fd, float(gflat[idx]), scale)
+            checked += 1
+    assert checked == 12
+
+
+def test_specs_cost_is_the_env_cost_for_the_cart_pole():
+    spec = SPECS["mbplan/CartPoleSwingUp-v0"]
+    from mbplan.tasks import make_task
+
+    task = make_task(spec.env)
+    x = torch.randn(100, 4, dtype=F64) * torch.tensor([1.0, 1.0, 3.0, 3.0], dtype=F64)
+    assert torch.allclose(spec.cost(x), task.cost(x, torch.zeros(100, 1, dtype=F64), x), atol=1e-12)

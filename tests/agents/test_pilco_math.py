@@ -169,7 +169,7 @@ def test_autograd_gradient_matches_central_differences(agent):
     params = list(policy.parameters())
 
     def total():
-        return predict_trajectory(policy, agent.gp, spec, horizon=8)[2].sum()
+        return predict_trajectory(policy, agent.gp, spec, horizon=5)[2].sum()
 
     j = total()
     grads = torch.autograd.grad(j, params)

@@ -92,7 +92,12 @@ def _add_train_parser(sub: Any) -> None:
     p = sub.add_parser("train", help="model-based learning loops")
     algos = p.add_subparsers(dest="algo", required=True)
     pets = algos.add_parser("pets", help="probabilistic ensemble + trajectory sampling + CEM inside MPC")
-    pets.add_argument("--env", required=True, help="Pendulum-v1 or mbplan/CartPoleSwingUp-v0")
+    pets.add_argument(
+        "--env",
+        required=True,
+        help="Pendulum-v1, mbplan/CartPoleSwingUp-v0, InvertedPendulum-v5, Reacher-v5, HalfCheetah-v5 "
+        "or Hopper-v5",
+    )
     pets.add_argument(
         "--episodes", type=int, default=10, help="total episodes, random seed episodes included"
     )
@@ -111,6 +116,7 @@ def _add_train_parser(sub: Any) -> None:
     pets.add_argument("--max-steps", type=int, help="steps per episode (the env's limit)")
     pets.add_argument("--bfloat16", action="store_true", default=None, help="plan with a bfloat16 forward")
     pets.add_argument("--device", default="cpu")
+    pets.add_argument("--tensorboard", action="store_true", default=None, help="also log to DIR/tensorboard")
     pets.add_argument("--out", type=Path, default=Path("runs/pets"))
     pets.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     pets.add_argument("--quiet", action="store_true")
@@ -154,10 +160,11 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
             max_steps=args.max_steps,
             bfloat16=args.bfloat16,
             device=args.device,
+            tensorboard=args.tensorboard,
         )
         agent = PETS(config, args.out, quiet=args.quiet)
         summary = agent.train(resume=args.resume)
-    except ValueError as err:
+    except (ValueError, ImportError) as err:
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
         raise SystemExit(130) from None

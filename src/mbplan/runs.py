@@ -2,7 +2,9 @@
 
 Every command that runs episodes writes the same files, so results can be compared
 and scripted. ``progress.csv`` is appended and flushed one row at a time, so a run that
-is stopped keeps every finished row.
+is stopped keeps every finished row. With ``tensorboard=True`` every numeric field of
+each row is also logged as a TensorBoard scalar under ``DIR/tensorboard`` (needs the
+optional ``tensorboard`` package: ``pip install 'mbplan[tensorboard]'``).
 """
 
 from __future__ import annotations
@@ -33,12 +35,26 @@ class RunDir:
 
     Args:
         path: the folder; created if missing.
+        tensorboard: also log progress rows as TensorBoard scalars.
+
+    Raises:
+        ImportError: when TensorBoard logging is asked for but not installed.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, tensorboard: bool = False) -> None:
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self._progress_fields: list[str] | None = None
+        self._rows = 0
+        self._writer: Any = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as err:  # torch's module needs the tensorboard package
+                raise ImportError(
+                    "TensorBoard logging needs the tensorboard package: pip install 'mbplan[tensorboard]'"
+                ) from err
+            self._writer = SummaryWriter(log_dir=str(self.path / "tensorboard"))
 
     def write_json(self, name: str, data: dict[str, Any]) -> Path:
         """Write ``data`` as pretty JSON to ``name`` in the folder."""
@@ -56,8 +72,20 @@ class RunDir:
         """``summary.json``: the run's final figures."""
         return self.write_json("summary.json", summary)
 
-    def append_progress(self, row: dict[str, Any]) -> None:
-        """Append one row (one episode or evaluation) to ``progress.csv``."""
+    def append_progress(self, row: dict[str, Any], step: int | None = None) -> None:
+        """Append one row (one episode or evaluation) to ``progress.csv``.
+
+        Args:
+            row: the row; its keys must be the same on every call.
+            step: the TensorBoard step (the row's number by default).
+        """
+        if self._writer is not None:
+            n = step if step is not None else self._rows
+            for key, value in row.items():
+                if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+                    self._writer.add_scalar(key, value, n)
+            self._writer.flush()
+        self._rows += 1
         out = self.path / "progress.csv"
         if self._progress_fields is None:
             self._progress_fields = list(row)

@@ -136,3 +136,26 @@ def test_pets_learns_to_lift_the_cartpole(tmp_path):
     returns = PETS(config, tmp_path / "run", quiet=True).train()["episode_returns"]
     assert returns[0] < -39.0  # the random seed episode
     assert np.mean(returns[-3:]) > returns[0] + 5.0, returns
+
+
+def test_tensorboard_logging_writes_the_episode_scalars(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    PETS(tiny_config(episodes=2, tensorboard=True), tmp_path / "tb", quiet=True).train()
+    acc = EventAccumulator(str(tmp_path / "tb" / "tensorboard"))
+    acc.Reload()
+    returns = acc.Scalars("episode_return")
+    assert [e.step for e in returns] == [20, 40]  # logged against env steps
+    rows = (tmp_path / "tb" / "progress.csv").read_text().splitlines()[1:]
+    assert [float(r.split(",")[1]) for r in rows] == pytest.approx([e.value for e in returns])
+
+
+def test_pets_runs_on_a_mujoco_env_with_its_termination(tmp_path):
+    config = PETSConfig.for_env("InvertedPendulum-v5", **{**TINY, "max_steps": 30, "episodes": 2})
+    agent = PETS(config, tmp_path / "ip", quiet=True)
+    assert agent.sampler.terminated is not None  # the pole-angle limit is planned with
+    summary = agent.train()
+    data = agent.buffer.get()
+    # reward 1 per upright step, 0 on the step that ends the episode
+    assert summary["env_steps"] == len(data.reward) and summary["episodes"] == 2
+    np.testing.assert_array_equal(data.reward == 0.0, data.terminated)

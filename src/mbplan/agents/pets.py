@@ -47,9 +47,15 @@ from mbplan.tasks import make_task
 #: 40-step episodes the data are few, and a holdout patience of 5 epochs stopped the
 #: refits long before the model was good (the cart-pole never rose in 10 episodes);
 #: patience 25 with up to 300 epochs solved it (BENCHMARKS.md).
+#: The MuJoCo envs take the PETS paper's horizons (HalfCheetah 30, Reacher 25) and its
+#: 200-unit members (4 layers for HalfCheetah).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3),
     "Pendulum-v1": dict(horizon=25, hidden=200, depth=3),
+    "InvertedPendulum-v5": dict(horizon=25, hidden=200, depth=3),
+    "Reacher-v5": dict(horizon=25, hidden=200, depth=3),
+    "HalfCheetah-v5": dict(horizon=30, hidden=200, depth=4),
+    "Hopper-v5": dict(horizon=30, hidden=200, depth=4),
 }
 
 
@@ -77,6 +83,7 @@ class PETSConfig:
         max_steps: steps per episode (the env's limit if None).
         device: ``"cpu"`` or ``"cuda"``.
         bfloat16: run the ensemble's planning forward in bfloat16.
+        tensorboard: also log each episode's row to TensorBoard (``out/tensorboard``).
     """
 
     env: str
@@ -98,6 +105,7 @@ class PETSConfig:
     max_steps: int | None = None
     device: str = "cpu"
     bfloat16: bool = False
+    tensorboard: bool = False
 
     @classmethod
     def for_env(cls, env: str, **overrides: Any) -> PETSConfig:
@@ -129,7 +137,7 @@ class PETS:
         obs_space, act_space = self.env.observation_space, self.env.action_space
         assert obs_space.shape is not None and act_space.shape is not None
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
-        self.run = RunDir(out)
+        self.run = RunDir(out, tensorboard=config.tensorboard)
         self.ckpt_dir = self.run.path / "checkpoint"
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, seed=config.seed)
         ensemble = ProbabilisticEnsemble(
@@ -210,8 +218,9 @@ class PETS:
         if not (path / "state.pt").exists():
             return False
         state = torch.load(path / "state.pt", weights_only=False)
-        saved = {k: v for k, v in state["config"].items() if k not in ("episodes", "device")}
-        mine = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in ("episodes", "device")}
+        free = ("episodes", "device", "tensorboard")  # may change on resume
+        saved = {k: v for k, v in state["config"].items() if k not in free}
+        mine = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in free}
         if saved != mine:
             diff = sorted(k for k in saved if saved[k] != mine.get(k))
             raise ValueError(f"--resume with settings that differ from the checkpoint's: {diff}")
@@ -300,7 +309,7 @@ class PETS:
                     plan_ms_median=float(np.median(ms)) if ms else math.nan,
                     wall_s=self.wall_s,
                 )
-                self.run.append_progress(row)
+                self.run.append_progress(row, step=self.env_steps)
                 if not self.quiet:
                     kind = "random" if ep < self.config.seed_episodes else "PETS"
                     nll_s = f"{nll:.3f}" if nll is not None else "-"

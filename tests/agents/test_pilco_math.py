@@ -165,7 +165,7 @@ def test_autograd_gradient_matches_central_differences(agent):
     # a policy that pushes hard, so the cost depends on every parameter
     policy = RBFPolicy(5, 1, 10, seed=3)
     with torch.no_grad():
-        policy.weights.mul_(30.0)
+        policy.targets.mul_(30.0)
     params = list(policy.parameters())
 
     def total():

@@ -299,10 +299,22 @@ class PILCO:
         nu = len(spec.u_max)
         if self.config.policy == "linear":
             return LinearPolicy(n_in, nu, seed=seed)
-        m0 = torch.tensor(spec.init_mean, dtype=torch.float64).unsqueeze(0)
-        feat = spec.features(m0)[0, spec.policy_inputs]
+        # PILCO's initialisation: centres drawn from the start distribution's features,
+        # small random pseudo-targets, unit length-scales (0.7 on sin/cos features).
+        m0 = torch.tensor(spec.init_mean, dtype=torch.float64)
+        s0 = spec.init_std**2 * torch.eye(spec.state_dim, dtype=torch.float64)
+        ma, sa = augment_trig(m0, s0, spec.angles)
+        pi = spec.policy_inputs
+        trig = {spec.state_dim + i for i in range(2 * len(spec.angles))}
+        ell = torch.tensor([0.7 if i in trig else 1.0 for i in pi], dtype=torch.float64)
         return RBFPolicy(
-            n_in, nu, self.config.basis_functions, center_mean=feat, center_std=torch.ones(n_in), seed=seed
+            n_in,
+            nu,
+            self.config.basis_functions,
+            center_mean=ma[pi],
+            center_std=torch.sqrt(torch.diagonal(sa)[pi]).clamp_min(1e-3),
+            lengthscales=ell,
+            seed=seed,
         )
 
     def _reset_env(self) -> np.ndarray:

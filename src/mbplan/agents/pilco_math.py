@@ -26,7 +26,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from mbplan.models.gp import se_moment_match
+from mbplan.models.gp import se_kernel, se_moment_match
 
 
 def gaussian_sin(m: Tensor, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -130,10 +130,14 @@ class LinearPolicy(nn.Module):
 
 
 class RBFPolicy(nn.Module):
-    """Pre-action ``sum_i w_i exp(-|(y - c_i) / ell|^2 / 2)``: PILCO's RBF network.
+    """PILCO's RBF network: the posterior mean of a GP fitted to pseudo-data.
 
-    It is the mean of a deterministic GP with unit signal variance, so its moments
-    under a Gaussian are :func:`~mbplan.models.gp.se_moment_match` without variance.
+    The pre-action is ``sum_i w_i exp(-|(y - c_i) / ell|^2 / 2)`` with weights
+    ``w = (K_cc + sigma^2 I)^-1 t``: the parameters are the centres ``c`` (pseudo-inputs),
+    their pseudo-targets ``t`` and the length-scales ``ell``, as in PILCO. Each
+    pseudo-target sets the output near its centre, which conditions the optimisation
+    far better than free weights of overlapping basis functions. Its moments under a
+    Gaussian are :func:`~mbplan.models.gp.se_moment_match` without variance.
 
     Args:
         in_dim: feature dimension.
@@ -141,7 +145,9 @@ class RBFPolicy(nn.Module):
         num_basis: B, the number of centres.
         center_mean: ``(in_dim,)`` mean of the initial centres.
         center_std: ``(in_dim,)`` spread of the initial centres.
-        seed: initial parameters' seed.
+        lengthscales: ``(in_dim,)`` initial length-scales (default: ones).
+        noise: the pseudo-data's noise std ``sigma`` (PILCO: 0.01).
+        seed: initial parameters' seed (pseudo-targets ``0.1 N(0, 1)``).
     """
 
     def __init__(
@@ -152,30 +158,38 @@ class RBFPolicy(nn.Module):
         *,
         center_mean: Tensor | None = None,
         center_std: Tensor | None = None,
+        lengthscales: Tensor | None = None,
+        noise: float = 0.01,
         seed: int = 0,
     ) -> None:
         super().__init__()
         g = torch.Generator().manual_seed(seed)
         mu = torch.zeros(in_dim, dtype=torch.float64) if center_mean is None else center_mean.double()
         sd = torch.ones(in_dim, dtype=torch.float64) if center_std is None else center_std.double()
-        self.centers = nn.Parameter(
-            mu + sd * torch.randn(num_basis, in_dim, generator=g, dtype=torch.float64)
-        )
-        self.log_ell = nn.Parameter(torch.log(sd.clamp_min(1e-3)).expand(nu, in_dim).clone())
-        self.weights = nn.Parameter(0.1 * torch.randn(nu, num_basis, generator=g, dtype=torch.float64))
+        ell = torch.ones(in_dim, dtype=torch.float64) if lengthscales is None else lengthscales.double()
+        self.centers = nn.Parameter(mu + sd * torch.randn(num_basis, in_dim, generator=g, dtype=torch.float64))
+        self.log_ell = nn.Parameter(torch.log(ell).expand(nu, in_dim).clone())
+        self.targets = nn.Parameter(0.1 * torch.randn(nu, num_basis, generator=g, dtype=torch.float64))
+        self.noise = float(noise)
+
+    @property
+    def weights(self) -> Tensor:
+        """``(nu, B)`` the network's weights ``(K_cc + sigma^2 I)^-1 t``."""
+        ell = torch.exp(self.log_ell)
+        ones = torch.ones(ell.shape[0], dtype=ell.dtype)
+        k = se_kernel(self.centers, self.centers, ell, ones)
+        k = k + self.noise**2 * torch.eye(k.shape[-1], dtype=k.dtype)
+        return torch.linalg.solve(k, self.targets.unsqueeze(-1)).squeeze(-1)
 
     def forward(self, y: Tensor) -> Tensor:
         """``(B, in_dim) -> (B, nu)`` pre-actions."""
-        ell = torch.exp(self.log_ell)  # (nu, D)
-        d = (y.unsqueeze(0).unsqueeze(2) - self.centers.unsqueeze(0).unsqueeze(0)) / ell.view(
-            -1, 1, 1, ell.shape[1]
-        )
-        k = torch.exp(-0.5 * (d**2).sum(-1))  # (nu, B, num_basis)
-        return (k * self.weights.unsqueeze(1)).sum(-1).T
+        ell = torch.exp(self.log_ell)
+        k = se_kernel(self.centers, y, ell, torch.ones(ell.shape[0], dtype=ell.dtype))  # (nu, B, batch)
+        return (k * self.weights.unsqueeze(-1)).sum(1).T
 
     def moments(self, m: Tensor, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Exact ``(mean, cov, s^-1 Cov[y, pre-action])`` for ``y ~ N(m, s)``."""
-        ones = torch.ones(self.weights.shape[0], dtype=m.dtype, device=m.device)
+        ones = torch.ones(self.targets.shape[0], dtype=m.dtype, device=m.device)
         return se_moment_match(self.centers, self.weights, torch.exp(self.log_ell), ones, m, s)
 
 

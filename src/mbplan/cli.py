@@ -130,6 +130,8 @@ def _add_train_parser(sub: Any) -> None:
     pilco.add_argument("--policy", choices=["rbf", "linear"], default="rbf")
     pilco.add_argument("--opt-iterations", type=int, default=100, help="L-BFGS iterations per trial")
     pilco.add_argument("--restarts", type=int, default=0, help="extra L-BFGS runs from random policies")
+    pilco.add_argument("--sparse-threshold", type=int, default=240, help="GP turns sparse (FITC) above")
+    pilco.add_argument("--num-inducing", type=int, default=120, help="inducing inputs of the sparse GP")
     pilco.add_argument("--stop-when-solved", action="store_true")
     pilco.add_argument("--out", type=Path, default=Path("runs/pilco"))
     pilco.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
@@ -187,6 +189,8 @@ def run_train_pilco(args: argparse.Namespace) -> dict[str, Any]:
         basis_functions=args.basis_functions,
         opt_iterations=args.opt_iterations,
         restarts=args.restarts,
+        sparse_threshold=args.sparse_threshold,
+        num_inducing=args.num_inducing,
         stop_when_solved=args.stop_when_solved,
     )
     try:
@@ -289,32 +293,27 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
         keep_nominal=model_kind == "simulator",
     )
     sim = None
+    model: Any
     if model_kind == "simulator":
         assert isinstance(task, MujocoTask)
         sim = MujocoSimulator(env, nthread=args.threads)
         settings["threads"] = sim.nthread
-        mpc = MPC(
-            sim,
-            task.physics_cost,
-            planner,
-            settings["horizon"],
-            terminal_cost=task.physics_cost_to_go if args.terminal_cost else None,
-            terminated=task.physics_terminated if task.can_terminate else None,
-            replan_every=args.replan_every,
-            open_loop=args.open_loop,
-        )
+        # the simulator's states are MuJoCo's full physics vectors, not observations
+        model, step_cost, ends = sim, task.physics_cost, task.physics_terminated
+        cost_to_go = task.physics_cost_to_go
     else:
-        mpc = MPC(
-            task.dynamics,
-            task.cost,
-            planner,
-            settings["horizon"],
-            terminal_cost=task.cost_to_go if args.terminal_cost else None,
-            terminated=task.terminated if task.can_terminate else None,
-            replan_every=args.replan_every,
-            open_loop=args.open_loop,
-            compile=args.compile,
-        )
+        model, step_cost, ends, cost_to_go = task.dynamics, task.cost, task.terminated, task.cost_to_go
+    mpc = MPC(
+        model,
+        step_cost,
+        planner,
+        settings["horizon"],
+        terminal_cost=cost_to_go if args.terminal_cost else None,
+        terminated=ends if task.can_terminate else None,
+        replan_every=args.replan_every,
+        open_loop=args.open_loop,
+        compile=args.compile,
+    )
     run = RunDir(args.out)
     run.write_config(settings)
     returns, plan_ms, all_obs, all_costs = [], [], [], []

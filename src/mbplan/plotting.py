@@ -145,3 +145,34 @@ def plot_prediction(
     fig.savefig(out, dpi=90)
     plt.close(fig)
     return out
+
+
+def plot_eval_curve(
+    curves: dict[str, tuple[Sequence[float], Sequence[float]]],
+    path: str | Path,
+    *,
+    title: str,
+) -> Path:
+    """Evaluation return against env steps, one line per named curve.
+
+    Args:
+        curves: name -> (env steps, returns).
+        path: PNG to write.
+        title: figure title.
+
+    Returns:
+        The written path.
+    """
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, (steps, returns) in curves.items():
+        ax.plot(steps, returns, "o-", ms=3, label=name)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

@@ -64,6 +64,7 @@ class PILCOSpec:
         init_mean: ``mu_0``.
         init_std: ``S_0 = init_std^2 I``.
         dt: seconds per step.
+        labels: names of the state dimensions, for the plots.
     """
 
     env: str
@@ -79,6 +80,7 @@ class PILCOSpec:
     init_mean: list[float]
     init_std: float
     dt: float
+    labels: list[str] = field(default_factory=list)
 
     @property
     def state_dim(self) -> int:
@@ -122,6 +124,7 @@ SPECS: dict[str, PILCOSpec] = {
         init_mean=[0.0, 0.0, 0.0, 0.0],
         init_std=0.1,
         dt=0.1,
+        labels=["x (m)", "x_dot (m/s)", "theta (rad)", "theta_dot (rad/s)"],
     ),
     "Pendulum-v1": PILCOSpec(
         env="Pendulum-v1",
@@ -137,6 +140,7 @@ SPECS: dict[str, PILCOSpec] = {
         init_mean=[math.pi, 0.0],
         init_std=0.1,
         dt=0.05,
+        labels=["theta (rad)", "theta_dot (rad/s)"],
     ),
 }
 
@@ -448,6 +452,7 @@ class PILCO:
             real["costs"],
             self.run.path / f"trial_{trial:02d}.png",
             dt=self.spec.dt,
+            state_labels=self.spec.labels or None,
             title=f"PILCO {self.config.env}, trial {trial}: predicted mean ± 2σ and the real run",
         )
 

@@ -167,7 +167,9 @@ class RBFPolicy(nn.Module):
         mu = torch.zeros(in_dim, dtype=torch.float64) if center_mean is None else center_mean.double()
         sd = torch.ones(in_dim, dtype=torch.float64) if center_std is None else center_std.double()
         ell = torch.ones(in_dim, dtype=torch.float64) if lengthscales is None else lengthscales.double()
-        self.centers = nn.Parameter(mu + sd * torch.randn(num_basis, in_dim, generator=g, dtype=torch.float64))
+        self.centers = nn.Parameter(
+            mu + sd * torch.randn(num_basis, in_dim, generator=g, dtype=torch.float64)
+        )
         self.log_ell = nn.Parameter(torch.log(ell).expand(nu, in_dim).clone())
         self.targets = nn.Parameter(0.1 * torch.randn(nu, num_basis, generator=g, dtype=torch.float64))
         self.noise = float(noise)

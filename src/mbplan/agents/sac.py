@@ -1,0 +1,501 @@
+"""Soft actor-critic (Haarnoja et al. 2018), with Stable-Baselines3's defaults.
+
+:class:`SACLearner` is the update rule alone (it is reused by MBPO): twin Q networks
+and their Polyak-averaged targets, a tanh-squashed Gaussian policy, and the entropy
+temperature tuned towards ``-dim(A)``. Per gradient step, in this order: the
+temperature loss ``-log(alpha) (log pi + H_target)``, the critics' loss
+``1/2 sum_i (Q_i(s, a) - y)^2`` with ``y = r + gamma (1 - done) (min_i Q'_i(s', a') -
+alpha log pi(a'|s'))``, the actor's loss ``alpha log pi(a|s) - min_i Q_i(s, a)``, then
+``Q' <- tau Q + (1 - tau) Q'``. Actions live in ``[-1, 1]`` and are scaled to the
+env's bounds only when they reach it.
+
+:class:`SAC` is the agent: uniform random actions for ``learning_starts`` steps, then
+one update per env step; a deterministic evaluation every ``eval_every`` steps; a
+checkpoint (networks, optimisers, temperature, replay buffer, generators, counters)
+at each evaluation and on SIGINT/SIGTERM; ``resume`` continues from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mbplan.buffer import ReplayBuffer, TransitionBatch
+from mbplan.runs import RunDir
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """ReLU MLP with the given layer sizes (no activation after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class SquashedGaussianActor(nn.Module):
+    """``a = tanh(mu(s) + sigma(s) eps)``, with its log-density.
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size.
+        hidden: hidden layer sizes.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
+        super().__init__()
+        self.body = mlp([obs_dim, *hidden])
+        self.body.append(nn.ReLU())
+        self.mu = nn.Linear(hidden[-1], act_dim)
+        self.log_std = nn.Linear(hidden[-1], act_dim)
+
+    def forward(
+        self, obs: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Actions ``(B, nu)`` in ``[-1, 1]`` and their log-probabilities ``(B,)``."""
+        h = self.body(obs)
+        mu = self.mu(h)
+        log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        std = log_std.exp()
+        if deterministic:
+            pre = mu
+        else:
+            eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+            pre = mu + std * eps
+        action = torch.tanh(pre)
+        gauss = -0.5 * ((pre - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        # change of variables through tanh; the 1e-6 keeps log finite at |a| -> 1
+        log_prob = (gauss - torch.log(1 - action**2 + 1e-6)).sum(-1)
+        return action, log_prob
+
+
+class TwinQ(nn.Module):
+    """Two independent Q networks ``Q_i(s, a)``."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
+        super().__init__()
+        self.q1 = mlp([obs_dim + act_dim, *hidden, 1])
+        self.q2 = mlp([obs_dim + act_dim, *hidden, 1])
+
+    def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
+        """``(B,)`` and ``(B,)``."""
+        x = torch.cat([obs, act], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+@dataclass
+class SACConfig:
+    """SAC's settings; the defaults are Stable-Baselines3's.
+
+    Attributes:
+        env: Gymnasium id.
+        total_steps: env steps in all.
+        seed: seeds the networks, the buffer, the action noise and the env resets.
+        learning_starts: uniform random actions before the first update.
+        batch_size: transitions per update.
+        learning_rate: Adam's, for actor, critics and temperature.
+        gamma: discount.
+        tau: Polyak coefficient of the target critics.
+        hidden: hidden layer sizes of actor and critics.
+        buffer_size: replay capacity.
+        gradient_steps: updates per env step.
+        init_alpha: initial entropy temperature.
+        target_entropy: the temperature's target; ``-dim(A)`` when None.
+        eval_every: env steps between deterministic evaluations.
+        eval_episodes: episodes per evaluation.
+        max_steps: episode length (the env's limit when None).
+        device: ``"cpu"`` or ``"cuda"``.
+    """
+
+    env: str = "Pendulum-v1"
+    total_steps: int = 20_000
+    seed: int = 0
+    learning_starts: int = 100
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    hidden: tuple[int, ...] = (256, 256)
+    buffer_size: int = 1_000_000
+    gradient_steps: int = 1
+    init_alpha: float = 1.0
+    target_entropy: float | None = None
+    eval_every: int = 1000
+    eval_episodes: int = 5
+    max_steps: int | None = None
+    device: str = "cpu"
+
+
+class SACLearner:
+    """The SAC update rule (see the module docstring).
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size.
+        config: learning rate, discount, Polyak ``tau``, sizes, temperature settings.
+        seed: seeds the networks and the policy noise.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, seed: int) -> None:
+        torch.manual_seed(seed)  # network initialisation only; sampling has its own generator
+        self.device = torch.device(config.device)
+        hidden = list(config.hidden)
+        self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden).to(self.device)
+        self.critic = TwinQ(obs_dim, act_dim, hidden).to(self.device)
+        self.critic_target = TwinQ(obs_dim, act_dim, hidden).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(config.init_alpha), device=self.device, requires_grad=True)
+        self.target_entropy = float(-act_dim if config.target_entropy is None else config.target_entropy)
+        lr = config.learning_rate
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr)
+        self.gamma, self.tau = config.gamma, config.tau
+        self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> float:
+        """The current entropy temperature."""
+        return float(self.log_alpha.exp())
+
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """``(nu,)`` action in ``[-1, 1]`` for one observation."""
+        with torch.no_grad():
+            o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+            a, _ = self.actor(o, deterministic=deterministic, generator=self.generator)
+        return a[0].cpu().numpy()
+
+    def update(self, batch: TransitionBatch) -> dict[str, float]:
+        """One gradient step on each loss; actions in the batch are in ``[-1, 1]``."""
+        dev = self.device
+        obs = torch.as_tensor(batch.obs, device=dev)
+        act = torch.as_tensor(batch.action, device=dev)
+        rew = torch.as_tensor(batch.reward, device=dev)
+        nxt = torch.as_tensor(batch.next_obs, device=dev)
+        done = torch.as_tensor(batch.terminated, device=dev, dtype=torch.float32)  # timeouts bootstrap
+
+        pi, log_pi = self.actor(obs, generator=self.generator)
+        alpha = self.log_alpha.detach().exp()
+        alpha_loss = -(self.log_alpha * (log_pi.detach() + self.target_entropy)).mean()
+        self.alpha_opt.zero_grad()
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        with torch.no_grad():
+            a2, log_p2 = self.actor(nxt, generator=self.generator)
+            q1_t, q2_t = self.critic_target(nxt, a2)
+            y = rew + self.gamma * (1 - done) * (torch.min(q1_t, q2_t) - alpha * log_p2)
+        q1, q2 = self.critic(obs, act)
+        critic_loss = 0.5 * (F.mse_loss(q1, y) + F.mse_loss(q2, y))
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        q1_pi, q2_pi = self.critic(obs, pi)
+        actor_loss = (alpha * log_pi - torch.min(q1_pi, q2_pi)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        with torch.no_grad():
+            for p, pt in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
+                pt.mul_(1 - self.tau).add_(p, alpha=self.tau)
+        self.updates += 1
+        return dict(
+            critic_loss=float(critic_loss),
+            actor_loss=float(actor_loss),
+            alpha=float(alpha),
+            entropy=-float(log_pi.mean()),
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, optimisers, temperature, generator, counter."""
+        return dict(
+            actor=self.actor.state_dict(),
+            critic=self.critic.state_dict(),
+            critic_target=self.critic_target.state_dict(),
+            log_alpha=self.log_alpha.detach().clone(),
+            actor_opt=self.actor_opt.state_dict(),
+            critic_opt=self.critic_opt.state_dict(),
+            alpha_opt=self.alpha_opt.state_dict(),
+            generator=self.generator.get_state(),
+            updates=self.updates,
+        )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self.generator.set_state(state["generator"])
+        self.updates = int(state["updates"])
+
+
+def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> float:
+    """Mean return of ``episodes`` deterministic episodes (seeds ``seed, seed + 1, ...``)."""
+    total = 0.0
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done = False
+        while not done:
+            obs, r, terminated, truncated, _ = env.step(scale(act(obs)))
+            total += float(r)
+            done = terminated or truncated
+    return total / episodes
+
+
+class SAC:
+    """The SAC agent writing to a run directory (see the module docstring).
+
+    Args:
+        config: the run's settings.
+        out: run directory.
+        quiet: no per-evaluation lines.
+    """
+
+    def __init__(self, config: SACConfig, out: str | Path, quiet: bool = False) -> None:
+        if config.total_steps < 1 or config.eval_every < 1:
+            raise ValueError(f"need total_steps >= 1 and eval_every >= 1, got {config}")
+        self.config = config
+        self.quiet = quiet
+        kw: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
+        self.env = gym.make(config.env, **kw)
+        self.eval_env = gym.make(config.env, **kw)
+        space = self.env.action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise ValueError(f"SAC needs a continuous (Box) action space, got {space}")
+        assert self.env.observation_space.shape is not None
+        self.obs_dim, self.act_dim = int(self.env.observation_space.shape[0]), int(space.shape[0])
+        self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
+        self.learner = SACLearner(self.obs_dim, self.act_dim, config, config.seed)
+        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, capacity=config.buffer_size, seed=config.seed)
+        self.rng = np.random.default_rng(config.seed + 17)
+        self.run = RunDir(out)
+        self.ckpt_dir = self.run.path / "checkpoint"
+        self.steps = 0
+        self.episodes = 0
+        self.evals: list[tuple[int, float]] = []
+        self.wall_s = 0.0
+        self._obs: np.ndarray | None = None
+        self._stop: int | None = None
+
+    def scale(self, a: np.ndarray) -> np.ndarray:
+        """``[-1, 1]`` to the env's bounds."""
+        return (self.low + (np.asarray(a, dtype=np.float64) + 1.0) * 0.5 * (self.high - self.low)).astype(
+            np.float32
+        )
+
+    def save_checkpoint(self) -> None:
+        """Everything needed to continue, atomically (temp folder, then rename)."""
+        tmp = self.run.path / "checkpoint.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        self.buffer.save(tmp / "buffer.npz")
+        torch.save(
+            dict(
+                config=dataclasses.asdict(self.config),
+                learner=self.learner.state_dict(),
+                rng=self.rng.bit_generator.state,
+                steps=self.steps,
+                episodes=self.episodes,
+                evals=self.evals,
+                wall_s=self.wall_s,
+                obs=self._obs,
+                env_rng=self.env.unwrapped.np_random.bit_generator.state,
+                env_state=_env_state(self.env),
+            ),
+            tmp / "state.pt",
+        )
+        shutil.rmtree(self.ckpt_dir, ignore_errors=True)
+        os.replace(tmp, self.ckpt_dir)
+
+    def load_checkpoint(self) -> bool:
+        """Restore the last checkpoint; False if none.
+
+        Raises:
+            ValueError: when the checkpoint was written with other settings.
+        """
+        if not (self.ckpt_dir / "state.pt").exists():
+            return False
+        state = torch.load(self.ckpt_dir / "state.pt", weights_only=False)
+        free = ("total_steps", "device")
+        saved = {k: v for k, v in state["config"].items() if k not in free}
+        mine = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in free}
+        if saved != mine:
+            raise ValueError(
+                f"--resume with changed settings: {sorted(k for k in saved if saved[k] != mine[k])}"
+            )
+        self.buffer = ReplayBuffer.load(self.ckpt_dir / "buffer.npz")
+        self.learner.load_state_dict(state["learner"])
+        self.rng.bit_generator.state = state["rng"]
+        self.steps, self.episodes = state["steps"], state["episodes"]
+        self.evals, self.wall_s = list(state["evals"]), state["wall_s"]
+        if state["obs"] is not None:
+            self.env.reset(seed=self.config.seed)  # then put the episode back where it was
+            self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+            _set_env_state(self.env, state["env_state"])
+            self._obs = state["obs"]
+        return True
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self._stop = signum
+
+    def train(self, resume: bool = False) -> dict[str, Any]:
+        """Run (or continue) to ``total_steps``; returns the summary."""
+        cfg = self.config
+        if resume:
+            if not self.load_checkpoint():
+                raise ValueError(f"--resume: no checkpoint in {self.run.path}")
+        elif self.ckpt_dir.exists():
+            raise ValueError(f"{self.run.path} already holds a run; pass --resume or another --out")
+        self.run.write_config(dataclasses.asdict(cfg))
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        t0 = time.perf_counter() - self.wall_s
+        try:
+            if self._obs is None:
+                self._obs, _ = self.env.reset(seed=cfg.seed)
+            while self.steps < cfg.total_steps:
+                if self._stop is not None:
+                    self.wall_s = time.perf_counter() - t0
+                    self.save_checkpoint()
+                    raise KeyboardInterrupt(f"signal {self._stop}")
+                self._step()
+                if self.steps % cfg.eval_every == 0:
+                    self.wall_s = time.perf_counter() - t0
+                    self._evaluate()
+                    self.save_checkpoint()
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+        self.wall_s = time.perf_counter() - t0
+        return self._finish()
+
+    def _step(self) -> None:
+        cfg = self.config
+        assert self._obs is not None
+        if self.steps < cfg.learning_starts:
+            a = self.rng.uniform(-1.0, 1.0, self.act_dim)
+        else:
+            a = self.learner.act(self._obs)
+        nxt, reward, terminated, truncated, _ = self.env.step(self.scale(a))
+        self.buffer.add(self._obs, a, nxt, float(reward), bool(terminated), bool(truncated))
+        self.steps += 1
+        if terminated or truncated:
+            self.episodes += 1
+            self._obs, _ = self.env.reset()
+        else:
+            self._obs = nxt
+        if self.steps >= cfg.learning_starts:
+            for _ in range(cfg.gradient_steps):
+                self.learner.update(self.buffer.sample(cfg.batch_size))
+
+    def _evaluate(self) -> None:
+        cfg = self.config
+        ret = evaluate(
+            self.eval_env,
+            lambda o: self.learner.act(o, deterministic=True),
+            cfg.eval_episodes,
+            10_000 + cfg.seed * 100,
+            self.scale,
+        )
+        self.evals.append((self.steps, ret))
+        elapsed = self.wall_s
+        row = dict(
+            env_steps=self.steps,
+            eval_return=ret,
+            episodes=self.episodes,
+            alpha=self.learner.alpha,
+            wall_s=elapsed,
+        )
+        self.run.append_progress(row, step=self.steps)
+        if not self.quiet:
+            print(
+                f"step {self.steps}: eval return {ret:.1f}, alpha {self.learner.alpha:.3f}, {elapsed:.0f} s",
+                flush=True,
+            )
+
+    def _finish(self) -> dict[str, Any]:
+        from mbplan.plotting import plot_eval_curve
+
+        steps = [s for s, _ in self.evals]
+        rets = [r for _, r in self.evals]
+        if self.evals:
+            plot_eval_curve(
+                {"SAC": (steps, rets)},
+                self.run.path / "learning_curve.png",
+                title=f"SAC on {self.config.env}",
+            )
+        summary = dict(
+            final_return=rets[-1] if rets else math.nan,
+            best_return=max(rets) if rets else math.nan,
+            eval_steps=steps,
+            eval_returns=rets,
+            env_steps=self.steps,
+            episodes=self.episodes,
+            wall_s=self.wall_s,
+            s_per_env_step=self.wall_s / max(1, self.steps),
+        )
+        self.run.write_summary(summary)
+        return summary
+
+
+def _env_state(env: gym.Env) -> Any:
+    """The physical state of a Gymnasium env mid-episode, where it can be read."""
+    raw: Any = env.unwrapped
+    if hasattr(raw, "data") and hasattr(raw, "model"):  # MuJoCo
+        return ("mujoco", raw.data.qpos.copy(), raw.data.qvel.copy(), _elapsed(env))
+    if hasattr(raw, "state"):
+        return ("state", np.array(raw.state, dtype=np.float64), _elapsed(env))
+    return None
+
+
+def _elapsed(env: gym.Env) -> int:
+    e: Any = env
+    while e is not None:
+        if hasattr(e, "_elapsed_steps"):
+            return int(e._elapsed_steps or 0)
+        e = getattr(e, "env", None)
+    return 0
+
+
+def _set_env_state(env: gym.Env, state: Any) -> None:
+    if state is None:
+        return
+    raw: Any = env.unwrapped
+    e: Any = env
+    elapsed = state[-1]
+    if state[0] == "mujoco":
+        raw.set_state(state[1], state[2])
+    elif callable(getattr(raw, "set_state", None)):  # mbplan's own envs
+        raw.set_state(state[1])
+    else:  # Gymnasium's classic-control envs keep a plain attribute
+        raw.state = state[1].copy()
+    while e is not None:
+        if hasattr(e, "_elapsed_steps"):
+            e._elapsed_steps = elapsed
+            break
+        e = getattr(e, "env", None)

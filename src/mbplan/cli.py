@@ -5,6 +5,7 @@ MuJoCo simulator itself as the model.
 ``mbplan demo``: the lecture's widgets and labs as pictures.
 ``mbplan train pets``: PETS, learning a probabilistic ensemble and planning through it.
 ``mbplan train pilco``: PILCO, a GP model and an analytically optimised policy.
+``mbplan train sac``: soft actor-critic, model-free, with Stable-Baselines3's defaults.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -137,6 +139,20 @@ def _add_train_parser(sub: Any) -> None:
     pilco.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     pilco.add_argument("--quiet", action="store_true")
 
+    sac = algos.add_parser("sac", help="soft actor-critic (model-free baseline)")
+    sac.add_argument("--env", required=True, help="any Gymnasium id with a Box action space")
+    sac.add_argument("--steps", type=int, default=20_000, help="env steps in all")
+    sac.add_argument("--seed", type=int, default=0)
+    sac.add_argument("--learning-starts", type=int, default=100)
+    sac.add_argument("--gradient-steps", type=int, default=1, help="updates per env step")
+    sac.add_argument("--eval-every", type=int, default=1000)
+    sac.add_argument("--eval-episodes", type=int, default=5)
+    sac.add_argument("--max-steps", type=int, help="episode length (the env's limit)")
+    sac.add_argument("--device", default="cpu")
+    sac.add_argument("--out", type=Path, default=Path("runs/sac"))
+    sac.add_argument("--resume", action="store_true")
+    sac.add_argument("--quiet", action="store_true")
+
 
 def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
     """Run ``mbplan train pets``; returns the summary."""
@@ -202,6 +218,35 @@ def run_train_pilco(args: argparse.Namespace) -> dict[str, Any]:
     if not args.quiet:
         result = f"solved at trial {summary['trials_to_solve']}" if summary["solved"] else "not solved"
         print(f"{result}; {summary['experience_s']:.1f} s of experience; results in {args.out}")
+    return summary
+
+
+def run_train_sac(args: argparse.Namespace) -> dict[str, Any]:
+    """Run ``mbplan train sac``; returns the summary."""
+    from mbplan.agents import SAC, SACConfig
+
+    _check_device(args.device)
+    config = SACConfig(
+        env=args.env,
+        total_steps=args.steps,
+        seed=args.seed,
+        learning_starts=args.learning_starts,
+        gradient_steps=args.gradient_steps,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        max_steps=args.max_steps,
+        device=args.device,
+    )
+    try:
+        summary = SAC(config, args.out, quiet=args.quiet).train(resume=args.resume)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+    except gym.error.Error as err:
+        raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    if not args.quiet:
+        print(f"final evaluation return {summary['final_return']:.1f}; results in {args.out}")
     return summary
 
 
@@ -390,6 +435,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_train_pets(args)
     elif args.command == "train" and args.algo == "pilco":
         run_train_pilco(args)
+    elif args.command == "train" and args.algo == "sac":
+        run_train_sac(args)
     return 0
 
 

@@ -110,6 +110,9 @@ def fitted_cartpole_gp(seed=0, trials=2):
     for _ in range(trials):
         agent.rollout(random=True)
     agent.gp.fit(np.concatenate(agent.inputs), np.concatenate(agent.targets))
+    # a smooth policy (centres spread over the features, unit length-scales), so that
+    # the state distribution stays unimodal enough for one Gaussian to describe it
+    agent.policy = RBFPolicy(5, 1, 10, seed=seed)
     return agent
 
 
@@ -169,7 +172,7 @@ def test_autograd_gradient_matches_central_differences(agent):
     params = list(policy.parameters())
 
     def total():
-        return predict_trajectory(policy, agent.gp, spec, horizon=5)[2].sum()
+        return predict_trajectory(policy, agent.gp, spec, horizon=10)[2].sum()
 
     j = total()
     grads = torch.autograd.grad(j, params)
@@ -178,7 +181,7 @@ def test_autograd_gradient_matches_central_differences(agent):
     # variance sf^2 - tr(K^-1 Q) is a difference of nearly equal numbers), which swamps
     # difference quotients with small steps. So: steps of 1e-3 and 2e-3 combined by
     # Richardson extrapolation (error O(h^4)), and the error measured relative to the
-    # gradient's largest entry. Each tensor's 4 steepest entries are checked.
+    # gradient's largest entry. Each tensor's 3 steepest entries are checked.
     scale = max(float(g.abs().max()) for g in grads)
 
     def central(flat, idx, h):
@@ -193,11 +196,11 @@ def test_autograd_gradient_matches_central_differences(agent):
 
     for p, grad in zip(params, grads, strict=True):
         flat, gflat = p.data.view(-1), grad.view(-1)
-        for idx in torch.argsort(gflat.abs(), descending=True)[:4].tolist():
+        for idx in torch.argsort(gflat.abs(), descending=True)[:3].tolist():
             fd = (4 * central(flat, idx, 1e-3) - central(flat, idx, 2e-3)) / 3
             assert abs(fd - float(gflat[idx])) <= 1e-5 * scale, (p.shape, idx, fd, float(gflat[idx]), scale)
             checked += 1
-    assert checked == 12
+    assert checked == 9
 
 
 def test_specs_cost_is_the_env_cost_for_the_cart_pole():

@@ -2,5 +2,6 @@
 
 from mbplan.agents.pets import PETS, PETSConfig
 from mbplan.agents.pilco import PILCO, PILCOConfig
+from mbplan.agents.sac import SAC, SACConfig, SACLearner
 
-__all__ = ["PETS", "PILCO", "PETSConfig", "PILCOConfig"]
+__all__ = ["PETS", "PILCO", "SAC", "PETSConfig", "PILCOConfig", "SACConfig", "SACLearner"]

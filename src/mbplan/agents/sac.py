@@ -221,10 +221,10 @@ class SACLearner:
                 pt.mul_(1 - self.tau).add_(p, alpha=self.tau)
         self.updates += 1
         return dict(
-            critic_loss=float(critic_loss),
-            actor_loss=float(actor_loss),
-            alpha=float(alpha),
-            entropy=-float(log_pi.mean()),
+            critic_loss=critic_loss.item(),
+            actor_loss=actor_loss.item(),
+            alpha=alpha.item(),
+            entropy=-log_pi.detach().mean().item(),
         )
 
     def state_dict(self) -> dict[str, Any]:

@@ -175,7 +175,7 @@ class SACLearner:
     @property
     def alpha(self) -> float:
         """The current entropy temperature."""
-        return float(self.log_alpha.exp())
+        return float(self.log_alpha.detach().exp())
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """``(nu,)`` action in ``[-1, 1]`` for one observation."""

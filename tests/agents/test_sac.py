@@ -12,7 +12,9 @@ from mbplan.agents.sac import SquashedGaussianActor
 from mbplan.buffer import ReplayBuffer
 from mbplan.cli import main
 
-SMALL = dict(total_steps=300, learning_starts=100, batch_size=32, hidden=(32, 32), eval_every=150, eval_episodes=1)
+SMALL = dict(
+    total_steps=300, learning_starts=100, batch_size=32, hidden=(32, 32), eval_every=150, eval_episodes=1
+)
 
 
 def test_squashed_log_prob_matches_the_change_of_variables():
@@ -76,4 +78,6 @@ def test_cli(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["env_steps"] == 120 and math.isfinite(summary["final_return"])
     with pytest.raises(SystemExit, match="Box"):
-        main(["train", "sac", "--env", "CartPole-v1", "--steps", "10", "--out", str(tmp_path / "x"), "--quiet"])
+        main(
+            ["train", "sac", "--env", "CartPole-v1", "--steps", "10", "--out", str(tmp_path / "x"), "--quiet"]
+        )

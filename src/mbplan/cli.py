@@ -14,7 +14,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -192,6 +192,17 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
     return summary
 
 
+def _train(make_agent: Callable[[], Any], resume: bool) -> dict[str, Any]:
+    """Build an agent and train it; bad settings exit with their message, Ctrl-C with 130."""
+    try:
+        summary: dict[str, Any] = make_agent().train(resume=resume)
+    except (ValueError, ImportError, gym.error.Error) as err:
+        raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    return summary
+
+
 def run_train_pilco(args: argparse.Namespace) -> dict[str, Any]:
     """Run ``mbplan train pilco``; returns the summary."""
     from mbplan.agents import PILCO, PILCOConfig
@@ -209,12 +220,7 @@ def run_train_pilco(args: argparse.Namespace) -> dict[str, Any]:
         num_inducing=args.num_inducing,
         stop_when_solved=args.stop_when_solved,
     )
-    try:
-        summary = PILCO(config, args.out, quiet=args.quiet).train(resume=args.resume)
-    except ValueError as err:
-        raise SystemExit(f"error: {err}") from None
-    except KeyboardInterrupt:
-        raise SystemExit(130) from None
+    summary = _train(lambda: PILCO(config, args.out, quiet=args.quiet), args.resume)
     if not args.quiet:
         result = f"solved at trial {summary['trials_to_solve']}" if summary["solved"] else "not solved"
         print(f"{result}; {summary['experience_s']:.1f} s of experience; results in {args.out}")
@@ -237,14 +243,7 @@ def run_train_sac(args: argparse.Namespace) -> dict[str, Any]:
         max_steps=args.max_steps,
         device=args.device,
     )
-    try:
-        summary = SAC(config, args.out, quiet=args.quiet).train(resume=args.resume)
-    except ValueError as err:
-        raise SystemExit(f"error: {err}") from None
-    except gym.error.Error as err:
-        raise SystemExit(f"error: {err}") from None
-    except KeyboardInterrupt:
-        raise SystemExit(130) from None
+    summary = _train(lambda: SAC(config, args.out, quiet=args.quiet), args.resume)
     if not args.quiet:
         print(f"final evaluation return {summary['final_return']:.1f}; results in {args.out}")
     return summary

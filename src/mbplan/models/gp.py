@@ -293,10 +293,7 @@ class GaussianProcess:
             loss.backward()
             return loss
 
-        try:
-            opt.step(closure)
-        except GPError:
-            raise
+        opt.step(closure)
         with torch.no_grad():
             log_ell, log_sf, log_sn = (p.detach() for p in params)
             if not all(torch.isfinite(p).all() for p in (log_ell, log_sf, log_sn)):
@@ -329,8 +326,6 @@ class GaussianProcess:
         # FITC: Lambda = diag(K_ff - Q_ff) + sn^2, Q_M = K_uu + K_uf Lambda^-1 K_fu,
         # mean k_u^T Q_M^-1 K_uf Lambda^-1 y, latent var sf^2 - k_u^T (K_uu^-1 - Q_M^-1) k_u.
         xu = x[torch.randperm(n, generator=gen)[: self.num_inducing]]
-        m = xu.shape[0]
-        eye = torch.eye(m, dtype=x.dtype)
         kuu = se_kernel(xu, xu, ell, sf2)
         chol_uu = _cholesky(kuu, "inducing-point kernel", max(self.jitter, 1e-10), self.max_jitter)
         kuf = se_kernel(xu, x, ell, sf2)  # (E, M, n)
@@ -342,7 +337,6 @@ class GaussianProcess:
         self.support = xu
         self.beta = torch.cholesky_solve((kuf / lam.unsqueeze(-2)) @ y.T.unsqueeze(-1), chol_qm).squeeze(-1)
         self.ik = torch.cholesky_inverse(chol_uu) - torch.cholesky_inverse(chol_qm)
-        del eye
 
     def predict(self, x: Any) -> tuple[Tensor, Tensor]:
         """Posterior mean and latent variance at deterministic inputs.

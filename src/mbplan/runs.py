@@ -12,6 +12,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +57,40 @@ class RunDir:
                     "TensorBoard logging needs the tensorboard package: pip install 'mbplan[tensorboard]'"
                 ) from err
             self._writer = SummaryWriter(log_dir=str(self.path / "tensorboard"))
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        """``DIR/checkpoint``, the last complete checkpoint."""
+        return self.path / "checkpoint"
+
+    def fresh_checkpoint_dir(self) -> Path:
+        """An empty ``DIR/checkpoint.tmp`` to write the next checkpoint into."""
+        tmp = self.path / "checkpoint.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        return tmp
+
+    def commit_checkpoint(self, tmp: Path) -> Path:
+        """Make the fully written ``tmp`` the checkpoint, so that one always exists.
+
+        The old checkpoint is renamed aside before ``tmp`` takes its name, and removed
+        only after; a kill between the two renames leaves ``checkpoint.old``, which
+        :meth:`last_checkpoint` falls back to.
+        """
+        old = self.path / "checkpoint.old"
+        if self.checkpoint_dir.exists():
+            os.replace(self.checkpoint_dir, old)
+        os.replace(tmp, self.checkpoint_dir)
+        if old.exists():
+            shutil.rmtree(old)
+        return self.checkpoint_dir
+
+    def last_checkpoint(self, marker: str = "state.pt") -> Path | None:
+        """The folder of the last complete checkpoint (holding ``marker``), or None."""
+        for path in (self.checkpoint_dir, self.path / "checkpoint.old"):  # .old: killed between renames
+            if (path / marker).exists():
+                return path
+        return None
 
     def write_json(self, name: str, data: dict[str, Any]) -> Path:
         """Write ``data`` as pretty JSON to ``name`` in the folder."""

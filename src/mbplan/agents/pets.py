@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import shutil
 import signal
 import time
 from dataclasses import dataclass
@@ -138,7 +136,7 @@ class PETS:
         assert obs_space.shape is not None and act_space.shape is not None
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
         self.run = RunDir(out, tensorboard=config.tensorboard)
-        self.ckpt_dir = self.run.path / "checkpoint"
+        self.ckpt_dir = self.run.checkpoint_dir
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, seed=config.seed)
         ensemble = ProbabilisticEnsemble(
             self.task.feature_dim(self.obs_dim) + self.act_dim,
@@ -184,10 +182,7 @@ class PETS:
     # ------------------------------------------------------------ checkpoints
     def save_checkpoint(self) -> Path:
         """Write everything needed to continue, atomically (a temp folder, then rename)."""
-        tmp = self.run.path / "checkpoint.tmp"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
+        tmp = self.run.fresh_checkpoint_dir()
         self.buffer.save(tmp / "buffer.npz")
         state = {
             "ensemble": self.ensemble.checkpoint(),
@@ -202,20 +197,12 @@ class PETS:
             "config": dataclasses.asdict(self.config),
         }
         torch.save(state, tmp / "state.pt")
-        old = self.run.path / "checkpoint.old"
-        if self.ckpt_dir.exists():
-            os.replace(self.ckpt_dir, old)
-        os.replace(tmp, self.ckpt_dir)
-        if old.exists():
-            shutil.rmtree(old)
-        return self.ckpt_dir
+        return self.run.commit_checkpoint(tmp)
 
     def load_checkpoint(self) -> bool:
         """Restore the last checkpoint if there is one; returns whether one was found."""
-        path = self.ckpt_dir
-        if not (path / "state.pt").exists() and (self.run.path / "checkpoint.old" / "state.pt").exists():
-            path = self.run.path / "checkpoint.old"  # killed between the two renames
-        if not (path / "state.pt").exists():
+        path = self.run.last_checkpoint()
+        if path is None:
             return False
         state = torch.load(path / "state.pt", weights_only=False)
         free = ("episodes", "device", "tensorboard")  # may change on resume

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import shutil
 import signal
 import time
 from dataclasses import dataclass
@@ -295,7 +293,7 @@ class SAC:
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, capacity=config.buffer_size, seed=config.seed)
         self.rng = np.random.default_rng(config.seed + 17)
         self.run = RunDir(out)
-        self.ckpt_dir = self.run.path / "checkpoint"
+        self.ckpt_dir = self.run.checkpoint_dir
         self.steps = 0
         self.episodes = 0
         self.evals: list[tuple[int, float]] = []
@@ -311,9 +309,7 @@ class SAC:
 
     def save_checkpoint(self) -> None:
         """Everything needed to continue, atomically (temp folder, then rename)."""
-        tmp = self.run.path / "checkpoint.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
+        tmp = self.run.fresh_checkpoint_dir()
         self.buffer.save(tmp / "buffer.npz")
         torch.save(
             dict(
@@ -330,8 +326,7 @@ class SAC:
             ),
             tmp / "state.pt",
         )
-        shutil.rmtree(self.ckpt_dir, ignore_errors=True)
-        os.replace(tmp, self.ckpt_dir)
+        self.run.commit_checkpoint(tmp)
 
     def load_checkpoint(self) -> bool:
         """Restore the last checkpoint; False if none.
@@ -339,9 +334,10 @@ class SAC:
         Raises:
             ValueError: when the checkpoint was written with other settings.
         """
-        if not (self.ckpt_dir / "state.pt").exists():
+        path = self.run.last_checkpoint()
+        if path is None:
             return False
-        state = torch.load(self.ckpt_dir / "state.pt", weights_only=False)
+        state = torch.load(path / "state.pt", weights_only=False)
         free = ("total_steps", "device")
         saved = {k: v for k, v in state["config"].items() if k not in free}
         mine = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in free}
@@ -349,7 +345,7 @@ class SAC:
             raise ValueError(
                 f"--resume with changed settings: {sorted(k for k in saved if saved[k] != mine[k])}"
             )
-        self.buffer = ReplayBuffer.load(self.ckpt_dir / "buffer.npz")
+        self.buffer = ReplayBuffer.load(path / "buffer.npz")
         self.learner.load_state_dict(state["learner"])
         self.rng.bit_generator.state = state["rng"]
         self.steps, self.episodes = state["steps"], state["episodes"]
@@ -473,20 +469,18 @@ def _env_state(env: gym.Env) -> Any:
     return None
 
 
-def _elapsed(env: gym.Env) -> int:
-    e: Any = env
-    while e is not None:
-        if hasattr(e, "_elapsed_steps"):
-            return int(e._elapsed_steps or 0)
-        e = getattr(e, "env", None)
-    return 0
+def _elapsed(env: gym.Env) -> int | None:
+    """Steps the ``TimeLimit`` wrapper has counted this episode (None without one)."""
+    try:
+        return int(env.get_wrapper_attr("_elapsed_steps") or 0)
+    except AttributeError:
+        return None
 
 
 def _set_env_state(env: gym.Env, state: Any) -> None:
     if state is None:
         return
     raw: Any = env.unwrapped
-    e: Any = env
     elapsed = state[-1]
     if state[0] == "mujoco":
         raw.set_state(state[1], state[2])
@@ -494,8 +488,5 @@ def _set_env_state(env: gym.Env, state: Any) -> None:
         raw.set_state(state[1])
     else:  # Gymnasium's classic-control envs keep a plain attribute
         raw.state = state[1].copy()
-    while e is not None:
-        if hasattr(e, "_elapsed_steps"):
-            e._elapsed_steps = elapsed
-            break
-        e = getattr(e, "env", None)
+    if elapsed is not None:
+        env.set_wrapper_attr("_elapsed_steps", elapsed)

@@ -159,7 +159,8 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
     from mbplan.agents import PETS, PETSConfig
 
     _check_device(args.device)
-    try:
+
+    def make_agent() -> Any:
         config = PETSConfig.for_env(
             args.env,
             episodes=args.episodes,
@@ -180,12 +181,9 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
             device=args.device,
             tensorboard=args.tensorboard,
         )
-        agent = PETS(config, args.out, quiet=args.quiet)
-        summary = agent.train(resume=args.resume)
-    except (ValueError, ImportError) as err:
-        raise SystemExit(f"error: {err}") from None
-    except KeyboardInterrupt:
-        raise SystemExit(130) from None
+        return PETS(config, args.out, quiet=args.quiet)
+
+    summary = _train(make_agent, args.resume)
     if not args.quiet:
         final, best = summary["final_return"], summary["best_return"]
         print(f"final return {final:.1f}, best {best:.1f}; results in {args.out}")

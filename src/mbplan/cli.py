@@ -6,6 +6,7 @@ MuJoCo simulator itself as the model.
 ``mbplan train pets``: PETS, learning a probabilistic ensemble and planning through it.
 ``mbplan train pilco``: PILCO, a GP model and an analytically optimised policy.
 ``mbplan train sac``: soft actor-critic, model-free, with Stable-Baselines3's defaults.
+``mbplan train mbpo``: MBPO, SAC trained on short branched rollouts of an ensemble.
 """
 
 from __future__ import annotations
@@ -153,6 +154,31 @@ def _add_train_parser(sub: Any) -> None:
     sac.add_argument("--resume", action="store_true")
     sac.add_argument("--quiet", action="store_true")
 
+    mbpo = algos.add_parser("mbpo", help="SAC on short branched rollouts of a probabilistic ensemble")
+    mbpo.add_argument(
+        "--env", required=True, help="Pendulum-v1, InvertedPendulum-v5, Hopper-v5, HalfCheetah-v5"
+    )
+    mbpo.add_argument("--steps", type=int, help="env steps in all (per-env default)")
+    mbpo.add_argument("--seed", type=int, default=0)
+    mbpo.add_argument("--learning-starts", type=int, help="random steps before the first model")
+    mbpo.add_argument(
+        "--gradient-steps", type=int, help="G, SAC updates per env step (20; InvertedPendulum 10)"
+    )
+    mbpo.add_argument("--real-ratio", type=float, help="share of real data in each SAC batch (0.05)")
+    mbpo.add_argument("--model-train-freq", type=int, help="env steps between refits and rollouts (250)")
+    mbpo.add_argument("--rollout-batch-size", type=int, help="branches per refit (100000)")
+    mbpo.add_argument("--rollout-schedule", type=int, nargs=4, metavar=("EPOCH_A", "EPOCH_B", "K_A", "K_B"),
+                      help="k = K_A until EPOCH_A, K_B from EPOCH_B, linear between")  # fmt: skip
+    mbpo.add_argument("--retain-epochs", type=int, help="epochs of rollouts the model buffer keeps (1)")
+    mbpo.add_argument("--ensemble-size", type=int, help="members (7)")
+    mbpo.add_argument("--num-elites", type=int, help="members used in rollouts (5)")
+    mbpo.add_argument("--eval-every", type=int, help="env steps between evaluations")
+    mbpo.add_argument("--eval-episodes", type=int, default=5)
+    mbpo.add_argument("--device", default="cpu")
+    mbpo.add_argument("--out", type=Path, default=Path("runs/mbpo"))
+    mbpo.add_argument("--resume", action="store_true")
+    mbpo.add_argument("--quiet", action="store_true")
+
 
 def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
     """Run ``mbplan train pets``; returns the summary."""
@@ -244,6 +270,40 @@ def run_train_sac(args: argparse.Namespace) -> dict[str, Any]:
     summary = _train(lambda: SAC(config, args.out, quiet=args.quiet), args.resume)
     if not args.quiet:
         print(f"final evaluation return {summary['final_return']:.1f}; results in {args.out}")
+    return summary
+
+
+def run_train_mbpo(args: argparse.Namespace) -> dict[str, Any]:
+    """Run ``mbplan train mbpo``; returns the summary."""
+    from mbplan.agents import MBPO, MBPOConfig
+
+    _check_device(args.device)
+
+    def make_agent() -> Any:
+        config = MBPOConfig.for_env(
+            args.env,
+            total_steps=args.steps,
+            seed=args.seed,
+            learning_starts=args.learning_starts,
+            gradient_steps=args.gradient_steps,
+            real_ratio=args.real_ratio,
+            model_train_freq=args.model_train_freq,
+            rollout_batch_size=args.rollout_batch_size,
+            rollout_schedule=args.rollout_schedule,
+            retain_epochs=args.retain_epochs,
+            ensemble_size=args.ensemble_size,
+            num_elites=args.num_elites,
+            eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes,
+            device=args.device,
+        )
+        return MBPO(config, args.out, quiet=args.quiet)
+
+    summary = _train(make_agent, args.resume)
+    if not args.quiet:
+        per_step = summary["s_per_env_step"]
+        print(f"final evaluation return {summary['final_return']:.1f}, {per_step:.3f} s per env step; "
+              f"results in {args.out}")  # fmt: skip
     return summary
 
 
@@ -434,6 +494,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_train_pilco(args)
     elif args.command == "train" and args.algo == "sac":
         run_train_sac(args)
+    elif args.command == "train" and args.algo == "mbpo":
+        run_train_mbpo(args)
     return 0
 
 

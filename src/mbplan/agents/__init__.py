@@ -1,7 +1,18 @@
 """Learning loops: collect data, fit models, improve the controller."""
 
+from mbplan.agents.mbpo import MBPO, MBPOConfig
 from mbplan.agents.pets import PETS, PETSConfig
 from mbplan.agents.pilco import PILCO, PILCOConfig
 from mbplan.agents.sac import SAC, SACConfig, SACLearner
 
-__all__ = ["PETS", "PILCO", "SAC", "PETSConfig", "PILCOConfig", "SACConfig", "SACLearner"]
+__all__ = [
+    "MBPO",
+    "PETS",
+    "PILCO",
+    "SAC",
+    "MBPOConfig",
+    "PETSConfig",
+    "PILCOConfig",
+    "SACConfig",
+    "SACLearner",
+]

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from tqdm import tqdm
 
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.runs import RunDir
@@ -208,11 +209,13 @@ class SACLearner:
         critic_loss.backward()
         self.critic_opt.step()
 
+        self.critic.requires_grad_(False)  # the actor's loss needs dQ/da, not the critics' weight grads
         q1_pi, q2_pi = self.critic(obs, pi)
         actor_loss = (alpha * log_pi - torch.min(q1_pi, q2_pi)).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
+        self.critic.requires_grad_(True)
 
         with torch.no_grad():
             for p, pt in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
@@ -275,6 +278,8 @@ class SAC:
         quiet: no per-evaluation lines.
     """
 
+    name = "SAC"
+
     def __init__(self, config: SACConfig, out: str | Path, quiet: bool = False) -> None:
         if config.total_steps < 1 or config.eval_every < 1:
             raise ValueError(f"need total_steps >= 1 and eval_every >= 1, got {config}")
@@ -323,10 +328,18 @@ class SAC:
                 obs=self._obs,
                 env_rng=self.env.unwrapped.np_random.bit_generator.state,
                 env_state=_env_state(self.env),
+                **self._extra_state(tmp),
             ),
             tmp / "state.pt",
         )
         self.run.commit_checkpoint(tmp)
+
+    def _extra_state(self, folder: Path) -> dict[str, Any]:
+        """What a subclass adds to the checkpoint (it may also write files into ``folder``)."""
+        return {}
+
+    def _restore_extra(self, folder: Path, state: dict[str, Any]) -> None:
+        """Restore what :meth:`_extra_state` saved."""
 
     def load_checkpoint(self) -> bool:
         """Restore the last checkpoint; False if none.
@@ -350,6 +363,7 @@ class SAC:
         self.rng.bit_generator.state = state["rng"]
         self.steps, self.episodes = state["steps"], state["episodes"]
         self.evals, self.wall_s = list(state["evals"]), state["wall_s"]
+        self._restore_extra(path, state)
         if state["obs"] is not None:
             self.env.reset(seed=self.config.seed)  # then put the episode back where it was
             self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
@@ -371,6 +385,7 @@ class SAC:
         self.run.write_config(dataclasses.asdict(cfg))
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         t0 = time.perf_counter() - self.wall_s
+        bar = tqdm(total=cfg.total_steps, initial=self.steps, unit="step", disable=self.quiet, leave=False)
         try:
             if self._obs is None:
                 self._obs, _ = self.env.reset(seed=cfg.seed)
@@ -380,11 +395,13 @@ class SAC:
                     self.save_checkpoint()
                     raise KeyboardInterrupt(f"signal {self._stop}")
                 self._step()
+                bar.update(1)
                 if self.steps % cfg.eval_every == 0:
                     self.wall_s = time.perf_counter() - t0
                     self._evaluate()
                     self.save_checkpoint()
         finally:
+            bar.close()
             for s, h in handlers.items():
                 signal.signal(s, h)
         self.wall_s = time.perf_counter() - t0
@@ -406,8 +423,12 @@ class SAC:
         else:
             self._obs = nxt
         if self.steps >= cfg.learning_starts:
-            for _ in range(cfg.gradient_steps):
-                self.learner.update(self.buffer.sample(cfg.batch_size))
+            self._learn()
+
+    def _learn(self) -> None:
+        """The updates after one env step: ``gradient_steps`` on replay batches."""
+        for _ in range(self.config.gradient_steps):
+            self.learner.update(self.buffer.sample(self.config.batch_size))
 
     def _evaluate(self) -> None:
         cfg = self.config
@@ -426,13 +447,17 @@ class SAC:
             episodes=self.episodes,
             alpha=self.learner.alpha,
             wall_s=elapsed,
+            **self._progress_extra(),
         )
         self.run.append_progress(row, step=self.steps)
         if not self.quiet:
-            print(
-                f"step {self.steps}: eval return {ret:.1f}, alpha {self.learner.alpha:.3f}, {elapsed:.0f} s",
-                flush=True,
+            tqdm.write(
+                f"step {self.steps}: eval return {ret:.1f}, alpha {self.learner.alpha:.3f}, {elapsed:.0f} s"
             )
+
+    def _progress_extra(self) -> dict[str, Any]:
+        """Columns a subclass adds to each ``progress.csv`` row."""
+        return {}
 
     def _finish(self) -> dict[str, Any]:
         from mbplan.plotting import plot_eval_curve
@@ -441,9 +466,9 @@ class SAC:
         rets = [r for _, r in self.evals]
         if self.evals:
             plot_eval_curve(
-                {"SAC": (steps, rets)},
+                {self.name: (steps, rets)},
                 self.run.path / "learning_curve.png",
-                title=f"SAC on {self.config.env}",
+                title=f"{self.name} on {self.config.env}",
             )
         summary = dict(
             final_return=rets[-1] if rets else math.nan,
@@ -454,6 +479,7 @@ class SAC:
             episodes=self.episodes,
             wall_s=self.wall_s,
             s_per_env_step=self.wall_s / max(1, self.steps),
+            **self._progress_extra(),
         )
         self.run.write_summary(summary)
         return summary

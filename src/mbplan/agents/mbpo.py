@@ -1,0 +1,315 @@
+"""MBPO: model-based policy optimisation (Janner et al. 2019).
+
+SAC learns mostly from short imagined rollouts that branch off real states, so each
+real step can pay for many policy updates without the long-horizon compounding error
+of a learned model. The loop, per real env step once ``learning_starts`` random steps
+have been taken:
+
+1. every ``model_train_freq`` steps: refit the probabilistic ensemble on *all* real
+   transitions (holdout early stopping, elites; the previous weights and Adam state
+   continue), set the rollout length ``k`` from the linear schedule, and roll
+   ``rollout_batch_size`` states drawn from the real buffer ``k`` steps forward under
+   the current policy. Each branch steps through one elite member chosen at random per
+   state and a sample of that member's Gaussian; the task's reward is computed from the
+   predicted transition and its termination function ends branches inside the model.
+   The model transitions go into a model buffer holding ``retain_epochs`` epochs of
+   rollouts;
+2. take one env step with the current (stochastic) policy, into the real buffer;
+3. ``gradient_steps`` SAC updates (``G``), each on a batch of which ``real_ratio``
+   comes from the real buffer and the rest from the model buffer.
+
+Rewards inside the model come from the task's torch reward (``-cost``), exact from
+observations for Pendulum, InvertedPendulum and Reacher, approximated for HalfCheetah
+and Hopper, whose observations omit the x position (README: the trapezoid of the
+observed x-velocities).
+
+Everything the SAC agent checkpoints is checkpointed here too, plus the ensemble
+(weights, normalisers, elites, Adam state), the model buffer and the counters.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mbplan.agents.sac import SAC, SACConfig
+from mbplan.buffer import ReplayBuffer, TransitionBatch
+from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.tasks import make_task
+
+#: Per-env defaults, from the MBPO paper's configurations where it has the env
+#: (InvertedPendulum: 250-step epochs, 10 updates per step, k = 1; Hopper: k from 1 to
+#: 15 over epochs 20-100, target entropy -1; HalfCheetah: k = 1, target entropy -3;
+#: 5 000 random steps first on the locomotion tasks). Pendulum is not in the paper: its
+#: episodes are 200 steps and it starts learning after one random episode.
+ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
+                        rollout_schedule=(1, 15, 1, 1)),
+    "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
+                                gradient_steps=10, rollout_schedule=(1, 15, 1, 1)),
+    "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
+                      target_entropy=-1.0, rollout_schedule=(20, 100, 1, 15)),
+    "HalfCheetah-v5": dict(total_steps=400_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
+                           target_entropy=-3.0, rollout_schedule=(20, 100, 1, 1)),
+}  # fmt: skip
+
+#: Rows per ensemble call during rollouts (bounds the forward's memory).
+ROLLOUT_CHUNK = 25_000
+
+
+@dataclass
+class MBPOConfig(SACConfig):
+    """MBPO's settings: SAC's (see :class:`SACConfig`) and the model's.
+
+    Attributes:
+        gradient_steps: G, SAC updates per env step.
+        model_train_freq: env steps between model refits and rollouts.
+        epoch_length: env steps per epoch (the unit of the rollout schedule and of
+            the model buffer's retention).
+        rollout_batch_size: branches started per refit.
+        rollout_schedule: ``(epoch_a, epoch_b, k_a, k_b)``: the rollout length is
+            ``k_a`` up to epoch ``epoch_a``, ``k_b`` from epoch ``epoch_b``, linear in
+            between.
+        retain_epochs: epochs of model rollouts the model buffer keeps.
+        real_ratio: fraction of each SAC batch drawn from real data.
+        ensemble_size: members of the probabilistic ensemble.
+        num_elites: members used in rollouts.
+        model_hidden: width of the members' hidden layers.
+        model_depth: hidden layers per member.
+        model_epochs: the most epochs per refit.
+        model_patience: holdout early-stopping patience (epochs).
+        holdout_ratio: share of the real data held out for early stopping and elites.
+    """
+
+    gradient_steps: int = 20
+    model_train_freq: int = 250
+    epoch_length: int = 1000
+    rollout_batch_size: int = 100_000
+    rollout_schedule: tuple[int, int, int, int] = (20, 100, 1, 1)
+    retain_epochs: int = 1
+    real_ratio: float = 0.05
+    ensemble_size: int = 7
+    num_elites: int = 5
+    model_hidden: int = 200
+    model_depth: int = 4
+    model_epochs: int = 200
+    model_patience: int = 5
+    holdout_ratio: float = 0.2
+
+    @classmethod
+    def for_env(cls, env: str, **overrides: Any) -> MBPOConfig:
+        """The env's defaults, then ``overrides`` (``None`` values ignored)."""
+        values = {**ENV_DEFAULTS.get(env, {}), **{k: v for k, v in overrides.items() if v is not None}}
+        if "rollout_schedule" in values:
+            values["rollout_schedule"] = tuple(int(v) for v in values["rollout_schedule"])
+        return cls(env=env, **values)
+
+
+def rollout_length(schedule: tuple[int, int, int, int], epoch: float) -> int:
+    """MBPO's linear schedule: ``k`` at ``epoch`` (see :class:`MBPOConfig`)."""
+    e_a, e_b, k_a, k_b = schedule
+    if epoch <= e_a or e_b <= e_a:
+        return int(k_a if epoch <= e_a else k_b)
+    frac = min(1.0, (epoch - e_a) / (e_b - e_a))
+    return int(k_a + frac * (k_b - k_a))
+
+
+def _concat(a: TransitionBatch, b: TransitionBatch) -> TransitionBatch:
+    return TransitionBatch(
+        *(np.concatenate([getattr(a, f), getattr(b, f)]) for f in TransitionBatch.__dataclass_fields__)
+    )
+
+
+class MBPO(SAC):
+    """An MBPO run writing to ``out`` (see the module docstring).
+
+    Args:
+        config: the run's settings.
+        out: run directory.
+        quiet: no per-evaluation lines.
+    """
+
+    name = "MBPO"
+
+    def __init__(self, config: MBPOConfig, out: str | Path, quiet: bool = False) -> None:
+        if not 0.0 <= config.real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1], got {config.real_ratio}")
+        if config.model_train_freq < 1 or config.epoch_length < 1 or config.rollout_batch_size < 1:
+            raise ValueError("model_train_freq, epoch_length and rollout_batch_size must be >= 1")
+        if min(config.rollout_schedule[2:]) < 1:
+            raise ValueError(f"rollout lengths must be >= 1, got schedule {config.rollout_schedule}")
+        if config.learning_starts < 1:
+            raise ValueError("MBPO needs learning_starts >= 1 real steps before its first model")
+        self.task = make_task(config.env)  # unknown env ids fail here, before anything is built
+        super().__init__(config, out, quiet)
+        self.config: MBPOConfig = config
+        dev = torch.device(config.device)
+        self.ensemble = ProbabilisticEnsemble(
+            self.task.feature_dim(self.obs_dim) + self.act_dim,
+            self.obs_dim,
+            config.ensemble_size,
+            config.model_hidden,
+            config.model_depth,
+            num_elites=config.num_elites,
+            seed=config.seed,
+            device=dev,
+        )
+        self.model = DynamicsModel(self.ensemble, self.obs_dim, self.act_dim, preprocess=self.task.preprocess)
+        self.model_rng = torch.Generator(device=dev).manual_seed(config.seed + 31)
+        self.k = rollout_length(config.rollout_schedule, 0)
+        self.model_buffer = ReplayBuffer(
+            self.obs_dim, self.act_dim, self._model_capacity(self.k), config.seed + 3
+        )
+        self.model_fits = 0
+        self.holdout_mse = math.nan
+        self.model_s = 0.0  # seconds refitting and rolling out, for the time breakdown
+        self.low_t = torch.as_tensor(self.low, dtype=torch.float32, device=dev)
+        self.high_t = torch.as_tensor(self.high, dtype=torch.float32, device=dev)
+
+    def _model_capacity(self, k: int) -> int:
+        cfg = self.config
+        per_epoch = cfg.rollout_batch_size * k * math.ceil(cfg.epoch_length / cfg.model_train_freq)
+        return int(per_epoch * cfg.retain_epochs)
+
+    # ------------------------------------------------------------------ model
+    def _fit_model(self) -> None:
+        cfg = self.config
+        metrics = self.model.fit_buffer(
+            self.buffer,
+            epochs=cfg.model_epochs,
+            patience=cfg.model_patience,
+            holdout_ratio=cfg.holdout_ratio,
+            seed=cfg.seed + self.model_fits,
+        )
+        self.model_fits += 1
+        self.holdout_mse = float(metrics.holdout_mse[metrics.best_epoch])
+
+    def _set_rollout_length(self) -> None:
+        """``k`` for the current epoch; the model buffer grows or shrinks with it (newest kept)."""
+        k = rollout_length(self.config.rollout_schedule, self.steps / self.config.epoch_length)
+        if k == self.k:
+            return
+        self.k = k
+        old = self.model_buffer
+        new = ReplayBuffer(self.obs_dim, self.act_dim, self._model_capacity(k))
+        new.rng = old.rng
+        if len(old):
+            keep = min(len(old), new.capacity)
+            new.add_batch(*vars(old.get(np.arange(len(old) - keep, len(old)))).values())
+        self.model_buffer = new
+
+    def scale_t(self, a: Tensor) -> Tensor:
+        """``[-1, 1]`` actions to the env's bounds, in torch."""
+        return self.low_t + (a + 1.0) * 0.5 * (self.high_t - self.low_t)
+
+    @torch.no_grad()
+    def _step_model(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One imagined step for ``(B, nx)`` states under the policy.
+
+        Each row goes through one elite chosen uniformly at random and draws its next
+        state from that member's Gaussian. Returns actions in ``[-1, 1]``, next
+        states, rewards and terminations.
+        """
+        act, _ = self.learner.actor(obs, generator=self.learner.generator)
+        elites = torch.as_tensor(self.ensemble.elites, device=obs.device)
+        n, e = obs.shape[0], self.ensemble.num_members
+        member = elites[torch.randint(len(elites), (n,), generator=self.model_rng, device=obs.device)]
+        # rows sorted by member into equal (E, m) blocks; padding rows are computed and dropped
+        order = torch.argsort(member, stable=True)
+        counts = torch.bincount(member, minlength=e)
+        m = int(counts.max())
+        starts = torch.cumsum(counts, 0) - counts
+        slot = torch.arange(n, device=obs.device) - starts[member[order]]
+        blocks_x = obs.new_zeros(e, m, obs.shape[1])
+        blocks_u = act.new_zeros(e, m, act.shape[1])
+        blocks_x[member[order], slot] = obs[order]
+        blocks_u[member[order], slot] = act[order]
+        mean, var = self.model.predict(blocks_x, blocks_u)
+        noise = torch.randn(mean.shape, generator=self.model_rng, device=mean.device, dtype=mean.dtype)
+        sample = (mean + var.sqrt() * noise)[member[order], slot]
+        nxt = torch.empty_like(obs)
+        nxt[order] = sample.to(obs.dtype)
+        reward = -self.task.cost(obs, self.scale_t(act), nxt)
+        done = (
+            self.task.terminated(nxt)
+            if self.task.can_terminate
+            else torch.zeros_like(reward, dtype=torch.bool)
+        )
+        return act, nxt, reward, done
+
+    def _rollout(self) -> int:
+        """Branch ``rollout_batch_size`` real states ``k`` steps into the model buffer."""
+        cfg = self.config
+        dev = self.learner.device
+        starts = self.buffer.sample(cfg.rollout_batch_size).obs
+        added = 0
+        for lo in range(0, len(starts), ROLLOUT_CHUNK):
+            obs = torch.as_tensor(starts[lo : lo + ROLLOUT_CHUNK], device=dev)
+            for _ in range(self.k):
+                if obs.shape[0] == 0:
+                    break
+                act, nxt, reward, done = self._step_model(obs)
+                keep = torch.isfinite(nxt).all(dim=1) & torch.isfinite(reward)
+                if not bool(keep.all()):  # a diverged branch ends; its step is not stored
+                    obs, act, nxt, reward, done = obs[keep], act[keep], nxt[keep], reward[keep], done[keep]
+                trunc = torch.zeros_like(done)
+                self.model_buffer.add_batch(*(t.cpu().numpy() for t in (obs, act, nxt, reward, done, trunc)))
+                added += obs.shape[0]
+                obs = nxt[~done]
+        return added
+
+    # ------------------------------------------------------------------- loop
+    def _learn(self) -> None:
+        cfg = self.config
+        if (self.steps - cfg.learning_starts) % cfg.model_train_freq == 0:
+            t0 = time.perf_counter()
+            self._fit_model()
+            self._set_rollout_length()
+            self._rollout()
+            self.model_s += time.perf_counter() - t0
+        n_real = int(round(cfg.batch_size * cfg.real_ratio))
+        for _ in range(cfg.gradient_steps):
+            if n_real >= cfg.batch_size or len(self.model_buffer) == 0:
+                batch = self.buffer.sample(cfg.batch_size)
+            elif n_real == 0:
+                batch = self.model_buffer.sample(cfg.batch_size)
+            else:
+                batch = _concat(self.buffer.sample(n_real), self.model_buffer.sample(cfg.batch_size - n_real))
+            self.learner.update(batch)
+
+    # ------------------------------------------------------------ checkpoints
+    def _extra_state(self, folder: Path) -> dict[str, Any]:
+        self.model_buffer.save(folder / "model_buffer.npz")
+        return dict(
+            ensemble=self.ensemble.checkpoint(),
+            model_rng=self.model_rng.get_state(),
+            k=self.k,
+            model_fits=self.model_fits,
+            holdout_mse=self.holdout_mse,
+            model_s=self.model_s,
+        )
+
+    def _restore_extra(self, folder: Path, state: dict[str, Any]) -> None:
+        self.ensemble.restore(state["ensemble"])
+        self.model_rng.set_state(state["model_rng"])
+        self.k = int(state["k"])
+        self.model_buffer = ReplayBuffer.load(folder / "model_buffer.npz")
+        self.model_fits = int(state["model_fits"])
+        self.holdout_mse = float(state["holdout_mse"])
+        self.model_s = float(state["model_s"])
+
+    def _progress_extra(self) -> dict[str, Any]:
+        return dict(
+            rollout_length=self.k,
+            model_buffer=len(self.model_buffer),
+            model_fits=self.model_fits,
+            model_holdout_mse=self.holdout_mse,
+            model_s=self.model_s,
+        )

@@ -11,7 +11,8 @@ Run: ``python benchmarks/pets.py --env mbplan/CartPoleSwingUp-v0 --seeds 0 1 2 3
 
 ``--speed`` instead times one planning step at mbrl-lib's cart-pole PETS settings
 (5 x 200 x 3 ensemble, population 500, 5 CEM iterations, 20 particles, horizon 15), in
-float32 and bfloat16, with a per-op breakdown from ``torch.profiler``.
+float32 and bfloat16, and with iCEM's smaller decaying population (200, 160, 128, 102),
+with a per-op breakdown from ``torch.profiler``.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ def solved(env: str, agent: PETS, episode_return: float) -> bool:
     return episode_return >= -200.0
 
 
-def run_seed(env: str, seed: int, episodes: int, out: Path, **overrides: Any) -> dict[str, Any]:
+def run_seed(env: str, seed: int, episodes: int, out: Path, eval_episodes: int = 0,
+             **overrides: Any) -> dict[str, Any]:  # fmt: skip
     config = PETSConfig.for_env(env, episodes=1, seed=seed, **overrides)
     agent = PETS(config, out / f"seed{seed}", quiet=True)
     solved_at = None
@@ -47,9 +49,17 @@ def run_seed(env: str, seed: int, episodes: int, out: Path, **overrides: Any) ->
               flush=True)  # fmt: skip
         if ok and solved_at is None:
             solved_at = ep + 1
+    # the final controller on fixed starts, as benchmarks/sac.py evaluates SAC (seeds 10000 + 100 s + i)
+    evals = agent.evaluate(eval_episodes, seed=10_000 + seed * 100) if eval_episodes else []
+    if evals:
+        print(
+            f"  seed {seed} evaluation: {np.mean(evals):.1f} ({', '.join(f'{r:.1f}' for r in evals)})",
+            flush=True,
+        )
     return dict(
         seed=seed,
         returns=agent.returns,
+        eval_returns=evals,
         solved_at_episode=solved_at,
         env_steps=agent.env_steps,
         plan_ms_median=float(np.median(agent.plan_ms)),
@@ -69,12 +79,16 @@ def plan_step_speed(reps: int = 5) -> None:
 
     task = mbplan.make_task("mbplan/CartPoleSwingUp-v0")
     x = np.zeros(4, dtype=np.float32)
-    for bf16 in (False, True):
+    variants = [  # name, bfloat16 forward, planner
+        ("float32, CEM 500 x 5", False, mbplan.CEM([-10.0], [10.0], 500, iterations=5, seed=0)),
+        ("bfloat16, CEM 500 x 5", True, mbplan.CEM([-10.0], [10.0], 500, iterations=5, seed=0)),
+        ("bfloat16, iCEM 200 (decaying) x 4", True, mbplan.ICEM([-10.0], [10.0], 200, seed=0)),
+    ]
+    for name, bf16, planner in variants:
         ens = ProbabilisticEnsemble(
             5 + 1, 4, 5, 200, 3, seed=0, inference_dtype=torch.bfloat16 if bf16 else None
         )
         model = DynamicsModel(ens, 4, 1, preprocess=task.preprocess)
-        planner = mbplan.CEM([-10.0], [10.0], 500, iterations=5, seed=0)
         mpc = mbplan.MPC(model, task.cost, planner, 15, num_particles=20)
         mpc.act(x)
         times = []
@@ -82,7 +96,6 @@ def plan_step_speed(reps: int = 5) -> None:
             t0 = time.perf_counter()
             mpc.act(x)
             times.append(time.perf_counter() - t0)
-        name = "bfloat16" if bf16 else "float32"
         print(f"{name}: {np.median(times):.3f} s per planning step (median of {reps})")
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             mpc.act(x)
@@ -97,6 +110,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--bfloat16", action="store_true")
     parser.add_argument("--planner", default=None)
+    parser.add_argument("--population", type=int, default=None)
+    parser.add_argument("--iterations", type=int, default=None)
+    parser.add_argument("--horizon", type=int, default=None)
+    parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate the final controller")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_pets"))
     args = parser.parse_args()
     if args.speed:
@@ -104,13 +121,15 @@ def main() -> None:
         return
     results = []
     for seed in args.seeds:
-        results.append(run_seed(args.env, seed, args.episodes, args.out, bfloat16=args.bfloat16,
-                                planner=args.planner))  # fmt: skip
+        results.append(run_seed(args.env, seed, args.episodes, args.out, args.eval_episodes,
+                                bfloat16=args.bfloat16, planner=args.planner, population=args.population,
+                                iterations=args.iterations, horizon=args.horizon))  # fmt: skip
         print(json.dumps(results[-1]), flush=True)
     n_solved = sum(r["solved_at_episode"] is not None for r in results)
     print(f"\n{args.env}: solved in {n_solved} of {len(results)} seeds within {args.episodes} episodes")
     for r in results:
-        print(f"  seed {r['seed']}: solved at episode {r['solved_at_episode']}, "
+        ev = f", evaluation {np.mean(r['eval_returns']):.1f}" if r["eval_returns"] else ""
+        print(f"  seed {r['seed']}: solved at episode {r['solved_at_episode']}{ev}, "
               f"{r['plan_ms_median']:.0f} ms/step, {r['wall_s']:.0f} s")  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"results_{args.env.replace('/', '_')}.json").write_text(json.dumps(results, indent=2))

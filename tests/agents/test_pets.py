@@ -37,6 +37,19 @@ def test_loop_writes_the_run_directory_and_is_seeded(tmp_path):
     assert len(buf) == 60
 
 
+def test_evaluation_plays_fixed_seeds_without_collecting(tmp_path):
+    agent = PETS(tiny_config(episodes=1), tmp_path / "a", quiet=True)
+    agent.train()
+    with pytest.raises(ValueError, match="fitted model"):
+        agent.evaluate(1)
+    agent.config.episodes = 2
+    agent.train(resume=True)
+    n = len(agent.buffer)
+    returns = agent.evaluate(2, seed=5)
+    assert len(returns) == 2 and len(agent.buffer) == n
+    assert all(np.isfinite(returns)) and returns[0] != returns[1]  # different start states
+
+
 def test_resume_continues_and_refuses_other_settings(tmp_path):
     out = tmp_path / "run"
     PETS(tiny_config(episodes=2), out, quiet=True).train()

@@ -49,11 +49,15 @@ from mbplan.tasks import make_task
 #: 15 over epochs 20-100, target entropy -1; HalfCheetah: k = 1, target entropy -3;
 #: 5 000 random steps first on the locomotion tasks). Pendulum is not in the paper: its
 #: episodes are 200 steps and it starts learning after one random episode.
+#: The paper's holdout patience of 5 epochs suits its thousands of transitions; on a
+#: few hundred (1-3 batches an epoch) it stops a refit early: on 500 random Pendulum
+#: steps patience 25 gave a 5x lower holdout MSE (0.0087 against 0.044), so the small
+#: envs use 25.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
-                        rollout_schedule=(1, 15, 1, 1)),
+                        rollout_schedule=(1, 15, 1, 1), model_patience=25),
     "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
-                                gradient_steps=10, rollout_schedule=(1, 15, 1, 1)),
+                                gradient_steps=10, rollout_schedule=(1, 15, 1, 1), model_patience=25),
     "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
                       target_entropy=-1.0, rollout_schedule=(20, 100, 1, 15)),
     "HalfCheetah-v5": dict(total_steps=400_000, epoch_length=1000, learning_starts=5000, eval_every=1000,

@@ -268,6 +268,29 @@ class PETS:
             obs, done = nxt, terminated or truncated
         return total, holdout_nll, list(self.mpc.plan_ms)
 
+    def evaluate(self, episodes: int, seed: int = 10_000) -> list[float]:
+        """Returns of ``episodes`` MPC episodes with the current model (env seeds ``seed, seed + 1, ...``).
+
+        Played on a separate env; nothing is added to the buffer and the model is not
+        refitted, so this measures the controller the last episode ended with.
+        """
+        if self.episodes_done <= self.config.seed_episodes:
+            raise ValueError("evaluate needs a fitted model: train past the random seed episodes first")
+        env = self.task.make_env(
+            **({"max_episode_steps": self.config.max_steps} if self.config.max_steps else {})
+        )
+        returns = []
+        for i in range(episodes):
+            obs, _ = env.reset(seed=seed + i)
+            self.mpc.reset()
+            total, done = 0.0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(self.mpc.act(obs))
+                total += float(reward)
+                done = terminated or truncated
+            returns.append(total)
+        return returns
+
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) the loop; returns the summary it writes."""
         if resume and self.load_checkpoint() and not self.quiet:

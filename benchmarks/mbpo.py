@@ -1,0 +1,134 @@
+"""MBPO against SAC: env steps to reach SAC's final return, and seconds per env step.
+
+For each seed, runs ``mbplan.agents.MBPO`` with the env's defaults and reads its
+evaluation curve (the mean return of ``--eval-episodes`` deterministic episodes on a
+separate env with fixed seeds, the protocol of ``benchmarks/sac.py``). SAC on the same
+seeds either runs here (``--sac-steps N``: mbplan's SAC, which matches SB3's, see
+``benchmarks/sac.py``) or is read from a ``benchmarks/sac.py`` results file
+(``--sac-results``), whose mbplan and SB3 curves both count.
+
+The level is SAC's final evaluation return averaged over its runs (or ``--level``).
+For each method and seed: the first evaluated step at which the return reaches the
+level; the ratio of the medians is the sample-efficiency factor. Time per env step is
+measured after the random steps, from the wall clock in ``progress.csv``, with the
+share spent refitting the model and rolling it out.
+
+Run: ``python benchmarks/mbpo.py --env InvertedPendulum-v5 --steps 3000 --seeds 0 1 2
+--sac-results runs/bench_sac_ip/results.json [--out runs/bench_mbpo]``. Runs go one
+after another; never run two torch jobs at once on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mbplan.agents import MBPO, SAC, MBPOConfig, SACConfig
+
+
+def first_reaching(steps: list[int], returns: list[float], level: float) -> int | None:
+    """The first evaluated step whose return is at least ``level``."""
+    return next((s for s, r in zip(steps, returns, strict=True) if r >= level), None)
+
+
+def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> dict[str, Any]:
+    cfg = MBPOConfig.for_env(env, total_steps=steps, seed=seed, **overrides)
+    run_dir = out / f"mbpo_seed{seed}"
+    summary = MBPO(cfg, run_dir, quiet=True).train()
+    with (run_dir / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    # seconds per env step once learning runs: from the first evaluation after the
+    # random steps to the last (evaluation time included, as in a user's run)
+    learning = [r for r in rows if int(r["env_steps"]) > cfg.learning_starts]
+    if len(learning) >= 2:
+        a, b = learning[0], learning[-1]
+        dt = float(b["wall_s"]) - float(a["wall_s"])
+        dn = int(b["env_steps"]) - int(a["env_steps"])
+        model = float(b["model_s"]) - float(a["model_s"])
+        s_per_step, model_share = dt / dn, model / dt
+    else:
+        s_per_step, model_share = summary["s_per_env_step"], float("nan")
+    return dict(
+        steps=summary["eval_steps"],
+        returns=summary["eval_returns"],
+        wall_s=summary["wall_s"],
+        s_per_env_step=s_per_step,
+        model_share=model_share,
+        gradient_steps=cfg.gradient_steps,
+    )
+
+
+def run_sac(env: str, steps: int, seed: int, every: int, episodes: int, out: Path) -> dict[str, Any]:
+    cfg = SACConfig(env=env, total_steps=steps, seed=seed, eval_every=every, eval_episodes=episodes)
+    t0 = time.perf_counter()
+    summary = SAC(cfg, out / f"sac_seed{seed}", quiet=True).train()
+    return dict(steps=summary["eval_steps"], returns=summary["eval_returns"], wall_s=time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="InvertedPendulum-v5")
+    p.add_argument("--steps", type=int, default=3000, help="MBPO env steps per seed")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--eval-every", type=int, default=250)
+    p.add_argument("--eval-episodes", type=int, default=5)
+    p.add_argument("--gradient-steps", type=int, help="G (the env's default when omitted)")
+    p.add_argument("--sac-results", type=Path, help="a benchmarks/sac.py results.json for these seeds")
+    p.add_argument("--sac-steps", type=int, help="run mbplan's SAC here for this many steps instead")
+    p.add_argument("--sac-eval-every", type=int, default=1000)
+    p.add_argument("--level", type=float, help="the return to reach (default: SAC's final mean)")
+    p.add_argument("--out", type=Path, default=Path("runs/bench_mbpo"))
+    args = p.parse_args()
+    if (args.sac_results is None) == (args.sac_steps is None):
+        p.error("give exactly one of --sac-results and --sac-steps")
+
+    sac_runs: dict[str, dict[int, dict[str, Any]]] = {}
+    if args.sac_results is not None:
+        saved = json.loads(args.sac_results.read_text())
+        if saved["env"] != args.env:
+            p.error(f"{args.sac_results} holds {saved['env']}, not {args.env}")
+        for seed in args.seeds:
+            for name, run in saved["runs"][str(seed)].items():
+                sac_runs.setdefault(f"SAC ({name})", {})[seed] = run
+    mbpo_runs: dict[int, dict[str, Any]] = {}
+    for seed in args.seeds:
+        if args.sac_steps is not None:
+            run = run_sac(args.env, args.sac_steps, seed, args.sac_eval_every, args.eval_episodes, args.out)
+            sac_runs.setdefault("SAC (mbplan)", {})[seed] = run
+        mbpo_runs[seed] = run_mbpo(
+            args.env, args.steps, seed, args.out, eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes, gradient_steps=args.gradient_steps,
+        )  # fmt: skip
+        r = mbpo_runs[seed]
+        print(f"seed {seed} MBPO: " + " ".join(f"{x:.1f}" for x in r["returns"])
+              + f" | {r['s_per_env_step']:.3f} s/env step (G={r['gradient_steps']}, "
+              f"model {100 * r['model_share']:.0f}%)", flush=True)  # fmt: skip
+
+    finals = [run["returns"][-1] for runs in sac_runs.values() for run in runs.values()]
+    level = float(np.mean(finals)) if args.level is None else args.level
+    print(f"\nlevel: {level:.1f} ({'SAC final mean' if args.level is None else '--level'})")
+    table: dict[str, list[int | None]] = {}
+    for name, runs in [*sac_runs.items(), ("MBPO", mbpo_runs)]:
+        table[name] = [first_reaching(runs[s]["steps"], runs[s]["returns"], level) for s in args.seeds]
+        print(f"  {name:13s}: steps to reach, seed by seed {table[name]}")
+    mbpo_hits = [h for h in table["MBPO"] if h is not None]
+    for name in sac_runs:
+        hits = [h for h in table[name] if h is not None]
+        if hits and len(mbpo_hits) == len(args.seeds):
+            ratio = float(np.median(hits)) / float(np.median(mbpo_hits))
+            print(f"  {name} median / MBPO median: {ratio:.1f}x fewer env steps for MBPO")
+    per_step = [r["s_per_env_step"] for r in mbpo_runs.values()]
+    print(f"MBPO seconds per env step (median over seeds): {np.median(per_step):.3f}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    result = dict(env=args.env, level=level, sac=sac_runs, mbpo=mbpo_runs, steps_to_level=table)
+    (args.out / f"results_{args.env}.json").write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -7,9 +7,12 @@ seeds either runs here (``--sac-steps N``: mbplan's SAC, which matches SB3's, se
 ``benchmarks/sac.py``) or is read from a ``benchmarks/sac.py`` results file
 (``--sac-results``), whose mbplan and SB3 curves both count.
 
-The level is SAC's final evaluation return averaged over its runs (or ``--level``).
-For each method and seed: the first evaluated step at which the return reaches the
-level; the ratio of the medians is the sample-efficiency factor. Time per env step is
+Each seed is judged on its own evaluation starts (SAC and MBPO of one seed evaluate
+on the same fixed env seeds): the level of seed ``s`` is SAC's final evaluation return
+on seed ``s`` (the mean of the SAC runs given for it), or ``--level`` for all seeds.
+For each method and seed: the first evaluated step whose return is within
+``--tolerance`` (5%) of the level or above it; the ratio of the medians over seeds is
+the sample-efficiency factor. Time per env step is
 measured after the random steps, from the wall clock in ``progress.csv``, with the
 share spent refitting the model and rolling it out.
 
@@ -32,9 +35,10 @@ import numpy as np
 from mbplan.agents import MBPO, SAC, MBPOConfig, SACConfig
 
 
-def first_reaching(steps: list[int], returns: list[float], level: float) -> int | None:
-    """The first evaluated step whose return is at least ``level``."""
-    return next((s for s, r in zip(steps, returns, strict=True) if r >= level), None)
+def first_reaching(steps: list[int], returns: list[float], level: float, tolerance: float) -> int | None:
+    """The first evaluated step whose return is at least ``level - tolerance * |level|``."""
+    bar = level - tolerance * abs(level)
+    return next((s for s, r in zip(steps, returns, strict=True) if r >= bar), None)
 
 
 def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> dict[str, Any]:
@@ -82,7 +86,8 @@ def main() -> None:
     p.add_argument("--sac-results", type=Path, help="a benchmarks/sac.py results.json for these seeds")
     p.add_argument("--sac-steps", type=int, help="run mbplan's SAC here for this many steps instead")
     p.add_argument("--sac-eval-every", type=int, default=1000)
-    p.add_argument("--level", type=float, help="the return to reach (default: SAC's final mean)")
+    p.add_argument("--level", type=float, help="the return to reach (default: SAC's final, per seed)")
+    p.add_argument("--tolerance", type=float, default=0.05, help="relative slack below the level")
     p.add_argument("--out", type=Path, default=Path("runs/bench_mbpo"))
     args = p.parse_args()
     if (args.sac_results is None) == (args.sac_steps is None):
@@ -110,12 +115,21 @@ def main() -> None:
               + f" | {r['s_per_env_step']:.3f} s/env step (G={r['gradient_steps']}, "
               f"model {100 * r['model_share']:.0f}%)", flush=True)  # fmt: skip
 
-    finals = [run["returns"][-1] for runs in sac_runs.values() for run in runs.values()]
-    level = float(np.mean(finals)) if args.level is None else args.level
-    print(f"\nlevel: {level:.1f} ({'SAC final mean' if args.level is None else '--level'})")
+    levels = {
+        s: float(np.mean([runs[s]["returns"][-1] for runs in sac_runs.values()])) if args.level is None
+        else args.level
+        for s in args.seeds
+    }  # fmt: skip
+    print(
+        f"\nlevels (within {100 * args.tolerance:g}%): "
+        + ", ".join(f"seed {s} {v:.1f}" for s, v in levels.items())
+    )
     table: dict[str, list[int | None]] = {}
     for name, runs in [*sac_runs.items(), ("MBPO", mbpo_runs)]:
-        table[name] = [first_reaching(runs[s]["steps"], runs[s]["returns"], level) for s in args.seeds]
+        table[name] = [
+            first_reaching(runs[s]["steps"], runs[s]["returns"], levels[s], args.tolerance)
+            for s in args.seeds
+        ]
         print(f"  {name:13s}: steps to reach, seed by seed {table[name]}")
     mbpo_hits = [h for h in table["MBPO"] if h is not None]
     for name in sac_runs:
@@ -126,7 +140,14 @@ def main() -> None:
     per_step = [r["s_per_env_step"] for r in mbpo_runs.values()]
     print(f"MBPO seconds per env step (median over seeds): {np.median(per_step):.3f}")
     args.out.mkdir(parents=True, exist_ok=True)
-    result = dict(env=args.env, level=level, sac=sac_runs, mbpo=mbpo_runs, steps_to_level=table)
+    result = dict(
+        env=args.env,
+        levels=levels,
+        tolerance=args.tolerance,
+        sac=sac_runs,
+        mbpo=mbpo_runs,
+        steps_to_level=table,
+    )
     (args.out / f"results_{args.env}.json").write_text(json.dumps(result, indent=2))
 
 

@@ -163,3 +163,23 @@ def test_cli(tmp_path):
     )
     with pytest.raises(SystemExit, match="unknown env id"):
         main(["train", "mbpo", "--env", "Nope-v0", "--out", str(tmp_path / "x"), "--quiet"])
+
+
+@pytest.mark.parametrize("env", ["Hopper-v5", "HalfCheetah-v5"])
+def test_runs_on_the_locomotion_envs(tmp_path, env):
+    cfg = MBPOConfig.for_env(
+        env, **{**SMALL, "total_steps": 200, "eval_every": 200, "rollout_schedule": (0, 1, 2, 2)}
+    )
+    agent = MBPO(cfg, tmp_path / "run", quiet=True)
+    summary = agent.train()
+    assert summary["env_steps"] == 200 and math.isfinite(summary["final_return"])
+    assert summary["rollout_length"] == 2 and len(agent.model_buffer) > 0
+    data = agent.model_buffer.get()
+    # model rewards are the task's reward of the predicted transitions
+    task_reward = -agent.task.cost(
+        torch.as_tensor(data.obs), agent.scale_t(torch.as_tensor(data.action)), torch.as_tensor(data.next_obs)
+    )
+    assert np.allclose(data.reward, task_reward.numpy(), atol=1e-5)
+    if env == "Hopper-v5":  # a barely trained model topples hoppers: those branches end there
+        assert data.terminated.any()
+        assert np.array_equal(data.terminated, agent.task.terminated(torch.as_tensor(data.next_obs)).numpy())

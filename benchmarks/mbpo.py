@@ -17,7 +17,10 @@ measured after the random steps, from the wall clock in ``progress.csv``, with t
 share spent refitting the model and rolling it out.
 
 Run: ``python benchmarks/mbpo.py --env InvertedPendulum-v5 --steps 3000 --seeds 0 1 2
---sac-results runs/bench_sac_ip/results.json [--out runs/bench_mbpo]``. Runs go one
+--sac-results runs/bench_sac_ip/results.json [--level 1000] [--out runs/bench_mbpo]``;
+``--speed --env Hopper-v5`` only times 500 env steps at G = 20 after 1 000 random ones
+(a refit and 100 000-state rollouts every 250 steps), split into SAC updates, model
+work and the rest. Runs go one
 after another; never run two torch jobs at once on a 2-core machine.
 """
 
@@ -68,6 +71,35 @@ def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> di
     )
 
 
+def speed(env: str, learning_steps: int, seed: int, out: Path) -> None:
+    """Seconds per env step at G = 20 once learning runs, with where the time goes."""
+    starts = 1000
+    cfg = MBPOConfig.for_env(env, total_steps=starts + learning_steps, seed=seed, learning_starts=starts,
+                             eval_every=starts, eval_episodes=1, gradient_steps=20)  # fmt: skip
+    agent = MBPO(cfg, out / f"speed_{env}_seed{seed}", quiet=True)
+    update = agent.learner.update
+    spent = [0.0]
+
+    def timed(batch: Any) -> dict[str, float]:
+        t0 = time.perf_counter()
+        result = update(batch)
+        spent[0] += time.perf_counter() - t0
+        return result
+
+    agent.learner.update = timed  # type: ignore[method-assign]
+    summary = agent.train()
+    with (agent.run.path / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    learn_s = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])
+    per_step = learn_s / learning_steps
+    model = summary["model_s"] / learn_s
+    sac = spent[0] / learn_s
+    ms_update = 1e3 * spent[0] / (20 * learning_steps)
+    print(f"{env}: {per_step:.3f} s per env step at G=20 over {learning_steps} learning steps "
+          f"({ms_update:.1f} ms per SAC update; SAC updates {100 * sac:.0f}%, model refits and "
+          f"rollouts {100 * model:.0f}%, the rest {100 * (1 - sac - model):.0f}%)", flush=True)  # fmt: skip
+
+
 def run_sac(env: str, steps: int, seed: int, every: int, episodes: int, out: Path) -> dict[str, Any]:
     cfg = SACConfig(env=env, total_steps=steps, seed=seed, eval_every=every, eval_episodes=episodes)
     t0 = time.perf_counter()
@@ -89,7 +121,12 @@ def main() -> None:
     p.add_argument("--level", type=float, help="the return to reach (default: SAC's final, per seed)")
     p.add_argument("--tolerance", type=float, default=0.05, help="relative slack below the level")
     p.add_argument("--out", type=Path, default=Path("runs/bench_mbpo"))
+    p.add_argument("--speed", action="store_true", help="only time env steps at G = 20 on --env")
+    p.add_argument("--speed-steps", type=int, default=500)
     args = p.parse_args()
+    if args.speed:
+        speed(args.env, args.speed_steps, args.seeds[0], args.out)
+        return
     if (args.sac_results is None) == (args.sac_steps is None):
         p.error("give exactly one of --sac-results and --sac-steps")
 

@@ -113,7 +113,10 @@ def _add_train_parser(sub: Any) -> None:
     pets.add_argument("--ensemble-size", type=int, help="E members (5)")
     pets.add_argument("--hidden", type=int, help="hidden units per layer (200)")
     pets.add_argument("--depth", type=int, help="hidden layers (3)")
-    pets.add_argument("--epochs", type=int, help="most epochs per model refit (300)")
+    pets.add_argument("--epochs", type=int, help="most epochs per model refit (300; cart-pole 2000)")
+    pets.add_argument(
+        "--patience", type=int, help="refit early-stopping patience in epochs (25; cart-pole 100)"
+    )
     pets.add_argument("--planner", choices=["cem", "icem", "mppi"], default=None)
     pets.add_argument("--propagation", choices=["tsinf", "ts1", "expectation", "mean"], default=None)
     pets.add_argument("--max-steps", type=int, help="steps per episode (the env's limit)")
@@ -200,6 +203,7 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
             hidden=args.hidden,
             depth=args.depth,
             epochs=args.epochs,
+            patience=args.patience,
             planner=args.planner,
             propagation=args.propagation,
             max_steps=args.max_steps,

@@ -44,11 +44,12 @@ from mbplan.tasks import make_task
 #: for these envs' time steps (the cart-pole here steps 0.1 s, PETS's 0.05 s). With
 #: 40-step episodes the data are few, and a holdout patience of 5 epochs stopped the
 #: refits long before the model was good (the cart-pole never rose in 10 episodes);
-#: patience 25 with up to 300 epochs solved it (BENCHMARKS.md).
+#: patience 25 with up to 300 epochs solved it in 2 of 5 seeds, patience 100 with up
+#: to 2 000 epochs in 3 of 5 (BENCHMARKS.md), so the cart-pole uses the latter.
 #: The MuJoCo envs take the PETS paper's horizons (HalfCheetah 30, Reacher 25) and its
 #: 200-unit members (4 layers for HalfCheetah).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3),
+    "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3, patience=100, epochs=2000),
     "Pendulum-v1": dict(horizon=25, hidden=200, depth=3),
     "InvertedPendulum-v5": dict(horizon=25, hidden=200, depth=3),
     "Reacher-v5": dict(horizon=25, hidden=200, depth=3),

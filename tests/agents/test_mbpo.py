@@ -103,6 +103,25 @@ def test_rollouts_stop_at_the_tasks_termination(tmp_path):
     assert np.all(data.reward[data.terminated] == 0.0) and np.all(data.reward[~data.terminated] == 1.0)
 
 
+def test_the_model_buffer_follows_k_and_keeps_the_newest_rollouts(tmp_path):
+    cfg = MBPOConfig.for_env("Pendulum-v1", **{**SMALL, "rollout_schedule": (1, 3, 1, 3), "retain_epochs": 2})
+    agent = MBPO(cfg, tmp_path / "run")
+    assert agent.model_buffer.capacity == 400 * 1 * 1 * 2  # batch x k x refits per epoch x epochs kept
+    for i in range(800):
+        agent.model_buffer.add([1.0, 0.0, float(i)], [0.0], [1.0, 0.0, 0.0], 0.0)
+    agent.steps = 300  # epoch 3: k = 3
+    agent._set_rollout_length()
+    assert agent.k == 3 and agent.model_buffer.capacity == 2400
+    assert np.array_equal(agent.model_buffer.get().obs[:, 2], np.arange(800))
+    agent.steps = 0  # back to k = 1: only the newest 800 fit, the oldest are dropped
+    agent.model_buffer.add_batch(*vars(agent.model_buffer.get(np.arange(100))).values())
+    agent._set_rollout_length()
+    kept = agent.model_buffer.get().obs[:, 2]
+    assert (
+        agent.k == 1 and len(kept) == 800 and np.array_equal(kept, np.r_[np.arange(100, 800), np.arange(100)])
+    )
+
+
 def test_sac_batches_mix_real_and_model_data_at_the_real_ratio(tmp_path):
     agent = MBPO(
         MBPOConfig.for_env("Pendulum-v1", **{**SMALL, "batch_size": 200, "real_ratio": 0.1}), tmp_path / "r"

@@ -11,7 +11,8 @@ Run: ``python benchmarks/pets.py --env mbplan/CartPoleSwingUp-v0 --seeds 0 1 2 3
 
 ``--speed`` instead times one planning step at mbrl-lib's cart-pole PETS settings
 (5 x 200 x 3 ensemble, population 500, 5 CEM iterations, 20 particles, horizon 15), in
-float32 and bfloat16, and with iCEM's smaller decaying population (200, 160, 128, 102),
+float32 and bfloat16, and with iCEM's smaller decaying population (200, 160, 128, 102, 82:
+the setting of the iCEM learning runs),
 with a per-op breakdown from ``torch.profiler``.
 """
 
@@ -82,7 +83,7 @@ def plan_step_speed(reps: int = 5) -> None:
     variants = [  # name, bfloat16 forward, planner
         ("float32, CEM 500 x 5", False, mbplan.CEM([-10.0], [10.0], 500, iterations=5, seed=0)),
         ("bfloat16, CEM 500 x 5", True, mbplan.CEM([-10.0], [10.0], 500, iterations=5, seed=0)),
-        ("bfloat16, iCEM 200 (decaying) x 4", True, mbplan.ICEM([-10.0], [10.0], 200, seed=0)),
+        ("bfloat16, iCEM 200 (decaying) x 5", True, mbplan.ICEM([-10.0], [10.0], 200, iterations=5, seed=0)),
     ]
     for name, bf16, planner in variants:
         ens = ProbabilisticEnsemble(

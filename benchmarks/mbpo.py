@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -74,8 +75,9 @@ def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> di
 def speed(env: str, learning_steps: int, seed: int, out: Path) -> None:
     """Seconds per env step at G = 20 once learning runs, with where the time goes."""
     starts = 1000
+    every = math.gcd(starts, learning_steps)  # an evaluation row where learning starts and at the end
     cfg = MBPOConfig.for_env(env, total_steps=starts + learning_steps, seed=seed, learning_starts=starts,
-                             eval_every=starts, eval_episodes=1, gradient_steps=20)  # fmt: skip
+                             eval_every=every, eval_episodes=1, gradient_steps=20)  # fmt: skip
     agent = MBPO(cfg, out / f"speed_{env}_seed{seed}", quiet=True)
     update = agent.learner.update
     spent = [0.0]
@@ -90,9 +92,10 @@ def speed(env: str, learning_steps: int, seed: int, out: Path) -> None:
     summary = agent.train()
     with (agent.run.path / "progress.csv").open() as f:
         rows = list(csv.DictReader(f))
-    learn_s = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])
+    start = next(r for r in rows if int(r["env_steps"]) == starts)
+    learn_s = float(rows[-1]["wall_s"]) - float(start["wall_s"])
     per_step = learn_s / learning_steps
-    model = summary["model_s"] / learn_s
+    model = (summary["model_s"] - float(start["model_s"])) / learn_s
     sac = spent[0] / learn_s
     ms_update = 1e3 * spent[0] / (20 * learning_steps)
     print(f"{env}: {per_step:.3f} s per env step at G=20 over {learning_steps} learning steps "

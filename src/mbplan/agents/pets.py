@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.mpc import MPC
@@ -132,7 +133,8 @@ class PETS:
         self.config = config
         self.quiet = quiet
         self.task = make_task(config.env)
-        self.env = self.task.make_env(**({"max_episode_steps": config.max_steps} if config.max_steps else {}))
+        self._env_kwargs: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
+        self.env = self.task.make_env(**self._env_kwargs)
         obs_space, act_space = self.env.observation_space, self.env.action_space
         assert obs_space.shape is not None and act_space.shape is not None
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
@@ -277,20 +279,8 @@ class PETS:
         """
         if self.episodes_done <= self.config.seed_episodes:
             raise ValueError("evaluate needs a fitted model: train past the random seed episodes first")
-        env = self.task.make_env(
-            **({"max_episode_steps": self.config.max_steps} if self.config.max_steps else {})
-        )
-        returns = []
-        for i in range(episodes):
-            obs, _ = env.reset(seed=seed + i)
-            self.mpc.reset()
-            total, done = 0.0, False
-            while not done:
-                obs, reward, terminated, truncated, _ = env.step(self.mpc.act(obs))
-                total += float(reward)
-                done = terminated or truncated
-            returns.append(total)
-        return returns
+        env = self.task.make_env(**self._env_kwargs)
+        return episode_returns(env, self.mpc.act, episodes, seed, on_reset=self.mpc.reset)
 
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) the loop; returns the summary it writes."""

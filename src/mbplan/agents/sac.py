@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.runs import RunDir
 
@@ -258,15 +259,7 @@ class SACLearner:
 
 def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> float:
     """Mean return of ``episodes`` deterministic episodes (seeds ``seed, seed + 1, ...``)."""
-    total = 0.0
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        done = False
-        while not done:
-            obs, r, terminated, truncated, _ = env.step(scale(act(obs)))
-            total += float(r)
-            done = terminated or truncated
-    return total / episodes
+    return sum(episode_returns(env, lambda obs: scale(act(obs)), episodes, seed)) / episodes
 
 
 class SAC:

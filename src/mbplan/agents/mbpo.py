@@ -227,26 +227,22 @@ class MBPO(SAC):
         member = elites[torch.randint(len(elites), (n,), generator=self.model_rng, device=obs.device)]
         # rows sorted by member into equal (E, m) blocks; padding rows are computed and dropped
         order = torch.argsort(member, stable=True)
+        sorted_member = member[order]
         counts = torch.bincount(member, minlength=e)
         m = int(counts.max())
         starts = torch.cumsum(counts, 0) - counts
-        slot = torch.arange(n, device=obs.device) - starts[member[order]]
+        slot = torch.arange(n, device=obs.device) - starts[sorted_member]
         blocks_x = obs.new_zeros(e, m, obs.shape[1])
         blocks_u = act.new_zeros(e, m, act.shape[1])
-        blocks_x[member[order], slot] = obs[order]
-        blocks_u[member[order], slot] = act[order]
+        blocks_x[sorted_member, slot] = obs[order]
+        blocks_u[sorted_member, slot] = act[order]
         mean, var = self.model.predict(blocks_x, blocks_u)
         noise = torch.randn(mean.shape, generator=self.model_rng, device=mean.device, dtype=mean.dtype)
-        sample = (mean + var.sqrt() * noise)[member[order], slot]
+        sample = (mean + var.sqrt() * noise)[sorted_member, slot]
         nxt = torch.empty_like(obs)
         nxt[order] = sample.to(obs.dtype)
         reward = -self.task.cost(obs, self.scale_t(act), nxt)
-        done = (
-            self.task.terminated(nxt)
-            if self.task.can_terminate
-            else torch.zeros_like(reward, dtype=torch.bool)
-        )
-        return act, nxt, reward, done
+        return act, nxt, reward, self.task.terminated(nxt)  # all False for tasks that never end
 
     def _rollout(self) -> int:
         """Branch ``rollout_batch_size`` real states ``k`` steps into the model buffer."""

@@ -24,6 +24,7 @@ def stepped_states(env, sim, actions):
 def test_rollouts_equal_stepping_the_env(env_id, nthread):
     env = gym.make(env_id)
     env.reset(seed=4)
+    env.action_space.seed(4)  # the start state was unseeded before, so the test was too
     sim = MujocoSimulator(env, nthread=nthread)
     assert sim.frame_skip == env.unwrapped.frame_skip
     for _ in range(10):  # start mid-motion, contacts included
@@ -34,6 +35,10 @@ def test_rollouts_equal_stepping_the_env(env_id, nthread):
     batch = sim.rollout_numpy(start, actions).copy()
     for i in (0, 5):
         sim.set_state(env, start)
+        # The constraint solver's warm start is not part of mjSTATE_FULLPHYSICS: rollouts
+        # start it cold. Cold here too, the two agree to 1e-12 from any start; with the
+        # env's own warm start they differ by up to ~2e-9 after 25 steps on some starts.
+        env.unwrapped.data.qacc_warmstart[:] = 0.0
         np.testing.assert_allclose(batch[i], stepped_states(env, sim, actions[i]), rtol=0, atol=1e-12)
 
 

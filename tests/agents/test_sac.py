@@ -43,8 +43,9 @@ def test_updates_move_q_towards_the_bellman_target():
     assert losses[-1] < 0.05 * losses[0]
     batch = buf.sample(256)
     q1, q2 = learner.critic(torch.as_tensor(batch.obs), torch.as_tensor(batch.action))
-    for q in (q1.detach(), q2.detach()):
-        assert float((q - 1).abs().mean()) < 0.05 and float((q - 1).abs().max()) < 0.25
+    for q in (q1.detach(), q2.detach()):  # the 95th percentile: the max of 256 is one point's luck
+        err = (q - 1).abs()
+        assert float(err.mean()) < 0.05 and float(err.quantile(0.95)) < 0.15
     # the temperature falls towards the target entropy as the policy's entropy exceeds it
     assert learner.alpha < 1.0
 

@@ -87,17 +87,40 @@ class SquashedGaussianActor(nn.Module):
 
 
 class TwinQ(nn.Module):
-    """Two independent Q networks ``Q_i(s, a)``."""
+    """Two independent Q networks ``Q_i(s, a)``, evaluated together.
+
+    Layer ``l`` of both networks is one ``(2, d_in, d_out)`` weight and ``(2, 1, d_out)``
+    bias applied with a single ``baddbmm``, so the twins cost one product per layer,
+    not two. Each network's layers start as ``nn.Linear``'s do (weights and biases
+    uniform in ``+-1 / sqrt(d_in)``), so the pair is the same as two separate MLPs.
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size.
+        hidden: hidden layer sizes.
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
         super().__init__()
-        self.q1 = mlp([obs_dim + act_dim, *hidden, 1])
-        self.q2 = mlp([obs_dim + act_dim, *hidden, 1])
+        sizes = [obs_dim + act_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for d_in, d_out in zip(sizes[:-1], sizes[1:], strict=True):
+            bound = 1.0 / math.sqrt(d_in)
+            self.weights.append(nn.Parameter(torch.empty(2, d_in, d_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(2, 1, d_out).uniform_(-bound, bound)))
 
     def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
         """``(B,)`` and ``(B,)``."""
         x = torch.cat([obs, act], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+        h = x.expand(2, *x.shape)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = torch.relu(h)
+        q = h.squeeze(-1)
+        return q[0], q[1]
 
 
 @dataclass
@@ -165,10 +188,14 @@ class SACLearner:
         self.log_alpha = torch.tensor(math.log(config.init_alpha), device=self.device, requires_grad=True)
         self.target_entropy = float(-act_dim if config.target_entropy is None else config.target_entropy)
         lr = config.learning_rate
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr)
+        # fused: one kernel per step for all of a network's tensors (CPU and CUDA)
+        # instead of a dozen small ops per tensor; the same Adam arithmetic
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
         self.gamma, self.tau = config.gamma, config.tau
+        self._params: list[Tensor] = list(self.critic.parameters())
+        self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
         self.updates = 0
 
@@ -218,9 +245,8 @@ class SACLearner:
         self.actor_opt.step()
         self.critic.requires_grad_(True)
 
-        with torch.no_grad():
-            for p, pt in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
-                pt.mul_(1 - self.tau).add_(p, alpha=self.tau)
+        with torch.no_grad():  # Q' <- Q' + tau (Q - Q'), all tensors in one call
+            torch._foreach_lerp_(self._target_params, self._params, self.tau)
         self.updates += 1
         return dict(
             critic_loss=critic_loss.item(),

@@ -118,6 +118,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=None, help="the most epochs per refit")
     parser.add_argument("--max-steps", type=int, default=None, help="episode length (the env's limit)")
     parser.add_argument("--particles", type=int, default=None)
+    parser.add_argument("--seed-episodes", type=int, default=None, help="random-action episodes first")
     parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate the final controller")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_pets"))
     args = parser.parse_args()
@@ -130,7 +131,7 @@ def main() -> None:
                                 bfloat16=args.bfloat16, planner=args.planner, population=args.population,
                                 iterations=args.iterations, horizon=args.horizon, patience=args.patience,
                                 epochs=args.epochs, max_steps=args.max_steps,
-                                particles=args.particles))  # fmt: skip
+                                particles=args.particles, seed_episodes=args.seed_episodes))  # fmt: skip
         print(json.dumps(results[-1]), flush=True)
     n_solved = sum(r["solved_at_episode"] is not None for r in results)
     print(f"\n{args.env}: solved in {n_solved} of {len(results)} seeds within {args.episodes} episodes")

@@ -71,3 +71,17 @@ def test_hopper_falls_and_terminates():
     _, states, actions, _, ends = record(task, 0, steps=1000)
     assert ends[-1] and len(ends) < 1000  # random actions topple the hopper
     assert task.can_terminate
+
+
+def test_half_cheetah_model_features_take_the_pitch_as_sine_and_cosine():
+    task = HalfCheetahTask()
+    obs = torch.randn(4, 17, dtype=torch.float64)
+    flipped = obs.clone()
+    flipped[:, 1] += 2 * np.pi  # one full flip: the same body pose
+    feats = task.preprocess(obs)
+    assert feats.shape == (4, 18) and task.feature_dim(17) == 18
+    torch.testing.assert_close(feats, task.preprocess(flipped))
+    torch.testing.assert_close(feats[:, 1], torch.sin(obs[:, 1]))
+    torch.testing.assert_close(feats[:, 2], torch.cos(obs[:, 1]))
+    torch.testing.assert_close(feats[:, 3:], obs[:, 2:])
+    torch.testing.assert_close(feats[:, 0], obs[:, 0])

@@ -87,6 +87,11 @@ class HalfCheetahTask(MujocoTask):
         horizon=20, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
     )
 
+    def preprocess(self, state: Tensor) -> Tensor:
+        """The root's pitch ``obs[1]`` as its sine and cosine (a flip leaves it unbounded)."""
+        pitch = state[..., 1:2]
+        return torch.cat([state[..., :1], torch.sin(pitch), torch.cos(pitch), state[..., 2:]], dim=-1)
+
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Negated reward, the x-velocity taken as the trapezoid of the two observed ones."""
         x_dot = 0.5 * (state[:, 8] + next_state[:, 8])

@@ -118,6 +118,9 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--eval-episodes", type=int, default=5)
     p.add_argument("--gradient-steps", type=int, help="G (the env's default when omitted)")
+    p.add_argument("--rollout-schedule", type=int, nargs=4, metavar=("EA", "EB", "KA", "KB"),
+                   help="k's schedule (the env's default when omitted)")
+    p.add_argument("--model-train-freq", type=int, help="env steps between refits (the env's default)")
     p.add_argument("--sac-results", type=Path, help="a benchmarks/sac.py results.json for these seeds")
     p.add_argument("--sac-steps", type=int, help="run mbplan's SAC here for this many steps instead")
     p.add_argument("--sac-eval-every", type=int, default=1000)
@@ -149,6 +152,7 @@ def main() -> None:
         mbpo_runs[seed] = run_mbpo(
             args.env, args.steps, seed, args.out, eval_every=args.eval_every,
             eval_episodes=args.eval_episodes, gradient_steps=args.gradient_steps,
+            rollout_schedule=args.rollout_schedule, model_train_freq=args.model_train_freq,
         )  # fmt: skip
         r = mbpo_runs[seed]
         print(f"seed {seed} MBPO: " + " ".join(f"{x:.1f}" for x in r["returns"])

@@ -27,6 +27,7 @@ SMALL = dict(
     model_hidden=32,
     model_depth=2,
     model_epochs=20,
+    rollout_schedule=(1, 15, 1, 1),
 )
 
 
@@ -52,7 +53,12 @@ def test_defaults_come_from_the_paper_configs():
         200,
     )
     assert MBPOConfig.for_env("InvertedPendulum-v5").gradient_steps == 10
-    assert MBPOConfig.for_env("Pendulum-v1", gradient_steps=None).gradient_steps == 20
+    pendulum = MBPOConfig.for_env("Pendulum-v1", gradient_steps=None)
+    assert (pendulum.gradient_steps, pendulum.model_train_freq, pendulum.rollout_schedule) == (
+        20,
+        100,
+        (1, 15, 5, 5),
+    )
 
 
 class _StubModel:

@@ -48,14 +48,17 @@ from mbplan.tasks import make_task
 #: (InvertedPendulum: 250-step epochs, 10 updates per step, k = 1; Hopper: k from 1 to
 #: 15 over epochs 20-100, target entropy -1; HalfCheetah: k = 1, target entropy -3;
 #: 5 000 random steps first on the locomotion tasks). Pendulum is not in the paper: its
-#: episodes are 200 steps and it starts learning after one random episode.
+#: episodes are 200 steps and it starts learning after one random episode; its smooth
+#: 3-D dynamics are learned well from a few hundred steps, so it refits every 100 steps
+#: and rolls k = 5 (measured: SAC's final return after a median 900 env steps on 3
+#: seeds, against 1 500 and more with the paper's usual 250 and k = 1).
 #: The paper's holdout patience of 5 epochs suits its thousands of transitions; on a
 #: few hundred (1-3 batches an epoch) it stops a refit early: on 500 random Pendulum
 #: steps patience 25 gave a 5x lower holdout MSE (0.0087 against 0.044), so the small
 #: envs use 25.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
-                        rollout_schedule=(1, 15, 1, 1), model_patience=25),
+                        rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25),
     "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
                                 gradient_steps=10, rollout_schedule=(1, 15, 1, 1), model_patience=25),
     "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,

@@ -33,13 +33,38 @@ def test_rollouts_equal_stepping_the_env(env_id, nthread):
     rng = np.random.default_rng(0)
     actions = rng.uniform(env.action_space.low, env.action_space.high, size=(6, 25, sim.nu))
     batch = sim.rollout_numpy(start, actions).copy()
+    warm = env.unwrapped.data.qacc_warmstart.copy()
     for i in (0, 5):
         sim.set_state(env, start)
-        # The constraint solver's warm start is not part of mjSTATE_FULLPHYSICS: rollouts
-        # start it cold. Cold here too, the two agree to 1e-12 from any start; with the
-        # env's own warm start they differ by up to ~2e-9 after 25 steps on some starts.
-        env.unwrapped.data.qacc_warmstart[:] = 0.0
+        # The constraint solver's warm start is not part of mjSTATE_FULLPHYSICS; the
+        # simulator remembered the env's from get_state and rollouts start from it.
+        env.unwrapped.data.qacc_warmstart[:] = warm
         np.testing.assert_allclose(batch[i], stepped_states(env, sim, actions[i]), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("env_id", ["HalfCheetah-v5", "Hopper-v5"])
+def test_rollouts_repeat_the_envs_own_continuation_from_many_starts(env_id):
+    # No state is set back here: the env just goes on from where it stood, its solver
+    # warm start included, as it does when MPC plans from the measured state mid-episode.
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    sim = MujocoSimulator(env, nthread=1)
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        for _ in range(7):
+            env.step(env.action_space.sample())
+        start = sim.get_state(env)
+        actions = rng.uniform(-1, 1, size=(2, 25, sim.nu))
+        batch = sim.rollout_numpy(start, actions).copy()
+        np.testing.assert_allclose(batch[0], stepped_states(env, sim, actions[0]), rtol=0, atol=1e-12)
+    # a state the simulator did not read from the env starts the solver cold
+    other = sim.get_state(env)
+    other[2] += 0.01
+    batch = sim.rollout_numpy(other, actions).copy()
+    sim.set_state(env, other)
+    env.unwrapped.data.qacc_warmstart[:] = 0.0
+    np.testing.assert_allclose(batch[1], stepped_states(env, sim, actions[1]), rtol=0, atol=1e-12)
 
 
 def test_step_form_equals_sequence_form_and_costs_agree():

@@ -68,6 +68,7 @@ class MujocoSimulator:
         self._pool: mj_rollout.Rollout | None = mj_rollout.Rollout(nthread=pool_threads)
         self._datas = [mujoco.MjData(model) for _ in range(max(pool_threads, 1))]
         self._out: np.ndarray | None = None
+        self._warm: tuple[np.ndarray, np.ndarray] | None = None  # (state, its qacc_warmstart)
         self.physics_steps = 0  # counted for throughput reports
 
     @property
@@ -76,10 +77,17 @@ class MujocoSimulator:
         return float(self.model.opt.timestep) * self.frame_skip
 
     def get_state(self, env: Any) -> np.ndarray:
-        """``(nstate,)`` float64 full physics state of a MuJoCo env's data."""
+        """``(nstate,)`` float64 full physics state of a MuJoCo env's data.
+
+        The env's constraint-solver warm start (``qacc_warmstart``, not part of
+        ``mjSTATE_FULLPHYSICS``) is remembered with it: rollouts that start from exactly
+        this state start the solver from it too, so they repeat the env's own next steps
+        bit for bit instead of differing by ~1e-9 once contacts are active.
+        """
         data = getattr(env, "unwrapped", env).data
         state = np.empty(self.nstate, dtype=np.float64)
         mujoco.mj_getState(self.model, data, state, FULLPHYSICS)
+        self._warm = (state.copy(), np.array(data.qacc_warmstart, dtype=np.float64))
         return state
 
     def set_state(self, env: Any, state: Any) -> None:
@@ -125,7 +133,11 @@ class MujocoSimulator:
         shape = (n, h * fs, self.nstate)
         if self._out is None or self._out.shape != shape:
             self._out = np.empty(shape, dtype=np.float64)
-        kwargs = {} if self.chunk_size is None else {"chunk_size": int(self.chunk_size)}
+        kwargs: dict[str, Any] = {} if self.chunk_size is None else {"chunk_size": int(self.chunk_size)}
+        if self._warm is not None and s.ndim == 1 and np.array_equal(s, self._warm[0]):
+            kwargs["initial_warmstart"] = np.ascontiguousarray(
+                np.broadcast_to(self._warm[1], (n, self.model.nv))
+            )
         if self._pool is None:
             raise RuntimeError("the simulator was closed")
         self._pool.rollout(self.model, self._datas, s0, ctrl, state=self._out, **kwargs)

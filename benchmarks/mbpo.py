@@ -4,8 +4,10 @@ For each seed, runs ``mbplan.agents.MBPO`` with the env's defaults and reads its
 evaluation curve (the mean return of ``--eval-episodes`` deterministic episodes on a
 separate env with fixed seeds, the protocol of ``benchmarks/sac.py``). SAC on the same
 seeds either runs here (``--sac-steps N``: mbplan's SAC, which matches SB3's, see
-``benchmarks/sac.py``) or is read from a ``benchmarks/sac.py`` results file
-(``--sac-results``), whose mbplan and SB3 curves both count.
+``benchmarks/sac.py``) or is read from ``benchmarks/sac.py`` results files
+(``--sac-results``, one or more, e.g. seeds run in two processes), whose mbplan and
+SB3 curves both count. ``--mbpo-results`` judges the MBPO runs of an earlier results
+file of this script against the SAC runs given, without running MBPO again.
 
 Each seed is judged on its own evaluation starts (SAC and MBPO of one seed evaluate
 on the same fixed env seeds): the level of seed ``s`` is SAC's final evaluation return
@@ -20,8 +22,8 @@ Run: ``python benchmarks/mbpo.py --env InvertedPendulum-v5 --steps 3000 --seeds 
 --sac-results runs/bench_sac_ip/results.json [--level 1000] [--out runs/bench_mbpo]``;
 ``--speed --env Hopper-v5`` only times 500 env steps at G = 20 after 1 000 random ones
 (a refit and 100 000-state rollouts every 250 steps), split into SAC updates, model
-work and the rest. Runs go one
-after another; never run two torch jobs at once on a 2-core machine.
+work and the rest. Runs go one after another; two at once on a 2-core machine only
+with ``OMP_NUM_THREADS=1`` each (two multi-threaded torch jobs slow each other ~40×).
 """
 
 from __future__ import annotations
@@ -118,10 +120,22 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--eval-episodes", type=int, default=5)
     p.add_argument("--gradient-steps", type=int, help="G (the env's default when omitted)")
-    p.add_argument("--rollout-schedule", type=int, nargs=4, metavar=("EA", "EB", "KA", "KB"),
-                   help="k's schedule (the env's default when omitted)")
+    p.add_argument(
+        "--rollout-schedule",
+        type=int,
+        nargs=4,
+        metavar=("EA", "EB", "KA", "KB"),
+        help="k's schedule (the env's default when omitted)",
+    )
     p.add_argument("--model-train-freq", type=int, help="env steps between refits (the env's default)")
-    p.add_argument("--sac-results", type=Path, help="a benchmarks/sac.py results.json for these seeds")
+    p.add_argument(
+        "--sac-results", type=Path, nargs="+", help="benchmarks/sac.py results.json files holding these seeds"
+    )
+    p.add_argument(
+        "--mbpo-results",
+        type=Path,
+        help="judge the MBPO runs of an earlier results file of this script instead of running MBPO",
+    )
     p.add_argument("--sac-steps", type=int, help="run mbplan's SAC here for this many steps instead")
     p.add_argument("--sac-eval-every", type=int, default=1000)
     p.add_argument("--level", type=float, help="the return to reach (default: SAC's final, per seed)")
@@ -137,18 +151,29 @@ def main() -> None:
         p.error("give exactly one of --sac-results and --sac-steps")
 
     sac_runs: dict[str, dict[int, dict[str, Any]]] = {}
-    if args.sac_results is not None:
-        saved = json.loads(args.sac_results.read_text())
+    for path in args.sac_results or []:
+        saved = json.loads(path.read_text())
         if saved["env"] != args.env:
-            p.error(f"{args.sac_results} holds {saved['env']}, not {args.env}")
+            p.error(f"{path} holds {saved['env']}, not {args.env}")
         for seed in args.seeds:
-            for name, run in saved["runs"][str(seed)].items():
+            for name, run in saved["runs"].get(str(seed), {}).items():
                 sac_runs.setdefault(f"SAC ({name})", {})[seed] = run
+    missing = [s for s in args.seeds for runs in sac_runs.values() if s not in runs]
+    if args.sac_results and missing:
+        p.error(f"the SAC results hold no run for seeds {sorted(set(missing))}")
+    earlier = json.loads(args.mbpo_results.read_text()) if args.mbpo_results else None
+    if earlier is not None and (
+        earlier["env"] != args.env or any(str(s) not in earlier["mbpo"] for s in args.seeds)
+    ):
+        p.error(f"{args.mbpo_results} holds no {args.env} MBPO runs for seeds {args.seeds}")
     mbpo_runs: dict[int, dict[str, Any]] = {}
     for seed in args.seeds:
         if args.sac_steps is not None:
             run = run_sac(args.env, args.sac_steps, seed, args.sac_eval_every, args.eval_episodes, args.out)
             sac_runs.setdefault("SAC (mbplan)", {})[seed] = run
+        if earlier is not None:
+            mbpo_runs[seed] = earlier["mbpo"][str(seed)]
+            continue
         mbpo_runs[seed] = run_mbpo(
             args.env, args.steps, seed, args.out, eval_every=args.eval_every,
             eval_episodes=args.eval_episodes, gradient_steps=args.gradient_steps,

@@ -45,7 +45,9 @@ from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.tasks import make_task
 
 #: Per-env defaults, from the MBPO paper's configurations where it has the env
-#: (InvertedPendulum: 250-step epochs, 10 updates per step, k = 1; Hopper: k from 1 to
+#: (InvertedPendulum: 250-step epochs, k = 1, and G = 20, the issue's default, where
+#: the paper's config has 10: measured, 20 reaches the 1 000 ceiling after a median
+#: 1 750 env steps on 3 seeds against 2 250 with 10; Hopper: k from 1 to
 #: 15 over epochs 20-100, target entropy -1; HalfCheetah: k = 1, target entropy -3;
 #: 5 000 random steps first on the locomotion tasks). Pendulum is not in the paper: its
 #: episodes are 200 steps and it starts learning after one random episode; its smooth
@@ -60,7 +62,7 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
                         rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25),
     "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
-                                gradient_steps=10, rollout_schedule=(1, 15, 1, 1), model_patience=25),
+                                rollout_schedule=(1, 15, 1, 1), model_patience=25),
     "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
                       target_entropy=-1.0, rollout_schedule=(20, 100, 1, 15)),
     "HalfCheetah-v5": dict(total_steps=400_000, epoch_length=1000, learning_starts=5000, eval_every=1000,

@@ -58,10 +58,8 @@ def main() -> None:
             torch.as_tensor(x[last], dtype=torch.float32) for x in (data.obs, data.action, data.next_obs)
         )
         with torch.no_grad():
-            feats = torch.cat([agent.task.preprocess(obs), act], dim=-1)
-            members = feats.unsqueeze(0).expand(agent.ensemble.num_members, -1, -1).contiguous()
-            mean, _ = agent.ensemble.predict(members)
-        true_delta, pred_delta = nxt - obs, mean.mean(dim=0)
+            mean, _ = agent.model.predict(obs, act)  # (E, B, nx) next states, every member every row
+        true_delta, pred_delta = nxt - obs, mean.mean(dim=0) - obs
         r2 = 1 - ((true_delta - pred_delta) ** 2).mean(dim=0) / true_delta.var(dim=0)
         print(f"one-step R^2 of the change, {last.stop - last.start} unseen transitions: positions (obs 0-7) "
               + " ".join(f"{v:.2f}" for v in r2[:8].tolist()))  # fmt: skip

@@ -129,7 +129,13 @@ def main() -> None:
     )
     p.add_argument("--model-train-freq", type=int, help="env steps between refits (the env's default)")
     p.add_argument(
-        "--sac-results", type=Path, nargs="+", help="benchmarks/sac.py results.json files holding these seeds"
+        "--model-stop-on", choices=["nll", "mse"], help="refits' early-stopping score (env default)"
+    )
+    p.add_argument(
+        "--sac-results",
+        type=Path,
+        nargs="+",
+        help="benchmarks/sac.py results.json files (or this script's results files) holding these seeds",
     )
     p.add_argument(
         "--mbpo-results",
@@ -155,7 +161,13 @@ def main() -> None:
         saved = json.loads(path.read_text())
         if saved["env"] != args.env:
             p.error(f"{path} holds {saved['env']}, not {args.env}")
-        for seed in args.seeds:
+        if "sac" in saved:  # an earlier results file of this script: {name: {seed: run}}
+            for name, by_seed in saved["sac"].items():
+                for seed in args.seeds:
+                    if str(seed) in by_seed:
+                        sac_runs.setdefault(name, {})[seed] = by_seed[str(seed)]
+            continue
+        for seed in args.seeds:  # benchmarks/sac.py's results.json: {seed: {name: run}}
             for name, run in saved["runs"].get(str(seed), {}).items():
                 sac_runs.setdefault(f"SAC ({name})", {})[seed] = run
     missing = [s for s in args.seeds for runs in sac_runs.values() if s not in runs]
@@ -178,6 +190,7 @@ def main() -> None:
             args.env, args.steps, seed, args.out, eval_every=args.eval_every,
             eval_episodes=args.eval_episodes, gradient_steps=args.gradient_steps,
             rollout_schedule=args.rollout_schedule, model_train_freq=args.model_train_freq,
+            model_stop_on=args.model_stop_on,
         )  # fmt: skip
         r = mbpo_runs[seed]
         print(f"seed {seed} MBPO: " + " ".join(f"{x:.1f}" for x in r["returns"])

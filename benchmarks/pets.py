@@ -116,6 +116,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=None)
     parser.add_argument("--patience", type=int, default=None, help="refit early-stopping patience")
     parser.add_argument("--epochs", type=int, default=None, help="the most epochs per refit")
+    parser.add_argument("--stop-on", choices=["nll", "mse"], default=None, help="early-stopping score")
     parser.add_argument("--max-steps", type=int, default=None, help="episode length (the env's limit)")
     parser.add_argument("--particles", type=int, default=None)
     parser.add_argument("--seed-episodes", type=int, default=None, help="random-action episodes first")
@@ -130,7 +131,7 @@ def main() -> None:
         results.append(run_seed(args.env, seed, args.episodes, args.out, args.eval_episodes,
                                 bfloat16=args.bfloat16, planner=args.planner, population=args.population,
                                 iterations=args.iterations, horizon=args.horizon, patience=args.patience,
-                                epochs=args.epochs, max_steps=args.max_steps,
+                                epochs=args.epochs, max_steps=args.max_steps, stop_on=args.stop_on,
                                 particles=args.particles, seed_episodes=args.seed_episodes))  # fmt: skip
         print(json.dumps(results[-1]), flush=True)
     n_solved = sum(r["solved_at_episode"] is not None for r in results)

@@ -117,6 +117,11 @@ def _add_train_parser(sub: Any) -> None:
     pets.add_argument(
         "--patience", type=int, help="refit early-stopping patience in epochs (25; cart-pole 100)"
     )
+    pets.add_argument(
+        "--stop-on",
+        choices=["nll", "mse"],
+        help="holdout score of early stopping (nll; HalfCheetah, Hopper mse)",
+    )
     pets.add_argument("--planner", choices=["cem", "icem", "mppi"], default=None)
     pets.add_argument("--propagation", choices=["tsinf", "ts1", "expectation", "mean"], default=None)
     pets.add_argument("--max-steps", type=int, help="steps per episode (the env's limit)")
@@ -169,6 +174,9 @@ def _add_train_parser(sub: Any) -> None:
     mbpo.add_argument(
         "--model-train-freq", type=int, help="env steps between refits and rollouts (250; Pendulum 100)"
     )
+    mbpo.add_argument(
+        "--model-stop-on", choices=["nll", "mse"], help="refits' early-stopping score (mse; Pendulum, IP nll)"
+    )
     mbpo.add_argument("--rollout-batch-size", type=int, help="branches per refit (100000)")
     mbpo.add_argument("--rollout-schedule", type=int, nargs=4, metavar=("EPOCH_A", "EPOCH_B", "K_A", "K_B"),
                       help="k = K_A until EPOCH_A, K_B from EPOCH_B, linear between")  # fmt: skip
@@ -204,6 +212,7 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
             depth=args.depth,
             epochs=args.epochs,
             patience=args.patience,
+            stop_on=args.stop_on,
             planner=args.planner,
             propagation=args.propagation,
             max_steps=args.max_steps,
@@ -292,6 +301,7 @@ def run_train_mbpo(args: argparse.Namespace) -> dict[str, Any]:
             gradient_steps=args.gradient_steps,
             real_ratio=args.real_ratio,
             model_train_freq=args.model_train_freq,
+            model_stop_on=args.model_stop_on,
             rollout_batch_size=args.rollout_batch_size,
             rollout_schedule=args.rollout_schedule,
             retain_epochs=args.retain_epochs,

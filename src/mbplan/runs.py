@@ -32,6 +32,26 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
+def changed_settings(
+    saved: dict[str, Any],
+    mine: dict[str, Any],
+    free: tuple[str, ...] = (),
+    legacy: dict[str, Any] | None = None,
+) -> list[str]:
+    """The settings a resume would change: keys whose values differ, ``free`` ones aside.
+
+    Args:
+        saved: the checkpoint's config.
+        mine: the config of the run that would resume it.
+        free: keys allowed to change on resume.
+        legacy: for settings added after a checkpoint was written, the value its code
+            had then (a key missing from ``saved`` is compared as this value).
+    """
+    old = {**(legacy or {}), **saved}
+    keys = (set(old) | set(mine)) - set(free)
+    return sorted(k for k in keys if k not in old or k not in mine or old[k] != mine[k])
+
+
 class RunDir:
     """A folder holding one run's settings, progress and results.
 

@@ -30,6 +30,9 @@ class TrainConfig:
         weight_decay: L2 penalty on all weights.
         holdout_ratio: fraction of the rows kept out for early stopping and elites.
         patience: epochs without holdout improvement before stopping.
+        stop_on: the holdout score early stopping watches: ``"nll"`` (probabilistic
+            members' Gaussian NLL, which also scores the variance head) or ``"mse"``
+            (the mean's error alone; always used for deterministic members).
         bootstrap: resample the training rows per member (with replacement).
         seed: seed of the split, bootstraps and minibatch order.
         progress: show a progress bar.
@@ -41,6 +44,7 @@ class TrainConfig:
     weight_decay: float = 5e-5
     holdout_ratio: float = 0.1
     patience: int = 10
+    stop_on: str = "nll"
     bootstrap: bool = True
     seed: int = 0
     progress: bool = False
@@ -50,6 +54,8 @@ class TrainConfig:
             raise ValueError(f"invalid training settings: {self}")
         if not 0.0 <= self.holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in [0, 1), got {self.holdout_ratio}")
+        if self.stop_on not in ("nll", "mse"):
+            raise ValueError(f"stop_on must be 'nll' or 'mse', got {self.stop_on!r}")
 
 
 @dataclass
@@ -145,9 +151,8 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
             member_mse, member_nll = torch.tensor([metrics.train_mse[-1]] * e), torch.full((e,), math.nan)
         metrics.holdout_mse.append(float(member_mse.mean()))
         metrics.holdout_nll.append(float(member_nll.mean()))
-        # The NLL also scores the variance head, which keeps improving after the mean
-        # has converged; stopping on MSE alone would leave the variances half-fit.
-        score = metrics.holdout_nll[-1] if model.probabilistic and n_hold else metrics.holdout_mse[-1]
+        use_nll = config.stop_on == "nll" and model.probabilistic and n_hold
+        score = metrics.holdout_nll[-1] if use_nll else metrics.holdout_mse[-1]
         bar.set_postfix(holdout_mse=f"{score:.4f}")
         if score < best_score - 1e-6:
             best_score, since_best, metrics.best_epoch = score, 0, epoch

@@ -46,6 +46,7 @@ def test_defaults_come_from_the_paper_configs():
         -1.0,
     )
     assert (hopper.model_train_freq, hopper.rollout_batch_size, hopper.real_ratio) == (250, 100_000, 0.05)
+    assert (hopper.model_patience, hopper.model_stop_on) == (5, "mse")  # the paper's holdout MSE
     assert (hopper.ensemble_size, hopper.num_elites, hopper.model_depth, hopper.model_hidden) == (
         7,
         5,

@@ -198,3 +198,20 @@ def test_training_is_seeded_and_restores_the_best_weights():
     assert torch.equal(a.predict(x[:5])[0], b.predict(x[:5])[0])
     assert len(a.elites) == 2
     assert ma.holdout_nll[ma.best_epoch] == min(ma.holdout_nll)
+
+
+def test_early_stopping_can_watch_the_holdout_mse_instead_of_the_nll():
+    # A small noisy set: the holdout NLL is best at another epoch than the holdout MSE
+    # (the variance head keeps changing after the mean); each criterion restores its own.
+    x, y = interval_data(n=120, noise=0.3)
+    runs = {}
+    for stop_on in ("nll", "mse"):
+        ens = ProbabilisticEnsemble(1, 1, 3, hidden=64, depth=2, seed=1)
+        runs[stop_on] = ens.fit(x, y, epochs=150, patience=150, batch_size=16, stop_on=stop_on, seed=2)
+    nll, mse = runs["nll"], runs["mse"]
+    assert nll.holdout_nll == mse.holdout_nll  # same training; only the restored epoch differs
+    assert nll.holdout_nll[nll.best_epoch] == min(nll.holdout_nll)
+    assert mse.holdout_mse[mse.best_epoch] == min(mse.holdout_mse)
+    assert nll.best_epoch != mse.best_epoch
+    with pytest.raises(ValueError, match="stop_on must be 'nll' or 'mse'"):
+        ProbabilisticEnsemble(1, 1, 2).fit(x, y, stop_on="loss")

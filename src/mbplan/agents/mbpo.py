@@ -60,9 +60,11 @@ from mbplan.tasks import make_task
 #: envs use 25.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
-                        rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25),
+                        rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25,
+                        model_stop_on="nll"),
     "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
-                                rollout_schedule=(1, 15, 1, 1), model_patience=25),
+                                rollout_schedule=(1, 15, 1, 1), model_patience=25,
+                                model_stop_on="nll"),
     "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
                       target_entropy=-1.0, rollout_schedule=(20, 100, 1, 15)),
     "HalfCheetah-v5": dict(total_steps=400_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
@@ -94,6 +96,8 @@ class MBPOConfig(SACConfig):
         model_depth: hidden layers per member.
         model_epochs: the most epochs per refit.
         model_patience: holdout early-stopping patience (epochs).
+        model_stop_on: the holdout score early stopping watches: ``"mse"`` (the
+            paper's) or ``"nll"``.
         holdout_ratio: share of the real data held out for early stopping and elites.
     """
 
@@ -110,6 +114,7 @@ class MBPOConfig(SACConfig):
     model_depth: int = 4
     model_epochs: int = 200
     model_patience: int = 5
+    model_stop_on: str = "mse"
     holdout_ratio: float = 0.2
 
     @classmethod
@@ -146,6 +151,7 @@ class MBPO(SAC):
     """
 
     name = "MBPO"
+    LEGACY_SETTINGS = {"model_stop_on": "nll"}  # refits watched the holdout NLL before the setting
 
     def __init__(self, config: MBPOConfig, out: str | Path, quiet: bool = False) -> None:
         if not 0.0 <= config.real_ratio <= 1.0:
@@ -194,6 +200,7 @@ class MBPO(SAC):
             self.buffer,
             epochs=cfg.model_epochs,
             patience=cfg.model_patience,
+            stop_on=cfg.model_stop_on,
             holdout_ratio=cfg.holdout_ratio,
             seed=cfg.seed + self.model_fits,
         )

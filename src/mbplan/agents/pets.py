@@ -37,7 +37,7 @@ from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.mpc import MPC
 from mbplan.planners import make_planner
 from mbplan.rollout import TrajectorySampler
-from mbplan.runs import RunDir
+from mbplan.runs import RunDir, changed_settings
 from mbplan.tasks import make_task
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
@@ -48,14 +48,19 @@ from mbplan.tasks import make_task
 #: patience 25 with up to 300 epochs solved it in 2 of 5 seeds, patience 100 with up
 #: to 2 000 epochs in 3 of 5 (BENCHMARKS.md), so the cart-pole uses the latter.
 #: The MuJoCo envs take the PETS paper's horizons (HalfCheetah 30, Reacher 25) and its
-#: 200-unit members (4 layers for HalfCheetah).
+#: 200-unit members (4 layers for HalfCheetah). HalfCheetah's (and Hopper's) refits stop
+#: on the holdout MSE, not the NLL: on a saved 5 000-transition HalfCheetah buffer the
+#: holdout NLL was best after ~25-65 epochs, when the model explained -47% of the
+#: forward velocity's change on later episodes; stopping on the MSE trained on (best
+#: epoch ~90-270) and explained 73-74% (BENCHMARKS.md). The PETS paper and mbrl-lib use
+#: no holdout at all for this env, and MBPO stops on the holdout MSE.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3, patience=100, epochs=2000),
     "Pendulum-v1": dict(horizon=25, hidden=200, depth=3),
     "InvertedPendulum-v5": dict(horizon=25, hidden=200, depth=3),
     "Reacher-v5": dict(horizon=25, hidden=200, depth=3),
-    "HalfCheetah-v5": dict(horizon=30, hidden=200, depth=4),
-    "Hopper-v5": dict(horizon=30, hidden=200, depth=4),
+    "HalfCheetah-v5": dict(horizon=30, hidden=200, depth=4, stop_on="mse"),
+    "Hopper-v5": dict(horizon=30, hidden=200, depth=4, stop_on="mse"),
 }
 
 
@@ -80,6 +85,7 @@ class PETSConfig:
         propagation: ``"tsinf"``, ``"ts1"``, ``"expectation"`` or ``"mean"``.
         epochs: the most epochs per refit (holdout early stopping ends most sooner).
         patience: early-stopping patience.
+        stop_on: the holdout score early stopping watches, ``"nll"`` or ``"mse"``.
         max_steps: steps per episode (the env's limit if None).
         device: ``"cpu"`` or ``"cuda"``.
         bfloat16: run the ensemble's planning forward in bfloat16.
@@ -102,6 +108,7 @@ class PETSConfig:
     propagation: str = "tsinf"
     epochs: int = 300
     patience: int = 25
+    stop_on: str = "nll"
     max_steps: int | None = None
     device: str = "cpu"
     bfloat16: bool = False
@@ -208,11 +215,10 @@ class PETS:
         if path is None:
             return False
         state = torch.load(path / "state.pt", weights_only=False)
-        free = ("episodes", "device", "tensorboard")  # may change on resume
-        saved = {k: v for k, v in state["config"].items() if k not in free}
-        mine = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in free}
-        if saved != mine:
-            diff = sorted(k for k in saved if saved[k] != mine.get(k))
+        diff = changed_settings(state["config"], dataclasses.asdict(self.config),
+                                free=("episodes", "device", "tensorboard"),  # may change on resume
+                                legacy={"stop_on": "nll"})  # fmt: skip
+        if diff:
             raise ValueError(f"--resume with settings that differ from the checkpoint's: {diff}")
         self.buffer = ReplayBuffer.load(path / "buffer.npz")
         self.ensemble.restore(state["ensemble"])
@@ -250,7 +256,11 @@ class PETS:
         if not random_actions:
             cfg = self.config
             metrics = self.model.fit_buffer(
-                self.buffer, epochs=cfg.epochs, patience=cfg.patience, seed=cfg.seed + episode
+                self.buffer,
+                epochs=cfg.epochs,
+                patience=cfg.patience,
+                stop_on=cfg.stop_on,
+                seed=cfg.seed + episode,
             )
             holdout_nll = metrics.holdout_nll[metrics.best_epoch]
         obs, _ = self.env.reset(seed=self.config.seed + episode)

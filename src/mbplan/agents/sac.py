@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer, TransitionBatch
-from mbplan.runs import RunDir
+from mbplan.runs import RunDir, changed_settings
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -298,6 +298,8 @@ class SAC:
     """
 
     name = "SAC"
+    #: Settings added after checkpoints were written, with the value their code had.
+    LEGACY_SETTINGS: dict[str, Any] = {}
 
     def __init__(self, config: SACConfig, out: str | Path, quiet: bool = False) -> None:
         if config.total_steps < 1 or config.eval_every < 1:
@@ -370,13 +372,12 @@ class SAC:
         if path is None:
             return False
         state = torch.load(path / "state.pt", weights_only=False)
-        free = ("total_steps", "device")
-        saved = {k: v for k, v in state["config"].items() if k not in free}
-        mine = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in free}
-        if saved != mine:
-            raise ValueError(
-                f"--resume with changed settings: {sorted(k for k in saved if saved[k] != mine[k])}"
-            )
+        mine = dataclasses.asdict(self.config)
+        diff = changed_settings(
+            state["config"], mine, free=("total_steps", "device"), legacy=self.LEGACY_SETTINGS
+        )
+        if diff:
+            raise ValueError(f"--resume with changed settings: {diff}")
         self.buffer = ReplayBuffer.load(path / "buffer.npz")
         self.learner.load_state_dict(state["learner"])
         self.rng.bit_generator.state = state["rng"]

@@ -69,7 +69,7 @@ def main() -> None:
                                          config["ensemble_size"], config["hidden"], config["depth"],
                                          seed=args.seed)  # fmt: skip
         model = DynamicsModel(ensemble, agent.obs_dim, agent.act_dim, preprocess=agent.task.preprocess)
-        fit = dict(epochs=300, patience=25, seed=args.seed, **VARIANTS[name])
+        fit = {"epochs": 300, "patience": 25, "seed": args.seed, **VARIANTS[name]}
         t0 = time.perf_counter()
         metrics = model.fit(obs[:cut], act[:cut], nxt[:cut], **fit)
         seconds = time.perf_counter() - t0

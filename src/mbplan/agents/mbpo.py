@@ -57,7 +57,9 @@ from mbplan.tasks import make_task
 #: The paper's holdout patience of 5 epochs suits its thousands of transitions; on a
 #: few hundred (1-3 batches an epoch) it stops a refit early: on 500 random Pendulum
 #: steps patience 25 gave a 5x lower holdout MSE (0.0087 against 0.044), so the small
-#: envs use 25.
+#: envs use 25. Refits stop on the holdout MSE, as the paper's code does; Pendulum and
+#: InvertedPendulum keep the holdout NLL their figures were measured with (Pendulum on
+#: the MSE was no faster on two seeds, BENCHMARKS.md).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
                         rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25,

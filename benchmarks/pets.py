@@ -4,7 +4,9 @@ Runs ``mbplan train pets`` for each seed in a fresh run directory and reports, p
 seed, the episode returns, whether and when the task was solved, and the median
 planning time per step. Solved means: for ``mbplan/CartPoleSwingUp-v0`` the mean step
 cost over the last second (10 steps) below 0.1; for ``Pendulum-v1`` an episode return
-of at least -200.
+of at least -200. The other envs (Reacher, HalfCheetah, ...) have no such bar; the
+issue asks that their returns trend upward, so every seed's returns are also printed
+as means of consecutive blocks of five episodes.
 
 Run: ``python benchmarks/pets.py --env mbplan/CartPoleSwingUp-v0 --seeds 0 1 2 3 4
 [--episodes 10] [--bfloat16] [--out runs/bench_pets]``.
@@ -28,13 +30,20 @@ import numpy as np
 from mbplan.agents import PETS, PETSConfig
 
 
-def solved(env: str, agent: PETS, episode_return: float) -> bool:
-    """The issue's success criterion for one episode."""
+def solved(env: str, agent: PETS, episode_return: float) -> bool | None:
+    """The issue's success criterion for one episode (None: the env has none)."""
     if env == "mbplan/CartPoleSwingUp-v0":
         data = agent.buffer.get()
         last = -data.reward[-10:]  # the episode just played ends the buffer
         return bool(last.mean() < 0.1)
-    return episode_return >= -200.0
+    if env == "Pendulum-v1":
+        return episode_return >= -200.0
+    return None
+
+
+def means_of_five(returns: list[float]) -> list[float]:
+    """Means of episodes 1-5, 6-10, ... (a last, shorter block included)."""
+    return [float(np.mean(returns[i : i + 5])) for i in range(0, len(returns), 5)]
 
 
 def run_seed(env: str, seed: int, episodes: int, out: Path, eval_episodes: int = 0,
@@ -134,12 +143,18 @@ def main() -> None:
                                 epochs=args.epochs, max_steps=args.max_steps, stop_on=args.stop_on,
                                 particles=args.particles, seed_episodes=args.seed_episodes))  # fmt: skip
         print(json.dumps(results[-1]), flush=True)
-    n_solved = sum(r["solved_at_episode"] is not None for r in results)
-    print(f"\n{args.env}: solved in {n_solved} of {len(results)} seeds within {args.episodes} episodes")
+    has_bar = args.env in ("mbplan/CartPoleSwingUp-v0", "Pendulum-v1")
+    if has_bar:
+        n_solved = sum(r["solved_at_episode"] is not None for r in results)
+        print(f"\n{args.env}: solved in {n_solved} of {len(results)} seeds within {args.episodes} episodes")
+    else:
+        print(f"\n{args.env}: no solve bar; returns as means of five episodes")
     for r in results:
         ev = f", evaluation {np.mean(r['eval_returns']):.1f}" if r["eval_returns"] else ""
-        print(f"  seed {r['seed']}: solved at episode {r['solved_at_episode']}{ev}, "
-              f"{r['plan_ms_median']:.0f} ms/step, {r['wall_s']:.0f} s")  # fmt: skip
+        head = f"solved at episode {r['solved_at_episode']}" if has_bar else "returns"
+        print(f"  seed {r['seed']}: {head}{ev}, means of five "
+              + " ".join(f"{m:.1f}" for m in means_of_five(r["returns"]))
+              + f", {r['plan_ms_median']:.0f} ms/step, {r['wall_s']:.0f} s")  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"results_{args.env.replace('/', '_')}.json").write_text(json.dumps(results, indent=2))
 

@@ -48,12 +48,13 @@ from mbplan.tasks import make_task
 #: patience 25 with up to 300 epochs solved it in 2 of 5 seeds, patience 100 with up
 #: to 2 000 epochs in 3 of 5 (BENCHMARKS.md), so the cart-pole uses the latter.
 #: The MuJoCo envs take the PETS paper's horizons (HalfCheetah 30, Reacher 25) and its
-#: 200-unit members (4 layers for HalfCheetah). HalfCheetah's (and Hopper's) refits stop
-#: on the holdout MSE, not the NLL: on a saved 5 000-transition HalfCheetah buffer the
-#: holdout NLL was best after ~25-65 epochs, when the model explained -47% of the
-#: forward velocity's change on later episodes; stopping on the MSE trained on (best
-#: epoch ~90-270) and explained 73-74% (BENCHMARKS.md). The PETS paper and mbrl-lib use
-#: no holdout at all for this env, and MBPO stops on the holdout MSE.
+#: 200-unit members (4 layers for HalfCheetah). HalfCheetah's refits stop on the holdout
+#: MSE, not the NLL: on a saved 5 000-transition HalfCheetah buffer the holdout NLL was
+#: best after ~25-65 epochs, when the model explained -47% of the forward velocity's
+#: change on later episodes; stopping on the MSE trained on (best epoch ~90-270) and
+#: explained 73-74%, and a 25-episode run rose instead of falling (BENCHMARKS.md). The
+#: PETS paper and mbrl-lib use no holdout at all for this env; MBPO stops on the MSE.
+#: Hopper, driven by contacts alike, stops on the MSE too (by analogy; not measured).
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3, patience=100, epochs=2000),
     "Pendulum-v1": dict(horizon=25, hidden=200, depth=3),

@@ -1,9 +1,10 @@
 """Fitting ensembles: Adam with weight decay, bootstraps, holdout early stopping.
 
 Each member trains on its own bootstrap resample of the training split (PETS); every
-epoch the holdout split scores each member, training stops once the mean holdout MSE
-(the mean holdout NLL for probabilistic members) has not improved for ``patience``
-epochs, and the best weights are restored. The members with the lowest holdout MSE
+epoch the holdout split scores each member, training stops once the watched score
+(``stop_on``: the mean holdout NLL of probabilistic members, or the mean holdout MSE;
+deterministic members always the MSE) has not improved for ``patience`` epochs, and
+the best weights are restored. The members with the lowest holdout MSE
 become the elites.
 """
 

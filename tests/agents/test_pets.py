@@ -57,11 +57,19 @@ def test_resume_continues_and_refuses_other_settings(tmp_path):
         PETS(tiny_config(episodes=3), out, quiet=True).train()
     with pytest.raises(ValueError, match=r"differ from the checkpoint's: \['population'\]"):
         PETS(tiny_config(episodes=3, population=50), out, quiet=True).train(resume=True)
+    with pytest.raises(ValueError, match=r"differ from the checkpoint's: \['stop_on'\]"):
+        PETS(tiny_config(episodes=3, stop_on="mse"), out, quiet=True).train(resume=True)
     summary = PETS(tiny_config(episodes=3), out, quiet=True).train(resume=True)
     assert summary["episodes"] == 3 and summary["env_steps"] == 60
     # resuming gives what an uninterrupted run gives
     straight = PETS(tiny_config(episodes=3), tmp_path / "straight", quiet=True).train()
     assert summary["episode_returns"] == straight["episode_returns"]
+
+
+def test_halfcheetah_refits_stop_on_the_holdout_mse():
+    assert PETSConfig.for_env("HalfCheetah-v5").stop_on == "mse"  # the NLL stopped before vx was learned
+    assert PETSConfig.for_env("Pendulum-v1").stop_on == "nll"
+    assert PETSConfig.for_env("HalfCheetah-v5", stop_on="nll").stop_on == "nll"
 
 
 def _launch(out: Path, episodes: int, max_steps: int = 40) -> subprocess.Popen:

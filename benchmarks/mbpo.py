@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from mbplan.agents import MBPO, SAC, MBPOConfig, SACConfig
+from mbplan.training import STOP_ON
 
 
 def first_reaching(steps: list[int], returns: list[float], level: float, tolerance: float) -> int | None:
@@ -128,9 +129,7 @@ def main() -> None:
         help="k's schedule (the env's default when omitted)",
     )
     p.add_argument("--model-train-freq", type=int, help="env steps between refits (the env's default)")
-    p.add_argument(
-        "--model-stop-on", choices=["nll", "mse"], help="refits' early-stopping score (env default)"
-    )
+    p.add_argument("--model-stop-on", choices=STOP_ON, help="refits' early-stopping score (env default)")
     p.add_argument(
         "--sac-results",
         type=Path,

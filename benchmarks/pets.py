@@ -28,6 +28,10 @@ from typing import Any
 import numpy as np
 
 from mbplan.agents import PETS, PETSConfig
+from mbplan.training import STOP_ON
+
+#: The envs the issue gives a solve bar (see :func:`solved`); the rest are judged by trend.
+SOLVE_BARS = ("mbplan/CartPoleSwingUp-v0", "Pendulum-v1")
 
 
 def solved(env: str, agent: PETS, episode_return: float) -> bool | None:
@@ -125,7 +129,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=None)
     parser.add_argument("--patience", type=int, default=None, help="refit early-stopping patience")
     parser.add_argument("--epochs", type=int, default=None, help="the most epochs per refit")
-    parser.add_argument("--stop-on", choices=["nll", "mse"], default=None, help="early-stopping score")
+    parser.add_argument("--stop-on", choices=STOP_ON, default=None, help="early-stopping score")
     parser.add_argument("--max-steps", type=int, default=None, help="episode length (the env's limit)")
     parser.add_argument("--particles", type=int, default=None)
     parser.add_argument("--seed-episodes", type=int, default=None, help="random-action episodes first")
@@ -143,7 +147,7 @@ def main() -> None:
                                 epochs=args.epochs, max_steps=args.max_steps, stop_on=args.stop_on,
                                 particles=args.particles, seed_episodes=args.seed_episodes))  # fmt: skip
         print(json.dumps(results[-1]), flush=True)
-    has_bar = args.env in ("mbplan/CartPoleSwingUp-v0", "Pendulum-v1")
+    has_bar = args.env in SOLVE_BARS
     if has_bar:
         n_solved = sum(r["solved_at_episode"] is not None for r in results)
         print(f"\n{args.env}: solved in {n_solved} of {len(results)} seeds within {args.episodes} episodes")

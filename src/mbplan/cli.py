@@ -30,6 +30,7 @@ from mbplan.planners import PLANNERS, make_planner
 from mbplan.plotting import plot_episodes
 from mbplan.runs import RunDir
 from mbplan.tasks import MUJOCO_TASKS, TASKS, MujocoTask, make_task
+from mbplan.training import STOP_ON
 
 OBS_LABELS = {
     "Pendulum-v1": ["cos th", "sin th", "th_dot"],
@@ -119,7 +120,7 @@ def _add_train_parser(sub: Any) -> None:
     )
     pets.add_argument(
         "--stop-on",
-        choices=["nll", "mse"],
+        choices=STOP_ON,
         help="holdout score of early stopping (nll; HalfCheetah, Hopper mse)",
     )
     pets.add_argument("--planner", choices=["cem", "icem", "mppi"], default=None)
@@ -175,7 +176,7 @@ def _add_train_parser(sub: Any) -> None:
         "--model-train-freq", type=int, help="env steps between refits and rollouts (250; Pendulum 100)"
     )
     mbpo.add_argument(
-        "--model-stop-on", choices=["nll", "mse"], help="refits' early-stopping score (mse; Pendulum, IP nll)"
+        "--model-stop-on", choices=STOP_ON, help="refits' early-stopping score (mse; Pendulum, IP nll)"
     )
     mbpo.add_argument("--rollout-batch-size", type=int, help="branches per refit (100000)")
     mbpo.add_argument("--rollout-schedule", type=int, nargs=4, metavar=("EPOCH_A", "EPOCH_B", "K_A", "K_B"),

@@ -19,6 +19,9 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+#: The holdout scores early stopping can watch (:attr:`TrainConfig.stop_on`).
+STOP_ON = ("nll", "mse")
+
 
 @dataclass
 class TrainConfig:
@@ -55,7 +58,7 @@ class TrainConfig:
             raise ValueError(f"invalid training settings: {self}")
         if not 0.0 <= self.holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in [0, 1), got {self.holdout_ratio}")
-        if self.stop_on not in ("nll", "mse"):
+        if self.stop_on not in STOP_ON:
             raise ValueError(f"stop_on must be 'nll' or 'mse', got {self.stop_on!r}")
 
 

@@ -135,6 +135,9 @@ class PETS:
         quiet: no per-episode lines.
     """
 
+    #: Settings added after checkpoints were written, with the value their code had.
+    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll"}
+
     def __init__(self, config: PETSConfig, out: str | Path, quiet: bool = False) -> None:
         if config.episodes < 1 or config.seed_episodes < 0:
             raise ValueError(f"need episodes >= 1 and seed_episodes >= 0, got {config}")
@@ -218,7 +221,7 @@ class PETS:
         state = torch.load(path / "state.pt", weights_only=False)
         diff = changed_settings(state["config"], dataclasses.asdict(self.config),
                                 free=("episodes", "device", "tensorboard"),  # may change on resume
-                                legacy={"stop_on": "nll"})  # fmt: skip
+                                legacy=self.LEGACY_SETTINGS)  # fmt: skip
         if diff:
             raise ValueError(f"--resume with settings that differ from the checkpoint's: {diff}")
         self.buffer = ReplayBuffer.load(path / "buffer.npz")

@@ -1,5 +1,6 @@
 """SAC: the update rule's pieces, seeding, checkpoints and resume."""
 
+import io
 import json
 import math
 
@@ -7,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from mbplan.agents import SAC, SACConfig
-from mbplan.agents.sac import SquashedGaussianActor
+from mbplan.agents import SAC, SACConfig, SACLearner
+from mbplan.agents.sac import AutogradSACLearner, SquashedGaussianActor
 from mbplan.buffer import ReplayBuffer
 from mbplan.cli import main
 
@@ -30,10 +31,68 @@ def test_squashed_log_prob_matches_the_change_of_variables():
     assert torch.allclose(det, torch.tanh(actor.mu(h)))
 
 
+@pytest.mark.parametrize("hidden", [(32, 32), (24, 16, 8)])
+def test_hand_written_gradients_equal_autograds_update(hidden):
+    cfg = SACConfig(hidden=hidden, learning_rate=1e-2, init_alpha=0.3)
+    ours, ref = SACLearner(5, 2, cfg, seed=3), AutogradSACLearner(5, 2, cfg, seed=3)
+    rng = np.random.default_rng(0)
+    with torch.no_grad():  # a log-std head that clamps on some rows, so the clamp's gradient is tested too
+        for learner in (ours, ref):
+            learner.actor.log_std.bias[0] = 2.5
+    for _ in range(10):
+        buf = ReplayBuffer(5, 2, seed=int(rng.integers(1000)))
+        for _ in range(64):
+            buf.add(rng.normal(size=5), rng.uniform(-1, 1, 2), rng.normal(size=5), rng.normal(),
+                    terminated=bool(rng.random() < 0.2))  # fmt: skip
+        batch = buf.sample(64)
+        ours.update(batch)
+        ref.update(batch)
+    assert ours.alpha == pytest.approx(ref.alpha, rel=1e-6)
+    for net in ("actor", "critic", "critic_target"):
+        for (name, p), q in zip(
+            getattr(ours, net).named_parameters(), getattr(ref, net).parameters(), strict=True
+        ):
+            assert torch.allclose(p, q, atol=1e-5), (net, name, float((p - q).abs().max()))
+    # and the steps moved the weights: the test compares learning, not two idle copies
+    fresh = SACLearner(5, 2, cfg, seed=3)
+    assert not torch.allclose(ours.actor.mu.weight, fresh.actor.mu.weight, atol=1e-3)
+
+
+def test_loading_a_state_into_a_used_learner_continues_like_the_original():
+    cfg = SACConfig(hidden=(16, 16), learning_rate=1e-2)
+    buf = ReplayBuffer(3, 1, seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        buf.add(rng.normal(size=3), rng.uniform(-1, 1, 1), rng.normal(size=3), rng.normal())
+    data = [buf.sample(32) for _ in range(8)]
+    a, b = SACLearner(3, 1, cfg, seed=0), SACLearner(3, 1, cfg, seed=9)
+    for batch in data[:4]:
+        a.update(batch)
+        b.update(batch)  # b's optimisers now hold state of their own
+    saved = io.BytesIO()  # as a checkpoint does: a copy, not a's live tensors
+    torch.save(a.state_dict(), saved)
+    saved.seek(0)
+    b.load_state_dict(torch.load(saved, weights_only=False))
+    for batch in data[4:]:
+        a.update(batch)
+        b.update(batch)
+    for p, q in zip(a.critic.parameters(), b.critic.parameters(), strict=True):
+        assert torch.allclose(p, q, atol=1e-6), float((p - q).abs().max())
+    assert a.alpha == pytest.approx(b.alpha, rel=1e-6)
+
+
+def test_fused_adam_step_refuses_what_it_cannot_run():
+    from mbplan.agents.sac import FusedAdamStep
+
+    p = torch.nn.Parameter(torch.zeros(3))
+    with pytest.raises(ValueError, match="Adam"):
+        FusedAdamStep(torch.optim.SGD([p], lr=0.1))
+    with pytest.raises(ValueError, match="settings"):
+        FusedAdamStep(torch.optim.Adam([p], lr=0.1, fused=True), torch.optim.Adam([p], lr=0.2, fused=True))
+
+
 def test_updates_move_q_towards_the_bellman_target():
     cfg = SACConfig(hidden=(32, 32), batch_size=64, learning_rate=1e-3)
-    from mbplan.agents import SACLearner
-
     learner = SACLearner(2, 1, cfg, seed=0)
     buf = ReplayBuffer(2, 1, seed=0)
     rng = np.random.default_rng(0)

@@ -7,7 +7,12 @@ temperature loss ``-log(alpha) (log pi + H_target)``, the critics' loss
 ``1/2 sum_i (Q_i(s, a) - y)^2`` with ``y = r + gamma (1 - done) (min_i Q'_i(s', a') -
 alpha log pi(a'|s'))``, the actor's loss ``alpha log pi(a|s) - min_i Q_i(s, a)``, then
 ``Q' <- tau Q + (1 - tau) Q'``. Actions live in ``[-1, 1]`` and are scaled to the
-env's bounds only when they reach it.
+env's bounds only when they reach it. The gradients are written out by the chain rule
+(autograd's numbers, checked against :class:`AutogradSACLearner` in the tests) and the
+Adam steps call torch's fused kernel directly (:class:`FusedAdamStep`): at SAC's sizes
+autograd's and ``torch.optim``'s bookkeeping cost about as much as the arithmetic, and
+MBPO runs twenty updates per env step. The temperature's Adam step is taken with the
+actor's; its new value is first used by the next update either way.
 
 :class:`SAC` is the agent: uniform random actions for ``learning_starts`` steps, then
 one update per env step; a deterministic evaluation every ``eval_every`` steps; a
@@ -24,7 +29,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -38,6 +43,9 @@ from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.runs import RunDir, changed_settings
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+#: ``grad * (out > 0)``: a ReLU's backward from its output, in one kernel.
+_relu_grad = torch.ops.aten.threshold_backward
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -56,15 +64,21 @@ class SquashedGaussianActor(nn.Module):
     Args:
         obs_dim: observation size.
         act_dim: action size.
-        hidden: hidden layer sizes.
+        hidden: hidden layer sizes (at least one).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
         super().__init__()
+        if not hidden:
+            raise ValueError("the actor needs at least one hidden layer")
         self.body = mlp([obs_dim, *hidden])
         self.body.append(nn.ReLU())
         self.mu = nn.Linear(hidden[-1], act_dim)
         self.log_std = nn.Linear(hidden[-1], act_dim)
+
+    def body_layers(self) -> list[nn.Linear]:
+        """The body's linear layers, input first (each is followed by a ReLU)."""
+        return [m for m in self.body if isinstance(m, nn.Linear)]
 
     def forward(
         self, obs: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
@@ -72,18 +86,45 @@ class SquashedGaussianActor(nn.Module):
         """Actions ``(B, nu)`` in ``[-1, 1]`` and their log-probabilities ``(B,)``."""
         h = self.body(obs)
         mu = self.mu(h)
-        log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
-        std = log_std.exp()
         if deterministic:
-            pre = mu
+            eps = torch.zeros_like(mu)
         else:
             eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-            pre = mu + std * eps
-        action = torch.tanh(pre)
-        gauss = -0.5 * ((pre - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-        # change of variables through tanh; the 1e-6 keeps log finite at |a| -> 1
-        log_prob = (gauss - torch.log(1 - action**2 + 1e-6)).sum(-1)
-        return action, log_prob
+        sq = squash(mu, self.log_std(h), eps)
+        return sq.action, sq.log_prob
+
+
+@dataclass
+class Squashed:
+    """One pass of the squashed Gaussian, with what its gradient needs (rows ``B``, ``nu``).
+
+    Attributes:
+        raw_log_std: the log-std head's output before clamping ``(B, nu)``.
+        std: ``exp(clamp(raw_log_std))`` ``(B, nu)``.
+        eps: the standard-normal noise ``(B, nu)``.
+        action: ``tanh(mu + std eps)`` ``(B, nu)``.
+        log_prob: ``(B,)``.
+    """
+
+    raw_log_std: Tensor
+    std: Tensor
+    eps: Tensor
+    action: Tensor
+    log_prob: Tensor
+
+
+def squash(mu: Tensor, raw_log_std: Tensor, eps: Tensor) -> Squashed:
+    """``a = tanh(mu + sigma eps)`` and ``log pi(a)`` by the change of variables.
+
+    ``log pi(a) = sum_j [log N(eps_j) - log sigma_j - log(1 - a_j^2 + 1e-6)]``; the
+    1e-6 keeps the log finite as ``|a| -> 1``.
+    """
+    log_std = raw_log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    std = log_std.exp()
+    action = torch.tanh(torch.addcmul(mu, std, eps))
+    gauss = -0.5 * eps * eps - log_std - 0.5 * math.log(2 * math.pi)
+    log_prob = (gauss - torch.log(1 - action * action + 1e-6)).sum(-1)
+    return Squashed(raw_log_std, std, eps, action, log_prob)
 
 
 class TwinQ(nn.Module):
@@ -112,15 +153,109 @@ class TwinQ(nn.Module):
 
     def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
         """``(B,)`` and ``(B,)``."""
-        x = torch.cat([obs, act], dim=-1)
+        q, _ = self.forward_layers(torch.cat([obs, act], dim=-1))
+        return q[0], q[1]
+
+    def forward_layers(self, x: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """``Q`` of both networks ``(2, B)`` for inputs ``x`` ``(B, d)``, and each layer's
+        input (``(2, B, d)``, then the ReLU outputs ``(2, B, h)``), which
+        :meth:`weight_grads` and :meth:`input_grad` take."""
         h = x.expand(2, *x.shape)
+        inputs = [h]
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
+            h = torch.bmm(h, w).add_(b)  # cheaper than baddbmm's broadcast copy of b
             if i < last:
-                h = torch.relu(h)
-        q = h.squeeze(-1)
-        return q[0], q[1]
+                h = h.relu_()
+                inputs.append(h)
+        return h.squeeze(-1), inputs
+
+    def _backward(self, inputs: list[Tensor], dq: Tensor, weights: bool) -> tuple[list[Tensor], Tensor]:
+        """Back through the layers from ``dL/dQ`` ``(2, B)``: the weights' and biases'
+        gradients (when ``weights``) and the gradient at the first layer's output."""
+        d = dq.unsqueeze(-1)
+        grads: list[Tensor] = []
+        for i in range(len(self.weights) - 1, -1, -1):
+            if weights:
+                grads.append(d.sum(1, keepdim=True))
+                grads.append(torch.bmm(inputs[i].transpose(1, 2), d))
+            if i > 0:
+                d = _relu_grad(torch.bmm(d, self.weights[i].transpose(1, 2)), inputs[i], 0)
+        return grads[::-1], d
+
+    def weight_grads(self, inputs: list[Tensor], dq: Tensor) -> None:
+        """Set each parameter's ``.grad`` from ``dL/dQ`` ``(2, B)`` (``inputs`` from
+        :meth:`forward_layers`); the same numbers autograd gives."""
+        grads, _ = self._backward(inputs, dq, weights=True)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            w.grad, b.grad = grads[2 * i], grads[2 * i + 1]
+
+    def input_grad(self, inputs: list[Tensor], dq: Tensor, start: int) -> Tensor:
+        """``dL/dx[:, start:]`` ``(B, d - start)`` summed over both networks, from
+        ``dL/dQ`` ``(2, B)``; the weights' gradients are not formed."""
+        _, d = self._backward(inputs, dq, weights=False)
+        return torch.bmm(d, self.weights[0][:, start:, :].transpose(1, 2)).sum(0)
+
+
+class FusedAdamStep:
+    """One call of torch's fused Adam kernel for one or more ``Adam(fused=True)`` optimisers.
+
+    ``torch.optim.Adam.step`` spends more time in Python bookkeeping (hooks, grouping,
+    argument checks) than its kernel takes on a SAC network, twenty times per env step.
+    This runs the same kernel on the optimisers' own state tensors, so their
+    ``state_dict`` stays Adam's. The first call goes through ``Adam.step`` (it creates
+    the state); call :meth:`reset` after ``load_state_dict`` (the state tensors change).
+
+    Args:
+        optimisers: ``torch.optim.Adam`` objects built with ``fused=True``, one
+            parameter group each, with the same hyperparameters.
+
+    Raises:
+        ValueError: for another optimiser, several groups or differing settings.
+    """
+
+    KEYS = ("lr", "betas", "eps", "weight_decay", "amsgrad", "maximize")
+
+    def __init__(self, *optimisers: torch.optim.Optimizer) -> None:
+        groups = [o.param_groups for o in optimisers]
+        if any(
+            not isinstance(o, torch.optim.Adam) or len(g) != 1 or not g[0]["fused"]
+            for o, g in zip(optimisers, groups, strict=True)
+        ):
+            raise ValueError("FusedAdamStep takes Adam(fused=True) optimisers with one parameter group")
+        settings = {tuple(g[0][k] for k in self.KEYS) for g in groups}
+        if len(settings) != 1 or groups[0][0]["amsgrad"] or groups[0][0]["maximize"]:
+            raise ValueError(f"FusedAdamStep needs one set of plain Adam settings, got {settings}")
+        self.optimisers = optimisers
+        self.group = groups[0][0]
+        self._lists: tuple[list[Tensor], ...] | None = None
+
+    def reset(self) -> None:
+        """Forget the cached state tensors (after the optimisers' ``load_state_dict``)."""
+        self._lists = None
+
+    def step(self) -> None:
+        """Apply each parameter's ``.grad``."""
+        if self._lists is None:
+            for o in self.optimisers:
+                o.step()
+            params = [p for o in self.optimisers for p in o.param_groups[0]["params"]]
+            states = [o.state[p] for o in self.optimisers for p in o.param_groups[0]["params"]]
+            self._lists = (
+                params,
+                [s["exp_avg"] for s in states],
+                [s["exp_avg_sq"] for s in states],
+                [s["step"] for s in states],
+            )
+            return
+        params, exp_avgs, exp_avg_sqs, steps = self._lists
+        g = self.group
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params, cast(list[Tensor], [p.grad for p in params]), exp_avgs, exp_avg_sqs, [], steps,
+            amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
+            weight_decay=g["weight_decay"], eps=g["eps"], maximize=False,
+        )  # fmt: skip
 
 
 @dataclass
@@ -193,6 +328,9 @@ class SACLearner:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
+        # the temperature's step can wait for the actor's: its new value is first used next update
+        self._critic_step = FusedAdamStep(self.critic_opt)
+        self._actor_alpha_step = FusedAdamStep(self.actor_opt, self.alpha_opt)
         self.gamma, self.tau = config.gamma, config.tau
         self._params: list[Tensor] = list(self.critic.parameters())
         self._target_params: list[Tensor] = list(self.critic_target.parameters())
@@ -211,49 +349,113 @@ class SACLearner:
             a, _ = self.actor(o, deterministic=deterministic, generator=self.generator)
         return a[0].cpu().numpy()
 
+    @torch.no_grad()
     def update(self, batch: TransitionBatch) -> dict[str, float]:
-        """One gradient step on each loss; actions in the batch are in ``[-1, 1]``."""
+        """One gradient step on each loss; actions in the batch are in ``[-1, 1]``.
+
+        The gradients are written out (chain rule through the layers kept from the
+        forward passes) rather than left to autograd: the same numbers, with about a
+        third fewer kernels and none of autograd's bookkeeping, which at these sizes
+        costs as much as the products (``tests/agents/test_sac.py`` checks every
+        parameter against autograd's step). The policy runs once on ``s`` and ``s'``
+        together.
+        """
         dev = self.device
         obs = torch.as_tensor(batch.obs, device=dev)
         act = torch.as_tensor(batch.action, device=dev)
         rew = torch.as_tensor(batch.reward, device=dev)
         nxt = torch.as_tensor(batch.next_obs, device=dev)
         done = torch.as_tensor(batch.terminated, device=dev, dtype=torch.float32)  # timeouts bootstrap
+        n, nu = act.shape
+        g = self.generator
+        eps = torch.cat(
+            [torch.randn((n, nu), generator=g, device=dev), torch.randn((n, nu), generator=g, device=dev)]
+        )
+        hs, sq = self._policy_pass(torch.cat([obs, nxt]), eps)
+        log_pi, log_p2 = sq.log_prob[:n], sq.log_prob[n:]
+        pi, a2 = sq.action[:n], sq.action[n:]
 
-        pi, log_pi = self.actor(obs, generator=self.generator)
-        alpha = self.log_alpha.detach().exp()
-        alpha_loss = -(self.log_alpha * (log_pi.detach() + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad()
-        alpha_loss.backward()
-        self.alpha_opt.step()
+        # temperature: d/dlog(alpha) of -log(alpha) (log pi + H_target), batch mean
+        alpha = self.log_alpha.exp()
+        self.log_alpha.grad = -(log_pi.mean() + self.target_entropy)  # stepped with the actor
 
-        with torch.no_grad():
-            a2, log_p2 = self.actor(nxt, generator=self.generator)
-            q1_t, q2_t = self.critic_target(nxt, a2)
-            y = rew + self.gamma * (1 - done) * (torch.min(q1_t, q2_t) - alpha * log_p2)
-        q1, q2 = self.critic(obs, act)
-        critic_loss = 0.5 * (F.mse_loss(q1, y) + F.mse_loss(q2, y))
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic_opt.step()
+        # critics: dL/dQ_i = (Q_i - y) / B for L = 1/2 sum_i mean (Q_i - y)^2
+        q_t, _ = self.critic_target.forward_layers(torch.cat([nxt, a2], dim=-1))
+        y = rew + self.gamma * (1 - done) * (torch.min(q_t[0], q_t[1]) - alpha * log_p2)
+        q, inputs = self.critic.forward_layers(torch.cat([obs, act], dim=-1))
+        diff = q - y
+        critic_loss = 0.5 * (diff * diff).mean(1).sum()
+        self.critic.weight_grads(inputs, diff / n)
+        self._critic_step.step()
 
-        self.critic.requires_grad_(False)  # the actor's loss needs dQ/da, not the critics' weight grads
-        q1_pi, q2_pi = self.critic(obs, pi)
-        actor_loss = (alpha * log_pi - torch.min(q1_pi, q2_pi)).mean()
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
-        self.critic.requires_grad_(True)
+        # actor: L = mean(alpha log pi - min_i Q_i(s, pi)), through the updated critics
+        q_pi, inputs = self.critic.forward_layers(torch.cat([obs, pi], dim=-1))
+        first = q_pi[0] <= q_pi[1]  # the min's gradient goes to the smaller twin
+        actor_loss = (alpha * log_pi - torch.where(first, q_pi[0], q_pi[1])).mean()
+        dq = torch.stack([first, ~first]).to(q_pi.dtype).mul_(-1.0 / n)
+        d_action = self.critic.input_grad(inputs, dq, start=obs.shape[1])
+        self._policy_grads(hs, sq, n, d_action, alpha / n)
+        self._actor_alpha_step.step()
 
-        with torch.no_grad():  # Q' <- Q' + tau (Q - Q'), all tensors in one call
-            torch._foreach_lerp_(self._target_params, self._params, self.tau)
+        torch._foreach_lerp_(self._target_params, self._params, self.tau)  # Q' <- Q' + tau (Q - Q')
         self.updates += 1
         return dict(
             critic_loss=critic_loss.item(),
             actor_loss=actor_loss.item(),
             alpha=alpha.item(),
-            entropy=-log_pi.detach().mean().item(),
+            entropy=-log_pi.mean().item(),
         )
+
+    def _head(self) -> tuple[Tensor, Tensor]:
+        """The mean and log-std heads as one ``(2 nu, h)`` layer."""
+        a = self.actor
+        return torch.cat([a.mu.weight, a.log_std.weight]), torch.cat([a.mu.bias, a.log_std.bias])
+
+    def _policy_pass(self, x: Tensor, eps: Tensor) -> tuple[list[Tensor], Squashed]:
+        """The actor on ``x`` ``(R, nx)`` with noise ``eps`` ``(R, nu)``: each layer's input
+        (``x``, then the ReLU outputs) and the squashed sample."""
+        hs = [x]
+        h = x
+        for lin in self.actor.body_layers():
+            h = torch.addmm(lin.bias, h, lin.weight.t()).relu_()
+            hs.append(h)
+        w, b = self._head()
+        out = torch.addmm(b, h, w.t())
+        nu = eps.shape[1]
+        return hs, squash(out[:, :nu], out[:, nu:], eps)
+
+    def _policy_grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> None:
+        """Set the actor's ``.grad`` for a loss with ``dL/da`` ``(n, nu)`` and
+        ``dL/dlog pi`` (the same for every row), over the first ``n`` rows of a pass.
+
+        With ``pre = mu + sigma eps`` and ``a = tanh(pre)``: ``da/dpre = 1 - a^2``;
+        ``dlog pi/dpre = 2a (1 - a^2) / (1 - a^2 + 1e-6)`` (the tanh term; the Gaussian
+        term's dependence on ``mu`` and ``sigma`` through ``pre`` cancels); ``dlog pi/dlog
+        sigma = -1`` directly, ``dpre/dlog sigma = sigma eps``, and nothing where the
+        clamp is active.
+        """
+        a = sq.action[:n]
+        one_m = 1 - a * a
+        d_pre = d_action * one_m + d_logp * 2 * a * one_m / (one_m + 1e-6)
+        raw = sq.raw_log_std[:n]
+        inside = (raw >= LOG_STD_MIN) & (raw <= LOG_STD_MAX)
+        d_ls = (d_pre * sq.std[:n] * sq.eps[:n] - d_logp) * inside
+        d = torch.cat([d_pre, d_ls], dim=-1)  # (n, 2 nu): d out
+        w_head, _ = self._head()
+        act = self.actor
+        h = hs[-1][:n]
+        g_head = d.t() @ h
+        b_head = d.sum(0)
+        act.mu.weight.grad, act.log_std.weight.grad = g_head[: a.shape[1]], g_head[a.shape[1] :]
+        act.mu.bias.grad, act.log_std.bias.grad = b_head[: a.shape[1]], b_head[a.shape[1] :]
+        d = _relu_grad(d @ w_head, h, 0)
+        layers = act.body_layers()
+        for i in range(len(layers) - 1, -1, -1):
+            x = hs[i][:n]
+            layers[i].weight.grad = d.t() @ x
+            layers[i].bias.grad = d.sum(0)
+            if i > 0:
+                d = _relu_grad(d @ layers[i].weight, x, 0)
 
     def state_dict(self) -> dict[str, Any]:
         """Networks, optimisers, temperature, generator, counter."""
@@ -279,8 +481,55 @@ class SACLearner:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self._critic_step.reset()
+        self._actor_alpha_step.reset()
         self.generator.set_state(state["generator"])
         self.updates = int(state["updates"])
+
+
+class AutogradSACLearner(SACLearner):
+    """:class:`SACLearner` with autograd's gradients: the same losses, in the same order.
+
+    The reference the hand-written gradients are tested and timed against
+    (``tests/agents/test_sac.py``, ``benchmarks/sac_update.py``); slower, otherwise
+    interchangeable (the same parameters, optimisers and checkpoints).
+    """
+
+    def update(self, batch: TransitionBatch) -> dict[str, float]:
+        """One gradient step on each loss, by autograd."""
+        dev = self.device
+        obs, act, rew, nxt = (
+            torch.as_tensor(x, device=dev) for x in (batch.obs, batch.action, batch.reward, batch.next_obs)
+        )
+        done = torch.as_tensor(batch.terminated, device=dev, dtype=torch.float32)
+        pi, log_pi = self.actor(obs, generator=self.generator)
+        alpha = self.log_alpha.detach().exp()
+        self.alpha_opt.zero_grad()
+        (-(self.log_alpha * (log_pi.detach() + self.target_entropy)).mean()).backward()
+        self.alpha_opt.step()
+        with torch.no_grad():
+            a2, log_p2 = self.actor(nxt, generator=self.generator)
+            y = rew + self.gamma * (1 - done) * (torch.min(*self.critic_target(nxt, a2)) - alpha * log_p2)
+        q1, q2 = self.critic(obs, act)
+        critic_loss = 0.5 * (F.mse_loss(q1, y) + F.mse_loss(q2, y))
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+        self.critic.requires_grad_(False)  # only dQ/da is needed here
+        actor_loss = (alpha * log_pi - torch.min(*self.critic(obs, pi))).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        self.critic.requires_grad_(True)
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_params, self._params, self.tau)
+        self.updates += 1
+        return dict(
+            critic_loss=critic_loss.item(),
+            actor_loss=actor_loss.item(),
+            alpha=alpha.item(),
+            entropy=-log_pi.detach().mean().item(),
+        )
 
 
 def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> float:

@@ -133,10 +133,19 @@ class ReplayBuffer:
         return (self._next + np.arange(self.capacity)) % self.capacity
 
     def get(self, indices: np.ndarray | None = None) -> TransitionBatch:
-        """The transitions at ``indices`` (positions, oldest first), or all of them."""
-        order = self._order()
-        idx = order if indices is None else order[np.asarray(indices)]
-        return TransitionBatch(*(getattr(self, f)[idx].copy() for f in FIELDS))
+        """The transitions at ``indices`` (positions, oldest first), or all of them (copies)."""
+        if indices is None:
+            idx = self._order()
+        else:  # the slots of those positions only: sampling costs the batch, not the capacity
+            idx = np.asarray(indices)
+            if idx.size and (idx.min() < -self._size or idx.max() >= self._size):
+                raise IndexError(
+                    f"positions must be in [-{self._size}, {self._size}), got {idx.min()}..{idx.max()}"
+                )
+            idx = idx % self._size  # negatives count from the newest
+            if self._size == self.capacity and self._next:
+                idx = (idx + self._next) % self.capacity
+        return TransitionBatch(*(getattr(self, f)[idx] for f in FIELDS))  # fancy indexing copies
 
     def sample(self, batch_size: int) -> TransitionBatch:
         """``batch_size`` transitions drawn uniformly with replacement."""

@@ -79,6 +79,9 @@ def test_loading_a_state_into_a_used_learner_continues_like_the_original():
     for p, q in zip(a.critic.parameters(), b.critic.parameters(), strict=True):
         assert torch.allclose(p, q, atol=1e-6), float((p - q).abs().max())
     assert a.alpha == pytest.approx(b.alpha, rel=1e-6)
+    steps = [float(v["step"]) for opt in ("actor_opt", "critic_opt", "alpha_opt")
+             for v in b.state_dict()[opt]["state"].values()]  # fmt: skip
+    assert steps == [8.0] * len(steps)  # each parameter's Adam counter, once per update
 
 
 def test_fused_adam_step_refuses_what_it_cannot_run():

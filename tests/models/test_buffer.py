@@ -18,6 +18,18 @@ def test_ring_keeps_the_newest():
     np.testing.assert_array_equal(buf.get().reward, np.arange(4, 12, dtype=np.float32))
 
 
+@pytest.mark.parametrize("n", [5, 8, 13])  # part full, just full, wrapped round
+def test_positions_count_from_the_oldest_whatever_the_fill(n):
+    buf = filled(n=n, capacity=8)
+    rewards = buf.get().reward  # oldest first
+    idx = np.array([0, len(buf) - 1, 2, -1, -len(buf)])
+    np.testing.assert_array_equal(buf.get(idx).reward, rewards[idx])
+    with pytest.raises(IndexError, match="positions"):
+        buf.get(np.array([len(buf)]))
+    with pytest.raises(IndexError, match="positions"):
+        buf.get(np.array([-len(buf) - 1]))
+
+
 def test_seeded_sampling_and_bootstraps():
     a, b = filled(seed=3), filled(seed=3)
     np.testing.assert_array_equal(a.sample(5).obs, b.sample(5).obs)

@@ -237,25 +237,46 @@ class FusedAdamStep:
     def step(self) -> None:
         """Apply each parameter's ``.grad``."""
         if self._lists is None:
-            for o in self.optimisers:
-                o.step()
-            params = [p for o in self.optimisers for p in o.param_groups[0]["params"]]
-            states = [o.state[p] for o in self.optimisers for p in o.param_groups[0]["params"]]
-            self._lists = (
-                params,
-                [s["exp_avg"] for s in states],
-                [s["exp_avg_sq"] for s in states],
-                [s["step"] for s in states],
-            )
-            return
+            if any(p not in o.state for o in self.optimisers for p in o.param_groups[0]["params"]):
+                for o in self.optimisers:  # the first step creates the state
+                    o.step()
+                return
+            self._lists = self._state_lists()
         params, exp_avgs, exp_avg_sqs, steps = self._lists
         g = self.group
-        torch._foreach_add_(steps, 1)
+        if steps[0] is steps[-1]:
+            steps[0].add_(1)
+        else:
+            torch._foreach_add_(steps, 1)
         torch._fused_adam_(
             params, cast(list[Tensor], [p.grad for p in params]), exp_avgs, exp_avg_sqs, [], steps,
             amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
             weight_decay=g["weight_decay"], eps=g["eps"], maximize=False,
         )  # fmt: skip
+
+    def _state_lists(self) -> tuple[list[Tensor], ...]:
+        """Parameters, first and second moments and step counters, in kernel order.
+
+        Equal step counters become one tensor, so a step adds once, not once per
+        parameter (``torch._foreach_add_`` on CPU scalars is a loop of small ops).
+        ``Adam.step`` must then not run on these optimisers, as it would add once per
+        parameter to the shared counter; :meth:`state_dict` hands out unshared copies.
+        """
+        params = [p for o in self.optimisers for p in o.param_groups[0]["params"]]
+        states = [o.state[p] for o in self.optimisers for p in o.param_groups[0]["params"]]
+        steps = [s["step"] for s in states]
+        if len({float(t) for t in steps}) == 1:
+            for s in states:
+                s["step"] = steps[0]
+            steps = [steps[0]] * len(states)
+        return params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states], steps
+
+    @staticmethod
+    def state_dict(optimiser: torch.optim.Optimizer) -> dict[str, Any]:
+        """``optimiser.state_dict()`` with a step counter of its own per parameter."""
+        sd = optimiser.state_dict()
+        sd["state"] = {k: {**v, "step": v["step"].clone()} for k, v in sd["state"].items()}
+        return sd
 
 
 @dataclass
@@ -464,9 +485,9 @@ class SACLearner:
             critic=self.critic.state_dict(),
             critic_target=self.critic_target.state_dict(),
             log_alpha=self.log_alpha.detach().clone(),
-            actor_opt=self.actor_opt.state_dict(),
-            critic_opt=self.critic_opt.state_dict(),
-            alpha_opt=self.alpha_opt.state_dict(),
+            actor_opt=FusedAdamStep.state_dict(self.actor_opt),
+            critic_opt=FusedAdamStep.state_dict(self.critic_opt),
+            alpha_opt=FusedAdamStep.state_dict(self.alpha_opt),
             generator=self.generator.get_state(),
             updates=self.updates,
         )

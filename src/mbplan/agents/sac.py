@@ -202,9 +202,10 @@ class FusedAdamStep:
 
     ``torch.optim.Adam.step`` spends more time in Python bookkeeping (hooks, grouping,
     argument checks) than its kernel takes on a SAC network, twenty times per env step.
-    This runs the same kernel on the optimisers' own state tensors, so their
-    ``state_dict`` stays Adam's. The first call goes through ``Adam.step`` (it creates
-    the state); call :meth:`reset` after ``load_state_dict`` (the state tensors change).
+    This runs the same kernel on the optimisers' own state tensors. While the
+    optimisers have no state yet, a call goes through ``Adam.step`` (which creates it);
+    after that, step them only through this object (see :meth:`_state_lists`), save them
+    with :meth:`state_dict`, and call :meth:`reset` after their ``load_state_dict``.
 
     Args:
         optimisers: ``torch.optim.Adam`` objects built with ``fused=True``, one
@@ -375,11 +376,10 @@ class SACLearner:
         """One gradient step on each loss; actions in the batch are in ``[-1, 1]``.
 
         The gradients are written out (chain rule through the layers kept from the
-        forward passes) rather than left to autograd: the same numbers, with about a
-        third fewer kernels and none of autograd's bookkeeping, which at these sizes
-        costs as much as the products (``tests/agents/test_sac.py`` checks every
-        parameter against autograd's step). The policy runs once on ``s`` and ``s'``
-        together.
+        forward passes) rather than left to autograd: the same numbers without
+        autograd's graph and bookkeeping, which at these sizes cost about as much as
+        the products (``tests/agents/test_sac.py`` checks every parameter against
+        :class:`AutogradSACLearner`). The policy runs once on ``s`` and ``s'`` together.
         """
         dev = self.device
         obs = torch.as_tensor(batch.obs, device=dev)

@@ -131,9 +131,9 @@ class TwinQ(nn.Module):
     """Two independent Q networks ``Q_i(s, a)``, evaluated together.
 
     Layer ``l`` of both networks is one ``(2, d_in, d_out)`` weight and ``(2, 1, d_out)``
-    bias applied with a single ``baddbmm``, so the twins cost one product per layer,
-    not two. Each network's layers start as ``nn.Linear``'s do (weights and biases
-    uniform in ``+-1 / sqrt(d_in)``), so the pair is the same as two separate MLPs.
+    bias applied with one ``bmm`` and an in-place add, so the twins cost one product per
+    layer, not two. Each network's layers start as ``nn.Linear``'s do (weights and
+    biases uniform in ``+-1 / sqrt(d_in)``), so the pair is the same as two separate MLPs.
 
     Args:
         obs_dim: observation size.
@@ -463,14 +463,14 @@ class SACLearner:
         d_ls = (d_pre * sq.std[:n] * sq.eps[:n] - d_logp) * inside
         d = torch.cat([d_pre, d_ls], dim=-1)  # (n, 2 nu): d out
         w_head, _ = self._head()
-        act = self.actor
+        actor, nu = self.actor, a.shape[1]
         h = hs[-1][:n]
         g_head = d.t() @ h
         b_head = d.sum(0)
-        act.mu.weight.grad, act.log_std.weight.grad = g_head[: a.shape[1]], g_head[a.shape[1] :]
-        act.mu.bias.grad, act.log_std.bias.grad = b_head[: a.shape[1]], b_head[a.shape[1] :]
+        actor.mu.weight.grad, actor.log_std.weight.grad = g_head[:nu], g_head[nu:]
+        actor.mu.bias.grad, actor.log_std.bias.grad = b_head[:nu], b_head[nu:]
         d = _relu_grad(d @ w_head, h, 0)
-        layers = act.body_layers()
+        layers = actor.body_layers()
         for i in range(len(layers) - 1, -1, -1):
             x = hs[i][:n]
             layers[i].weight.grad = d.t() @ x

@@ -6,8 +6,8 @@ separate env with fixed seeds, the protocol of ``benchmarks/sac.py``). SAC on th
 seeds either runs here (``--sac-steps N``: mbplan's SAC, which matches SB3's, see
 ``benchmarks/sac.py``) or is read from ``benchmarks/sac.py`` results files
 (``--sac-results``, one or more, e.g. seeds run in two processes), whose mbplan and
-SB3 curves both count. ``--mbpo-results`` judges the MBPO runs of an earlier results
-file of this script against the SAC runs given, without running MBPO again.
+SB3 curves both count. ``--mbpo-results`` judges the MBPO runs of earlier results
+files of this script against the SAC runs given, without running MBPO again.
 
 Each seed is judged on its own evaluation starts (SAC and MBPO of one seed evaluate
 on the same fixed env seeds): the level of seed ``s`` is SAC's final evaluation return
@@ -139,7 +139,8 @@ def main() -> None:
     p.add_argument(
         "--mbpo-results",
         type=Path,
-        help="judge the MBPO runs of an earlier results file of this script instead of running MBPO",
+        nargs="+",
+        help="judge the MBPO runs of earlier results files of this script instead of running MBPO",
     )
     p.add_argument("--sac-steps", type=int, help="run mbplan's SAC here for this many steps instead")
     p.add_argument("--sac-eval-every", type=int, default=1000)
@@ -172,11 +173,14 @@ def main() -> None:
     missing = [s for s in args.seeds for runs in sac_runs.values() if s not in runs]
     if args.sac_results and missing:
         p.error(f"the SAC results hold no run for seeds {sorted(set(missing))}")
-    earlier = json.loads(args.mbpo_results.read_text()) if args.mbpo_results else None
-    if earlier is not None and (
-        earlier["env"] != args.env or any(str(s) not in earlier["mbpo"] for s in args.seeds)
-    ):
-        p.error(f"{args.mbpo_results} holds no {args.env} MBPO runs for seeds {args.seeds}")
+    earlier: dict[str, Any] | None = None
+    for path in args.mbpo_results or []:  # several files: their seeds together
+        part = json.loads(path.read_text())
+        if part["env"] != args.env:
+            p.error(f"{path} holds {part['env']} runs, not {args.env}")
+        earlier = {"env": part["env"], "mbpo": {**(earlier or {}).get("mbpo", {}), **part["mbpo"]}}
+    if earlier is not None and any(str(s) not in earlier["mbpo"] for s in args.seeds):
+        p.error(f"{args.mbpo_results} hold no {args.env} MBPO runs for seeds {args.seeds}")
     mbpo_runs: dict[int, dict[str, Any]] = {}
     for seed in args.seeds:
         if args.sac_steps is not None:

@@ -170,7 +170,7 @@ def _add_train_parser(sub: Any) -> None:
     mbpo.add_argument("--steps", type=int, help="env steps in all (per-env default)")
     mbpo.add_argument("--seed", type=int, default=0)
     mbpo.add_argument("--learning-starts", type=int, help="random steps before the first model")
-    mbpo.add_argument("--gradient-steps", type=int, help="G, SAC updates per env step (20)")
+    mbpo.add_argument("--gradient-steps", type=int, help="G, SAC updates per env step (20; Pendulum 30)")
     mbpo.add_argument("--real-ratio", type=float, help="share of real data in each SAC batch (0.05)")
     mbpo.add_argument(
         "--model-train-freq", type=int, help="env steps between refits and rollouts (250; Pendulum 100)"

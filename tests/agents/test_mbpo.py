@@ -56,7 +56,7 @@ def test_defaults_come_from_the_paper_configs():
     assert MBPOConfig.for_env("InvertedPendulum-v5").gradient_steps == 20  # the paper: 10 (measured slower)
     pendulum = MBPOConfig.for_env("Pendulum-v1", gradient_steps=None)
     assert (pendulum.gradient_steps, pendulum.model_train_freq, pendulum.rollout_schedule) == (
-        20,
+        30,
         100,
         (1, 15, 5, 5),
     )

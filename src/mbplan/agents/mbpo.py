@@ -51,9 +51,10 @@ from mbplan.tasks import make_task
 #: 15 over epochs 20-100, target entropy -1; HalfCheetah: k = 1, target entropy -3;
 #: 5 000 random steps first on the locomotion tasks). Pendulum is not in the paper: its
 #: episodes are 200 steps and it starts learning after one random episode; its smooth
-#: 3-D dynamics are learned well from a few hundred steps, so it refits every 100 steps
-#: and rolls k = 5 (measured: SAC's final return after a median 900 env steps on 3
-#: seeds, against 1 500 and more with the paper's usual 250 and k = 1).
+#: 3-D dynamics are learned well from a few hundred steps, so it refits every 100 steps,
+#: rolls k = 5 and takes G = 30 (measured on 3 seeds: SAC's final return after a median
+#: 600 env steps, against 900 with G = 20 and 1 500 and more with the paper's usual
+#: 250-step refits and k = 1; G = 40 was unstable).
 #: The paper's holdout patience of 5 epochs suits its thousands of transitions; on a
 #: few hundred (1-3 batches an epoch) it stops a refit early: on 500 random Pendulum
 #: steps patience 25 gave a 5x lower holdout MSE (0.0087 against 0.044), so the small
@@ -63,7 +64,7 @@ from mbplan.tasks import make_task
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
                         rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25,
-                        model_stop_on="nll"),
+                        model_stop_on="nll", gradient_steps=30),
     "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
                                 rollout_schedule=(1, 15, 1, 1), model_patience=25,
                                 model_stop_on="nll"),

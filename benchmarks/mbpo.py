@@ -173,21 +173,24 @@ def main() -> None:
     missing = [s for s in args.seeds for runs in sac_runs.values() if s not in runs]
     if args.sac_results and missing:
         p.error(f"the SAC results hold no run for seeds {sorted(set(missing))}")
-    earlier: dict[str, Any] | None = None
-    for path in args.mbpo_results or []:  # several files: their seeds together
+    runs_read: dict[str, Any] = {}  # seed -> MBPO run, all files together
+    for path in args.mbpo_results or []:
         part = json.loads(path.read_text())
         if part["env"] != args.env:
             p.error(f"{path} holds {part['env']} runs, not {args.env}")
-        earlier = {"env": part["env"], "mbpo": {**(earlier or {}).get("mbpo", {}), **part["mbpo"]}}
-    if earlier is not None and any(str(s) not in earlier["mbpo"] for s in args.seeds):
-        p.error(f"{args.mbpo_results} hold no {args.env} MBPO runs for seeds {args.seeds}")
+        runs_read.update(part["mbpo"])
+    earlier = runs_read if args.mbpo_results else None
+    if earlier is not None and any(str(s) not in earlier for s in args.seeds):
+        p.error(
+            f"{', '.join(map(str, args.mbpo_results))} hold no {args.env} MBPO runs for seeds {args.seeds}"
+        )
     mbpo_runs: dict[int, dict[str, Any]] = {}
     for seed in args.seeds:
         if args.sac_steps is not None:
             run = run_sac(args.env, args.sac_steps, seed, args.sac_eval_every, args.eval_episodes, args.out)
             sac_runs.setdefault("SAC (mbplan)", {})[seed] = run
         if earlier is not None:
-            mbpo_runs[seed] = earlier["mbpo"][str(seed)]
+            mbpo_runs[seed] = earlier[str(seed)]
             continue
         mbpo_runs[seed] = run_mbpo(
             args.env, args.steps, seed, args.out, eval_every=args.eval_every,

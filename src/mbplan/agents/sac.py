@@ -84,14 +84,65 @@ class SquashedGaussianActor(nn.Module):
         self, obs: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:
         """Actions ``(B, nu)`` in ``[-1, 1]`` and their log-probabilities ``(B,)``."""
-        h = self.body(obs)
-        mu = self.mu(h)
+        shape = (obs.shape[0], self.mu.out_features)
         if deterministic:
-            eps = torch.zeros_like(mu)
+            eps = obs.new_zeros(shape)
         else:
-            eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-        sq = squash(mu, self.log_std(h), eps)
+            eps = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
+        _, sq = self.forward_layers(obs, eps)
         return sq.action, sq.log_prob
+
+    def head(self) -> tuple[Tensor, Tensor]:
+        """The mean and log-std heads as one ``(2 nu, h)`` layer and its bias."""
+        return torch.cat([self.mu.weight, self.log_std.weight]), torch.cat([self.mu.bias, self.log_std.bias])
+
+    def forward_layers(self, x: Tensor, eps: Tensor) -> tuple[list[Tensor], Squashed]:
+        """The squashed sample for inputs ``x`` ``(R, nx)`` and noise ``eps`` ``(R, nu)``,
+        and each layer's input (``x``, then the ReLU outputs), which :meth:`set_grads`
+        takes."""
+        hs = [x]
+        h = x
+        for lin in self.body_layers():
+            h = torch.addmm(lin.bias, h, lin.weight.t()).relu_()
+            hs.append(h)
+        w, b = self.head()
+        out = torch.addmm(b, h, w.t())
+        nu = eps.shape[1]
+        return hs, squash(out[:, :nu], out[:, nu:], eps)
+
+    def set_grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> None:
+        """Set each parameter's ``.grad`` for a loss with ``dL/da`` ``(n, nu)`` and
+        ``dL/dlog pi`` (the same for every row), over the first ``n`` rows of a
+        :meth:`forward_layers` pass; the same numbers autograd gives.
+
+        With ``pre = mu + sigma eps`` and ``a = tanh(pre)``: ``da/dpre = 1 - a^2``;
+        ``dlog pi/dpre = 2a (1 - a^2) / (1 - a^2 + 1e-6)`` (the tanh term; the Gaussian
+        term's dependence on ``mu`` and ``sigma`` through ``pre`` cancels); ``dlog pi/dlog
+        sigma = -1`` directly, ``dpre/dlog sigma = sigma eps``, and nothing where the
+        clamp is active.
+        """
+        a = sq.action[:n]
+        one_m = 1 - a * a
+        d_pre = d_action * one_m + d_logp * 2 * a * one_m / (one_m + 1e-6)
+        raw = sq.raw_log_std[:n]
+        inside = (raw >= LOG_STD_MIN) & (raw <= LOG_STD_MAX)
+        d_ls = (d_pre * sq.std[:n] * sq.eps[:n] - d_logp) * inside
+        d = torch.cat([d_pre, d_ls], dim=-1)  # (n, 2 nu): d out
+        w_head, _ = self.head()
+        nu = a.shape[1]
+        h = hs[-1][:n]
+        g_head = d.t() @ h
+        b_head = d.sum(0)
+        self.mu.weight.grad, self.log_std.weight.grad = g_head[:nu], g_head[nu:]
+        self.mu.bias.grad, self.log_std.bias.grad = b_head[:nu], b_head[nu:]
+        d = _relu_grad(d @ w_head, h, 0)
+        layers = self.body_layers()
+        for i in range(len(layers) - 1, -1, -1):
+            x = hs[i][:n]
+            layers[i].weight.grad = d.t() @ x
+            layers[i].bias.grad = d.sum(0)
+            if i > 0:
+                d = _relu_grad(d @ layers[i].weight, x, 0)
 
 
 @dataclass
@@ -392,7 +443,7 @@ class SACLearner:
         eps = torch.cat(
             [torch.randn((n, nu), generator=g, device=dev), torch.randn((n, nu), generator=g, device=dev)]
         )
-        hs, sq = self._policy_pass(torch.cat([obs, nxt]), eps)
+        hs, sq = self.actor.forward_layers(torch.cat([obs, nxt]), eps)
         log_pi, log_p2 = sq.log_prob[:n], sq.log_prob[n:]
         pi, a2 = sq.action[:n], sq.action[n:]
 
@@ -415,7 +466,7 @@ class SACLearner:
         actor_loss = (alpha * log_pi - torch.where(first, q_pi[0], q_pi[1])).mean()
         dq = torch.stack([first, ~first]).to(q_pi.dtype).mul_(-1.0 / n)
         d_action = self.critic.input_grad(inputs, dq, start=obs.shape[1])
-        self._policy_grads(hs, sq, n, d_action, alpha / n)
+        self.actor.set_grads(hs, sq, n, d_action, alpha / n)
         self._actor_alpha_step.step()
 
         torch._foreach_lerp_(self._target_params, self._params, self.tau)  # Q' <- Q' + tau (Q - Q')
@@ -426,57 +477,6 @@ class SACLearner:
             alpha=alpha.item(),
             entropy=-log_pi.mean().item(),
         )
-
-    def _head(self) -> tuple[Tensor, Tensor]:
-        """The mean and log-std heads as one ``(2 nu, h)`` layer."""
-        a = self.actor
-        return torch.cat([a.mu.weight, a.log_std.weight]), torch.cat([a.mu.bias, a.log_std.bias])
-
-    def _policy_pass(self, x: Tensor, eps: Tensor) -> tuple[list[Tensor], Squashed]:
-        """The actor on ``x`` ``(R, nx)`` with noise ``eps`` ``(R, nu)``: each layer's input
-        (``x``, then the ReLU outputs) and the squashed sample."""
-        hs = [x]
-        h = x
-        for lin in self.actor.body_layers():
-            h = torch.addmm(lin.bias, h, lin.weight.t()).relu_()
-            hs.append(h)
-        w, b = self._head()
-        out = torch.addmm(b, h, w.t())
-        nu = eps.shape[1]
-        return hs, squash(out[:, :nu], out[:, nu:], eps)
-
-    def _policy_grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> None:
-        """Set the actor's ``.grad`` for a loss with ``dL/da`` ``(n, nu)`` and
-        ``dL/dlog pi`` (the same for every row), over the first ``n`` rows of a pass.
-
-        With ``pre = mu + sigma eps`` and ``a = tanh(pre)``: ``da/dpre = 1 - a^2``;
-        ``dlog pi/dpre = 2a (1 - a^2) / (1 - a^2 + 1e-6)`` (the tanh term; the Gaussian
-        term's dependence on ``mu`` and ``sigma`` through ``pre`` cancels); ``dlog pi/dlog
-        sigma = -1`` directly, ``dpre/dlog sigma = sigma eps``, and nothing where the
-        clamp is active.
-        """
-        a = sq.action[:n]
-        one_m = 1 - a * a
-        d_pre = d_action * one_m + d_logp * 2 * a * one_m / (one_m + 1e-6)
-        raw = sq.raw_log_std[:n]
-        inside = (raw >= LOG_STD_MIN) & (raw <= LOG_STD_MAX)
-        d_ls = (d_pre * sq.std[:n] * sq.eps[:n] - d_logp) * inside
-        d = torch.cat([d_pre, d_ls], dim=-1)  # (n, 2 nu): d out
-        w_head, _ = self._head()
-        actor, nu = self.actor, a.shape[1]
-        h = hs[-1][:n]
-        g_head = d.t() @ h
-        b_head = d.sum(0)
-        actor.mu.weight.grad, actor.log_std.weight.grad = g_head[:nu], g_head[nu:]
-        actor.mu.bias.grad, actor.log_std.bias.grad = b_head[:nu], b_head[nu:]
-        d = _relu_grad(d @ w_head, h, 0)
-        layers = actor.body_layers()
-        for i in range(len(layers) - 1, -1, -1):
-            x = hs[i][:n]
-            layers[i].weight.grad = d.t() @ x
-            layers[i].bias.grad = d.sum(0)
-            if i > 0:
-                d = _relu_grad(d @ layers[i].weight, x, 0)
 
     def state_dict(self) -> dict[str, Any]:
         """Networks, optimisers, temperature, generator, counter."""

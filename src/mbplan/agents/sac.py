@@ -44,8 +44,13 @@ from mbplan.runs import RunDir, changed_settings
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
-#: ``grad * (out > 0)``: a ReLU's backward from its output, in one kernel.
-_relu_grad = torch.ops.aten.threshold_backward
+_threshold_backward = torch.ops.aten.threshold_backward.grad_input
+
+
+def _relu_grad(grad: Tensor, out: Tensor) -> Tensor:
+    """``grad * (out > 0)``, a ReLU's backward from its output, in one kernel written
+    over ``grad`` (a fresh product here; no second activation-sized buffer)."""
+    return _threshold_backward(grad, out, 0, grad_input=grad)
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -135,14 +140,14 @@ class SquashedGaussianActor(nn.Module):
         b_head = d.sum(0)
         self.mu.weight.grad, self.log_std.weight.grad = g_head[:nu], g_head[nu:]
         self.mu.bias.grad, self.log_std.bias.grad = b_head[:nu], b_head[nu:]
-        d = _relu_grad(d @ w_head, h, 0)
+        d = _relu_grad(d @ w_head, h)
         layers = self.body_layers()
         for i in range(len(layers) - 1, -1, -1):
             x = hs[i][:n]
             layers[i].weight.grad = d.t() @ x
             layers[i].bias.grad = d.sum(0)
             if i > 0:
-                d = _relu_grad(d @ layers[i].weight, x, 0)
+                d = _relu_grad(d @ layers[i].weight, x)
 
 
 @dataclass
@@ -231,7 +236,7 @@ class TwinQ(nn.Module):
                 grads.append(d.sum(1, keepdim=True))
                 grads.append(torch.bmm(inputs[i].transpose(1, 2), d))
             if i > 0:
-                d = _relu_grad(torch.bmm(d, self.weights[i].transpose(1, 2)), inputs[i], 0)
+                d = _relu_grad(torch.bmm(d, self.weights[i].transpose(1, 2)), inputs[i])
         return grads[::-1], d
 
     def weight_grads(self, inputs: list[Tensor], dq: Tensor) -> None:

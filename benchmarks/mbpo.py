@@ -130,6 +130,7 @@ def main() -> None:
     )
     p.add_argument("--model-train-freq", type=int, help="env steps between refits (the env's default)")
     p.add_argument("--model-stop-on", choices=STOP_ON, help="refits' early-stopping score (env default)")
+    p.add_argument("--model-min-improvement", type=float, help="relative holdout gain that resets patience")
     p.add_argument(
         "--sac-results",
         type=Path,
@@ -196,7 +197,7 @@ def main() -> None:
             args.env, args.steps, seed, args.out, eval_every=args.eval_every,
             eval_episodes=args.eval_episodes, gradient_steps=args.gradient_steps,
             rollout_schedule=args.rollout_schedule, model_train_freq=args.model_train_freq,
-            model_stop_on=args.model_stop_on,
+            model_stop_on=args.model_stop_on, model_min_improvement=args.model_min_improvement,
         )  # fmt: skip
         r = mbpo_runs[seed]
         print(f"seed {seed} MBPO: " + " ".join(f"{x:.1f}" for x in r["returns"])

@@ -178,6 +178,11 @@ def _add_train_parser(sub: Any) -> None:
     mbpo.add_argument(
         "--model-stop-on", choices=STOP_ON, help="refits' early-stopping score (mse; Pendulum, IP nll)"
     )
+    mbpo.add_argument(
+        "--model-min-improvement",
+        type=float,
+        help="relative holdout gain that resets a refit's patience (0.01)",
+    )
     mbpo.add_argument("--rollout-batch-size", type=int, help="branches per refit (100000)")
     mbpo.add_argument("--rollout-schedule", type=int, nargs=4, metavar=("EPOCH_A", "EPOCH_B", "K_A", "K_B"),
                       help="k = K_A until EPOCH_A, K_B from EPOCH_B, linear between")  # fmt: skip
@@ -303,6 +308,7 @@ def run_train_mbpo(args: argparse.Namespace) -> dict[str, Any]:
             real_ratio=args.real_ratio,
             model_train_freq=args.model_train_freq,
             model_stop_on=args.model_stop_on,
+            model_min_improvement=args.model_min_improvement,
             rollout_batch_size=args.rollout_batch_size,
             rollout_schedule=args.rollout_schedule,
             retain_epochs=args.retain_epochs,

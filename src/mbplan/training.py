@@ -4,7 +4,10 @@ Each member trains on its own bootstrap resample of the training split (PETS); e
 epoch the holdout split scores each member, training stops once the watched score
 (``stop_on``: the mean holdout NLL of probabilistic members, or the mean holdout MSE;
 deterministic members always the MSE) has not improved for ``patience`` epochs, and
-the best weights are restored. The members with the lowest holdout MSE
+the best weights are restored. An improvement counts towards patience only when it
+beats the score of the last counted one by ``min_improvement`` (relative; MBPO's code
+uses 1%), so a fit that creeps down by hundredths of a percent per epoch stops; the
+weights restored are still the lowest-scoring ones seen. The members with the lowest holdout MSE
 become the elites.
 """
 
@@ -34,6 +37,8 @@ class TrainConfig:
         weight_decay: L2 penalty on all weights.
         holdout_ratio: fraction of the rows kept out for early stopping and elites.
         patience: epochs without holdout improvement before stopping.
+        min_improvement: the relative drop of the watched score below the last
+            counted improvement that resets patience (0: any drop).
         stop_on: the holdout score early stopping watches: ``"nll"`` (probabilistic
             members' Gaussian NLL, which also scores the variance head) or ``"mse"``
             (the mean's error alone; always used for deterministic members).
@@ -48,6 +53,7 @@ class TrainConfig:
     weight_decay: float = 5e-5
     holdout_ratio: float = 0.1
     patience: int = 10
+    min_improvement: float = 0.0
     stop_on: str = "nll"
     bootstrap: bool = True
     seed: int = 0
@@ -56,6 +62,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
             raise ValueError(f"invalid training settings: {self}")
+        if not 0.0 <= self.min_improvement < 1.0:
+            raise ValueError(f"min_improvement must be in [0, 1), got {self.min_improvement}")
         if not 0.0 <= self.holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in [0, 1), got {self.holdout_ratio}")
         if self.stop_on not in STOP_ON:
@@ -131,6 +139,7 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
         opt.load_state_dict(model.optimizer_state)
     metrics = TrainingMetrics()
     best_score, best_state, since_best = math.inf, copy.deepcopy(model.state_dict()), 0
+    counted = math.inf  # the score of the last improvement that reset patience
     best_member_mse = torch.zeros(e)
     bar = tqdm(range(config.epochs), desc="fit model", leave=False, disable=not config.progress)
     for epoch in bar:
@@ -159,9 +168,12 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
         score = metrics.holdout_nll[-1] if use_nll else metrics.holdout_mse[-1]
         bar.set_postfix(holdout_mse=f"{score:.4f}")
         if score < best_score - 1e-6:
-            best_score, since_best, metrics.best_epoch = score, 0, epoch
+            best_score, metrics.best_epoch = score, epoch
             best_state = copy.deepcopy(model.state_dict())
             best_member_mse = member_mse.detach().cpu()
+        margin = max(1e-6, config.min_improvement * abs(counted)) if math.isfinite(counted) else 0.0
+        if score < counted - margin:
+            counted, since_best = score, 0
         else:
             since_best += 1
             if since_best >= config.patience:

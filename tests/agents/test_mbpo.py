@@ -46,7 +46,9 @@ def test_defaults_come_from_the_paper_configs():
         -1.0,
     )
     assert (hopper.model_train_freq, hopper.rollout_batch_size, hopper.real_ratio) == (250, 100_000, 0.05)
-    assert (hopper.model_patience, hopper.model_stop_on) == (5, "mse")  # the paper's holdout MSE
+    # the paper's holdout MSE; an improvement counts when over 1%, as in the paper's code
+    assert (hopper.model_patience, hopper.model_stop_on, hopper.model_min_improvement) == (5, "mse", 0.01)
+    assert MBPOConfig.for_env("Pendulum-v1").model_min_improvement == 0.0  # as its figures were measured
     assert (hopper.ensemble_size, hopper.num_elites, hopper.model_depth, hopper.model_hidden) == (
         7,
         5,
@@ -181,9 +183,10 @@ def test_cli(tmp_path):
     out = tmp_path / "cli"
     main(["train", "mbpo", "--env", "Pendulum-v1", "--steps", "120", "--learning-starts", "100",
           "--model-train-freq", "100", "--rollout-batch-size", "200", "--gradient-steps", "1",
-          "--ensemble-size", "2", "--num-elites", "1",
+          "--ensemble-size", "2", "--num-elites", "1", "--model-min-improvement", "0.05",
           "--eval-every", "120", "--eval-episodes", "1", "--out", str(out), "--quiet"])  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())
+    assert json.loads((out / "config.json").read_text())["model_min_improvement"] == 0.05
     assert (
         summary["env_steps"] == 120 and math.isfinite(summary["final_return"]) and summary["model_fits"] == 1
     )

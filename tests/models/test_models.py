@@ -200,6 +200,26 @@ def test_training_is_seeded_and_restores_the_best_weights():
     assert ma.holdout_nll[ma.best_epoch] == min(ma.holdout_nll)
 
 
+def test_a_relative_improvement_threshold_ends_a_creeping_fit_and_keeps_its_best_weights():
+    # With patience reset only by a 1% drop, a fit whose holdout score creeps down stops
+    # sooner; until then both runs train alike, and each restores its lowest score.
+    x, y = interval_data(n=200)
+    runs = {}
+    for rel in (0.0, 0.01):
+        ens = ProbabilisticEnsemble(1, 1, 3, hidden=32, depth=2, seed=1)
+        runs[rel] = ens.fit(x, y, epochs=300, patience=5, stop_on="mse", min_improvement=rel, seed=2)
+    any_drop, one_pct = runs[0.0], runs[0.01]
+    assert one_pct.epochs_run < any_drop.epochs_run
+    assert one_pct.holdout_mse == any_drop.holdout_mse[: one_pct.epochs_run]
+    assert one_pct.holdout_mse[one_pct.best_epoch] == min(one_pct.holdout_mse)
+    # where it stopped, no epoch in the last `patience` beat the last counted score by 1%
+    scores = one_pct.holdout_mse
+    counted = min(scores[:-5])
+    assert all(s >= counted * 0.99 for s in scores[-5:])
+    with pytest.raises(ValueError, match="min_improvement must be in"):
+        ProbabilisticEnsemble(1, 1, 2).fit(x, y, min_improvement=1.5)
+
+
 def test_early_stopping_can_watch_the_holdout_mse_instead_of_the_nll():
     # A small noisy set: the holdout NLL is best at another epoch than the holdout MSE
     # (the variance head keeps changing after the mean); each criterion restores its own.

@@ -60,14 +60,16 @@ from mbplan.tasks import make_task
 #: steps patience 25 gave a 5x lower holdout MSE (0.0087 against 0.044), so the small
 #: envs use 25. Refits stop on the holdout MSE, as the paper's code does; Pendulum and
 #: InvertedPendulum keep the holdout NLL their figures were measured with (Pendulum on
-#: the MSE was no faster on two seeds, BENCHMARKS.md).
+#: the MSE was no faster on two seeds, BENCHMARKS.md). The paper's code counts a holdout
+#: improvement only when it is over 1% (relative), which ends Hopper's refits once they
+#: creep; the small envs keep "any improvement", as their figures were measured.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
                         rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25,
-                        model_stop_on="nll", gradient_steps=30),
+                        model_stop_on="nll", model_min_improvement=0.0, gradient_steps=30),
     "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
                                 rollout_schedule=(1, 15, 1, 1), model_patience=25,
-                                model_stop_on="nll"),
+                                model_stop_on="nll", model_min_improvement=0.0),
     "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
                       target_entropy=-1.0, rollout_schedule=(20, 100, 1, 15)),
     "HalfCheetah-v5": dict(total_steps=400_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
@@ -101,6 +103,8 @@ class MBPOConfig(SACConfig):
         model_patience: holdout early-stopping patience (epochs).
         model_stop_on: the holdout score early stopping watches: ``"mse"`` (the
             paper's) or ``"nll"``.
+        model_min_improvement: the relative holdout improvement that resets the
+            patience (the paper's code: 0.01).
         holdout_ratio: share of the real data held out for early stopping and elites.
     """
 
@@ -118,6 +122,7 @@ class MBPOConfig(SACConfig):
     model_epochs: int = 200
     model_patience: int = 5
     model_stop_on: str = "mse"
+    model_min_improvement: float = 0.01
     holdout_ratio: float = 0.2
 
     @classmethod
@@ -154,7 +159,8 @@ class MBPO(SAC):
     """
 
     name = "MBPO"
-    LEGACY_SETTINGS = {"model_stop_on": "nll"}  # refits watched the holdout NLL before the setting
+    # settings older runs were made with before the setting existed
+    LEGACY_SETTINGS = {"model_stop_on": "nll", "model_min_improvement": 0.0}
 
     def __init__(self, config: MBPOConfig, out: str | Path, quiet: bool = False) -> None:
         if not 0.0 <= config.real_ratio <= 1.0:
@@ -204,6 +210,7 @@ class MBPO(SAC):
             epochs=cfg.model_epochs,
             patience=cfg.model_patience,
             stop_on=cfg.model_stop_on,
+            min_improvement=cfg.model_min_improvement,
             holdout_ratio=cfg.holdout_ratio,
             seed=cfg.seed + self.model_fits,
         )

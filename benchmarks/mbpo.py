@@ -91,7 +91,7 @@ def speed(env: str, learning_steps: int, seed: int, out: Path) -> None:
         spent[0] += time.perf_counter() - t0
         return result
 
-    agent.learner.update = timed  # type: ignore[method-assign]
+    agent.learner.update = timed
     summary = agent.train()
     with (agent.run.path / "progress.csv").open() as f:
         rows = list(csv.DictReader(f))

@@ -4,11 +4,12 @@ Each member trains on its own bootstrap resample of the training split (PETS); e
 epoch the holdout split scores each member, training stops once the watched score
 (``stop_on``: the mean holdout NLL of probabilistic members, or the mean holdout MSE;
 deterministic members always the MSE) has not improved for ``patience`` epochs, and
-the best weights are restored. An improvement counts towards patience only when it
-beats the score of the last counted one by ``min_improvement`` (relative; MBPO's code
-uses 1%), so a fit that creeps down by hundredths of a percent per epoch stops; the
-weights restored are still the lowest-scoring ones seen. The members with the lowest holdout MSE
-become the elites.
+the best weights are restored. An improvement resets the patience only when it beats
+the score of the last one that did by ``min_improvement`` (relative), so a fit that
+creeps down by hundredths of a percent per epoch stops; the weights restored are still
+the lowest-scoring ones seen. (MBPO's code counts a 1% drop of any member's holdout
+loss; this rule watches the members' mean score.) The members with the lowest holdout
+MSE become the elites.
 """
 
 from __future__ import annotations

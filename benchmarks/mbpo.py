@@ -75,13 +75,16 @@ def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> di
     )
 
 
-def speed(env: str, learning_steps: int, seed: int, out: Path) -> None:
-    """Seconds per env step at G = 20 once learning runs, with where the time goes."""
+def speed(env: str, learning_steps: int, seed: int, out: Path, compile: bool = False) -> None:
+    """Seconds per env step at G = 20 once learning runs, with where the time goes
+    (``compile``: the SAC update's passes compiled before the clock starts)."""
     starts = 1000
     every = math.gcd(starts, learning_steps)  # an evaluation row where learning starts and at the end
     cfg = MBPOConfig.for_env(env, total_steps=starts + learning_steps, seed=seed, learning_starts=starts,
-                             eval_every=every, eval_episodes=1, gradient_steps=20)  # fmt: skip
+                             eval_every=every, eval_episodes=1, gradient_steps=20,
+                             compile=compile)  # fmt: skip
     agent = MBPO(cfg, out / f"speed_{env}_seed{seed}", quiet=True)
+    agent.learner.warm_up(cfg.batch_size)
     update = agent.learner.update
     spent = [0.0]
 
@@ -150,9 +153,10 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("runs/bench_mbpo"))
     p.add_argument("--speed", action="store_true", help="only time env steps at G = 20 on --env")
     p.add_argument("--speed-steps", type=int, default=500)
+    p.add_argument("--compile", action="store_true", help="--speed with the SAC update compiled")
     args = p.parse_args()
     if args.speed:
-        speed(args.env, args.speed_steps, args.seeds[0], args.out)
+        speed(args.env, args.speed_steps, args.seeds[0], args.out, compile=args.compile)
         return
     if (args.sac_results is None) == (args.sac_steps is None):
         p.error("give exactly one of --sac-results and --sac-steps")

@@ -4,6 +4,8 @@ Times, on the same fixed random batches (11-D observations, 3-D actions, SB3's 2
 networks), interleaved round by round so drift on a shared machine hits all alike:
 
 - ``mbplan``: :class:`mbplan.agents.SACLearner`, the hand-written gradients;
+- ``mbplan-compiled``: the same with ``compile=True`` (its two passes under
+  ``torch.compile``; compiled before timing starts);
 - ``autograd``: :class:`mbplan.agents.sac.AutogradSACLearner`, the same losses and
   order with autograd's gradients (what ``SACLearner`` did before);
 - ``sb3`` (when Stable-Baselines3 is installed, the ``bench`` extra): ``SAC.train`` of
@@ -95,13 +97,17 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-sb3", action="store_true", help="leave SB3 out")
     p.add_argument("--profile", action="store_true")
+    p.add_argument("--no-compiled", action="store_true", help="leave the compiled variant out")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     data = batches(50, args.seed)
     variants: dict[str, Any] = {
         "mbplan": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(), args.seed), data),
+        "mbplan-compiled": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=True), args.seed), data),
         "autograd": Learner(AutogradSACLearner(OBS_DIM, ACT_DIM, SACConfig(), args.seed), data),
     }
+    if args.no_compiled:
+        del variants["mbplan-compiled"]
     if not args.no_sb3:
         try:
             variants["sb3"] = SB3(data, args.seed)
@@ -116,7 +122,7 @@ def main() -> None:
     med = {k: float(np.median(v)) for k, v in times.items()}
     for name, m in med.items():
         print(
-            f"{name:9s}: {m:.2f} ms per update "
+            f"{name:15s}: {m:.2f} ms per update "
             f"(median of {args.rounds} rounds of {args.updates}, {args.threads} threads)"
         )
     for name in med:

@@ -1,5 +1,6 @@
 """SAC: the update rule's pieces, seeding, checkpoints and resume."""
 
+import dataclasses
 import io
 import json
 import math
@@ -31,15 +32,10 @@ def test_squashed_log_prob_matches_the_change_of_variables():
     assert torch.allclose(det, torch.tanh(actor.mu(h)))
 
 
-@pytest.mark.parametrize("hidden", [(32, 32), (24, 16, 8)])
-def test_hand_written_gradients_equal_autograds_update(hidden):
-    cfg = SACConfig(hidden=hidden, learning_rate=1e-2, init_alpha=0.3)
-    ours, ref = SACLearner(5, 2, cfg, seed=3), AutogradSACLearner(5, 2, cfg, seed=3)
+def _update_both(ours, ref, steps=10):
+    """The same ``steps`` random batches (with terminations) through both learners."""
     rng = np.random.default_rng(0)
-    with torch.no_grad():  # a log-std head that clamps on some rows, so the clamp's gradient is tested too
-        for learner in (ours, ref):
-            learner.actor.log_std.bias[0] = 2.5
-    for _ in range(10):
+    for _ in range(steps):
         buf = ReplayBuffer(5, 2, seed=int(rng.integers(1000)))
         for _ in range(64):
             buf.add(rng.normal(size=5), rng.uniform(-1, 1, 2), rng.normal(size=5), rng.normal(),
@@ -47,15 +43,39 @@ def test_hand_written_gradients_equal_autograds_update(hidden):
         batch = buf.sample(64)
         ours.update(batch)
         ref.update(batch)
+
+
+def _assert_same_parameters(ours, ref, atol):
     assert ours.alpha == pytest.approx(ref.alpha, rel=1e-6)
     for net in ("actor", "critic", "critic_target"):
         for (name, p), q in zip(
             getattr(ours, net).named_parameters(), getattr(ref, net).parameters(), strict=True
         ):
-            assert torch.allclose(p, q, atol=1e-5), (net, name, float((p - q).abs().max()))
+            assert torch.allclose(p, q, atol=atol), (net, name, float((p - q).abs().max()))
+
+
+@pytest.mark.parametrize("hidden", [(32, 32), (24, 16, 8)])
+def test_hand_written_gradients_equal_autograds_update(hidden):
+    cfg = SACConfig(hidden=hidden, learning_rate=1e-2, init_alpha=0.3)
+    ours, ref = SACLearner(5, 2, cfg, seed=3), AutogradSACLearner(5, 2, cfg, seed=3)
+    with torch.no_grad():  # a log-std head that clamps on some rows, so the clamp's gradient is tested too
+        for learner in (ours, ref):
+            learner.actor.log_std.bias[0] = 2.5
+    _update_both(ours, ref)
+    _assert_same_parameters(ours, ref, atol=1e-5)
     # and the steps moved the weights: the test compares learning, not two idle copies
     fresh = SACLearner(5, 2, cfg, seed=3)
     assert not torch.allclose(ours.actor.mu.weight, fresh.actor.mu.weight, atol=1e-3)
+
+
+def test_the_compiled_update_learns_as_the_eager_one():
+    cfg = SACConfig(hidden=(32, 32), learning_rate=1e-2, init_alpha=0.3)
+    compiled = SACLearner(5, 2, dataclasses.replace(cfg, compile=True), seed=3)
+    eager = SACLearner(5, 2, cfg, seed=3)
+    assert compiled._critic_fn is not compiled._critic_pass and eager._critic_fn == eager._critic_pass
+    compiled.warm_up(64)  # compiles; changes nothing, or the two would part below
+    _update_both(compiled, eager)
+    _assert_same_parameters(compiled, eager, atol=1e-5)
 
 
 def test_loading_a_state_into_a_used_learner_continues_like_the_original():

@@ -27,9 +27,10 @@ import math
 import signal
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from types import FrameType
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
@@ -115,10 +116,10 @@ class SquashedGaussianActor(nn.Module):
         nu = eps.shape[1]
         return hs, squash(out[:, :nu], out[:, nu:], eps)
 
-    def set_grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> None:
-        """Set each parameter's ``.grad`` for a loss with ``dL/da`` ``(n, nu)`` and
-        ``dL/dlog pi`` (the same for every row), over the first ``n`` rows of a
-        :meth:`forward_layers` pass; the same numbers autograd gives.
+    def grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> list[Tensor]:
+        """Each parameter's gradient, in ``parameters()`` order, for a loss with ``dL/da``
+        ``(n, nu)`` and ``dL/dlog pi`` (the same for every row), over the first ``n`` rows
+        of a :meth:`forward_layers` pass; the same numbers autograd gives.
 
         With ``pre = mu + sigma eps`` and ``a = tanh(pre)``: ``da/dpre = 1 - a^2``;
         ``dlog pi/dpre = 2a (1 - a^2) / (1 - a^2 + 1e-6)`` (the tanh term; the Gaussian
@@ -138,20 +139,24 @@ class SquashedGaussianActor(nn.Module):
         h = hs[-1][:n]
         g_head = d.t() @ h
         b_head = d.sum(0)
-        self.mu.weight.grad, self.log_std.weight.grad = g_head[:nu], g_head[nu:]
-        self.mu.bias.grad, self.log_std.bias.grad = b_head[:nu], b_head[nu:]
+        head = [g_head[:nu], b_head[:nu], g_head[nu:], b_head[nu:]]  # mu, then log_std
         d = _relu_grad(d @ w_head, h)
         layers = self.body_layers()
+        body: list[Tensor] = []
         for i in range(len(layers) - 1, -1, -1):
             x = hs[i][:n]
-            layers[i].weight.grad = d.t() @ x
-            layers[i].bias.grad = d.sum(0)
+            body = [d.t() @ x, d.sum(0), *body]
             if i > 0:
                 d = _relu_grad(d @ layers[i].weight, x)
+        return body + head
+
+    def set_grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> None:
+        """Set each parameter's ``.grad`` to :meth:`grads`."""
+        for p, g in zip(self.parameters(), self.grads(hs, sq, n, d_action, d_logp), strict=True):
+            p.grad = g
 
 
-@dataclass
-class Squashed:
+class Squashed(NamedTuple):
     """One pass of the squashed Gaussian, with what its gradient needs (rows ``B``, ``nu``).
 
     Attributes:
@@ -239,12 +244,17 @@ class TwinQ(nn.Module):
                 d = _relu_grad(torch.bmm(d, self.weights[i].transpose(1, 2)), inputs[i])
         return grads[::-1], d
 
-    def weight_grads(self, inputs: list[Tensor], dq: Tensor) -> None:
-        """Set each parameter's ``.grad`` from ``dL/dQ`` ``(2, B)`` (``inputs`` from
-        :meth:`forward_layers`); the same numbers autograd gives."""
+    def grads(self, inputs: list[Tensor], dq: Tensor) -> list[Tensor]:
+        """Each parameter's gradient, in ``parameters()`` order (the weights, then the
+        biases), from ``dL/dQ`` ``(2, B)`` (``inputs`` from :meth:`forward_layers`); the
+        same numbers autograd gives."""
         grads, _ = self._backward(inputs, dq, weights=True)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            w.grad, b.grad = grads[2 * i], grads[2 * i + 1]
+        return grads[0::2] + grads[1::2]
+
+    def weight_grads(self, inputs: list[Tensor], dq: Tensor) -> None:
+        """Set each parameter's ``.grad`` to :meth:`grads`."""
+        for p, g in zip(self.parameters(), self.grads(inputs, dq), strict=True):
+            p.grad = g
 
     def input_grad(self, inputs: list[Tensor], dq: Tensor, start: int) -> Tensor:
         """``dL/dx[:, start:]`` ``(B, d - start)`` summed over both networks, from
@@ -358,6 +368,8 @@ class SACConfig:
         eval_episodes: episodes per evaluation.
         max_steps: episode length (the env's limit when None).
         device: ``"cpu"`` or ``"cuda"``.
+        compile: ``torch.compile`` the update's two passes (the same numbers to float
+            rounding; ~10 s of compiling at the first update).
     """
 
     env: str = "Pendulum-v1"
@@ -377,6 +389,7 @@ class SACConfig:
     eval_episodes: int = 5
     max_steps: int | None = None
     device: str = "cpu"
+    compile: bool = False
 
 
 class SACLearner:
@@ -411,6 +424,12 @@ class SACLearner:
         self._actor_alpha_step = FusedAdamStep(self.actor_opt, self.alpha_opt)
         self.gamma, self.tau = config.gamma, config.tau
         self._params: list[Tensor] = list(self.critic.parameters())
+        self._actor_params: list[Tensor] = list(self.actor.parameters())
+        # the two passes are pure functions of tensors, so torch.compile can fuse their
+        # elementwise work; the optimiser steps between and after them stay eager
+        compile_ = partial(torch.compile, dynamic=False) if config.compile else (lambda f: f)
+        self._critic_fn = compile_(self._critic_pass)
+        self._actor_fn = compile_(self._actor_pass)
         self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
         self.updates = 0
@@ -448,32 +467,19 @@ class SACLearner:
         eps = torch.cat(
             [torch.randn((n, nu), generator=g, device=dev), torch.randn((n, nu), generator=g, device=dev)]
         )
-        hs, sq = self.actor.forward_layers(torch.cat([obs, nxt]), eps)
-        log_pi, log_p2 = sq.log_prob[:n], sq.log_prob[n:]
-        pi, a2 = sq.action[:n], sq.action[n:]
-
+        critic_grads, critic_loss, hs, sq, alpha = self._critic_fn(
+            obs, act, rew, nxt, done, eps, self.log_alpha
+        )
+        log_pi = sq.log_prob[:n]
         # temperature: d/dlog(alpha) of -log(alpha) (log pi + H_target), batch mean
-        alpha = self.log_alpha.exp()
         self.log_alpha.grad = -(log_pi.mean() + self.target_entropy)  # stepped with the actor
-
-        # critics: dL/dQ_i = (Q_i - y) / B for L = 1/2 sum_i mean (Q_i - y)^2
-        q_t, _ = self.critic_target.forward_layers(torch.cat([nxt, a2], dim=-1))
-        y = rew + self.gamma * (1 - done) * (torch.min(q_t[0], q_t[1]) - alpha * log_p2)
-        q, inputs = self.critic.forward_layers(torch.cat([obs, act], dim=-1))
-        diff = q - y
-        critic_loss = 0.5 * (diff * diff).mean(1).sum()
-        self.critic.weight_grads(inputs, diff / n)
+        for p, grad in zip(self._params, critic_grads, strict=True):
+            p.grad = grad
         self._critic_step.step()
-
-        # actor: L = mean(alpha log pi - min_i Q_i(s, pi)), through the updated critics
-        q_pi, inputs = self.critic.forward_layers(torch.cat([obs, pi], dim=-1))
-        first = q_pi[0] <= q_pi[1]  # the min's gradient goes to the smaller twin
-        actor_loss = (alpha * log_pi - torch.where(first, q_pi[0], q_pi[1])).mean()
-        dq = torch.stack([first, ~first]).to(q_pi.dtype).mul_(-1.0 / n)
-        d_action = self.critic.input_grad(inputs, dq, start=obs.shape[1])
-        self.actor.set_grads(hs, sq, n, d_action, alpha / n)
+        actor_grads, actor_loss = self._actor_fn(obs, hs, sq, alpha)
+        for p, grad in zip(self._actor_params, actor_grads, strict=True):
+            p.grad = grad
         self._actor_alpha_step.step()
-
         torch._foreach_lerp_(self._target_params, self._params, self.tau)  # Q' <- Q' + tau (Q - Q')
         self.updates += 1
         return dict(
@@ -482,6 +488,48 @@ class SACLearner:
             alpha=alpha.item(),
             entropy=-log_pi.mean().item(),
         )
+
+    @torch.no_grad()
+    def warm_up(self, batch_size: int) -> None:
+        """Run both passes once on zero batches of ``batch_size`` rows, which compiles them
+        under ``compile`` (ahead of the first update, so it is not timed with it); the
+        passes are pure, so no parameter, optimiser or generator changes."""
+        dev, obs_dim, nu = self.device, self.actor.body_layers()[0].in_features, self.actor.mu.out_features
+        obs, act = torch.zeros(batch_size, obs_dim, device=dev), torch.zeros(batch_size, nu, device=dev)
+        rew = torch.zeros(batch_size, device=dev)
+        eps = torch.zeros(2 * batch_size, nu, device=dev)
+        _, _, hs, sq, alpha = self._critic_fn(obs, act, rew, obs, rew, eps, self.log_alpha)
+        self._actor_fn(obs, hs, sq, alpha)
+
+    def _critic_pass(
+        self, obs: Tensor, act: Tensor, rew: Tensor, nxt: Tensor, done: Tensor, eps: Tensor, log_alpha: Tensor
+    ) -> tuple[list[Tensor], Tensor, list[Tensor], Squashed, Tensor]:
+        """The policy on ``s`` and ``s'`` (rows ``2B``, noise ``eps``), the TD target and
+        the critics' gradients (``parameters()`` order) and loss; the policy's layers,
+        its squashed sample and ``alpha`` for :meth:`_actor_pass`. No state changes."""
+        n = obs.shape[0]
+        hs, sq = self.actor.forward_layers(torch.cat([obs, nxt]), eps)
+        alpha = log_alpha.exp()
+        # critics: dL/dQ_i = (Q_i - y) / B for L = 1/2 sum_i mean (Q_i - y)^2
+        q_t, _ = self.critic_target.forward_layers(torch.cat([nxt, sq.action[n:]], dim=-1))
+        y = rew + self.gamma * (1 - done) * (torch.min(q_t[0], q_t[1]) - alpha * sq.log_prob[n:])
+        q, inputs = self.critic.forward_layers(torch.cat([obs, act], dim=-1))
+        diff = q - y
+        critic_loss = 0.5 * (diff * diff).mean(1).sum()
+        return self.critic.grads(inputs, diff / n), critic_loss, hs, sq, alpha
+
+    def _actor_pass(
+        self, obs: Tensor, hs: list[Tensor], sq: Squashed, alpha: Tensor
+    ) -> tuple[list[Tensor], Tensor]:
+        """The actor's gradients (``parameters()`` order) and loss ``mean(alpha log pi -
+        min_i Q_i(s, pi))``, through the critics as they are now (after their step)."""
+        n = obs.shape[0]
+        q_pi, inputs = self.critic.forward_layers(torch.cat([obs, sq.action[:n]], dim=-1))
+        first = q_pi[0] <= q_pi[1]  # the min's gradient goes to the smaller twin
+        actor_loss = (alpha * sq.log_prob[:n] - torch.where(first, q_pi[0], q_pi[1])).mean()
+        dq = torch.stack([first, ~first]).to(q_pi.dtype).mul_(-1.0 / n)
+        d_action = self.critic.input_grad(inputs, dq, start=obs.shape[1])
+        return self.actor.grads(hs, sq, n, d_action, alpha / n), actor_loss
 
     def state_dict(self) -> dict[str, Any]:
         """Networks, optimisers, temperature, generator, counter."""
@@ -649,7 +697,7 @@ class SAC:
         state = torch.load(path / "state.pt", weights_only=False)
         mine = dataclasses.asdict(self.config)
         diff = changed_settings(
-            state["config"], mine, free=("total_steps", "device"), legacy=self.LEGACY_SETTINGS
+            state["config"], mine, free=("total_steps", "device", "compile"), legacy=self.LEGACY_SETTINGS
         )
         if diff:
             raise ValueError(f"--resume with changed settings: {diff}")

@@ -75,14 +75,17 @@ def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> di
     )
 
 
-def speed(env: str, learning_steps: int, seed: int, out: Path, compile: bool = False) -> None:
+def speed(
+    env: str, learning_steps: int, seed: int, out: Path, compile: bool = False, bfloat16: bool = False
+) -> None:
     """Seconds per env step at G = 20 once learning runs, with where the time goes
-    (``compile``: the SAC update's passes compiled before the clock starts)."""
+    (``compile``: the SAC update's passes compiled before the clock starts; ``bfloat16``:
+    its hidden-to-hidden products in bfloat16)."""
     starts = 1000
     every = math.gcd(starts, learning_steps)  # an evaluation row where learning starts and at the end
     cfg = MBPOConfig.for_env(env, total_steps=starts + learning_steps, seed=seed, learning_starts=starts,
                              eval_every=every, eval_episodes=1, gradient_steps=20,
-                             compile=compile)  # fmt: skip
+                             compile=compile, bfloat16=bfloat16)  # fmt: skip
     agent = MBPO(cfg, out / f"speed_{env}_seed{seed}", quiet=True)
     agent.learner.warm_up(cfg.batch_size)
     update = agent.learner.update
@@ -153,10 +156,13 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("runs/bench_mbpo"))
     p.add_argument("--speed", action="store_true", help="only time env steps at G = 20 on --env")
     p.add_argument("--speed-steps", type=int, default=500)
-    p.add_argument("--compile", action="store_true", help="--speed with the SAC update compiled")
+    p.add_argument("--compile", action="store_true", help="the SAC update compiled")
+    p.add_argument("--bfloat16", action="store_true", help="the SAC update's hidden products in bfloat16")
     args = p.parse_args()
     if args.speed:
-        speed(args.env, args.speed_steps, args.seeds[0], args.out, compile=args.compile)
+        speed(
+            args.env, args.speed_steps, args.seeds[0], args.out, compile=args.compile, bfloat16=args.bfloat16
+        )
         return
     if (args.sac_results is None) == (args.sac_steps is None):
         p.error("give exactly one of --sac-results and --sac-steps")
@@ -202,6 +208,7 @@ def main() -> None:
             eval_episodes=args.eval_episodes, gradient_steps=args.gradient_steps,
             rollout_schedule=args.rollout_schedule, model_train_freq=args.model_train_freq,
             model_stop_on=args.model_stop_on, model_min_improvement=args.model_min_improvement,
+            compile=args.compile or None, bfloat16=args.bfloat16 or None,
         )  # fmt: skip
         r = mbpo_runs[seed]
         print(f"seed {seed} MBPO: " + " ".join(f"{x:.1f}" for x in r["returns"])

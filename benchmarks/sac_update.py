@@ -6,6 +6,8 @@ networks), interleaved round by round so drift on a shared machine hits all alik
 - ``mbplan``: :class:`mbplan.agents.SACLearner`, the hand-written gradients;
 - ``mbplan-compiled``: the same with ``compile=True`` (its two passes under
   ``torch.compile``; compiled before timing starts);
+- ``mbplan-compiled-bf16``: compiled, with ``bfloat16=True`` (hidden-to-hidden
+  products in bfloat16);
 - ``autograd``: :class:`mbplan.agents.sac.AutogradSACLearner`, the same losses and
   order with autograd's gradients (what ``SACLearner`` did before);
 - ``sb3`` (when Stable-Baselines3 is installed, the ``bench`` extra): ``SAC.train`` of
@@ -104,10 +106,13 @@ def main() -> None:
     variants: dict[str, Any] = {
         "mbplan": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(), args.seed), data),
         "mbplan-compiled": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=True), args.seed), data),
+        "mbplan-compiled-bf16": Learner(
+            SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=True, bfloat16=True), args.seed), data
+        ),
         "autograd": Learner(AutogradSACLearner(OBS_DIM, ACT_DIM, SACConfig(), args.seed), data),
     }
     if args.no_compiled:
-        del variants["mbplan-compiled"]
+        del variants["mbplan-compiled"], variants["mbplan-compiled-bf16"]
     if not args.no_sb3:
         try:
             variants["sb3"] = SB3(data, args.seed)
@@ -122,7 +127,7 @@ def main() -> None:
     med = {k: float(np.median(v)) for k, v in times.items()}
     for name, m in med.items():
         print(
-            f"{name:15s}: {m:.2f} ms per update "
+            f"{name:20s}: {m:.2f} ms per update "
             f"(median of {args.rounds} rounds of {args.updates}, {args.threads} threads)"
         )
     for name in med:

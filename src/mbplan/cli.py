@@ -160,6 +160,7 @@ def _add_train_parser(sub: Any) -> None:
     sac.add_argument("--max-steps", type=int, help="episode length (the env's limit)")
     sac.add_argument("--device", default="cpu")
     sac.add_argument("--compile", action="store_true", help="torch.compile the update's passes")
+    sac.add_argument("--bfloat16", action="store_true", help="the update's hidden products in bfloat16")
     sac.add_argument("--out", type=Path, default=Path("runs/sac"))
     sac.add_argument("--resume", action="store_true")
     sac.add_argument("--quiet", action="store_true")
@@ -194,6 +195,7 @@ def _add_train_parser(sub: Any) -> None:
     mbpo.add_argument("--eval-episodes", type=int, default=5)
     mbpo.add_argument("--device", default="cpu")
     mbpo.add_argument("--compile", action="store_true", help="torch.compile the SAC update's passes")
+    mbpo.add_argument("--bfloat16", action="store_true", help="the SAC update's hidden products in bfloat16")
     mbpo.add_argument("--out", type=Path, default=Path("runs/mbpo"))
     mbpo.add_argument("--resume", action="store_true")
     mbpo.add_argument("--quiet", action="store_true")
@@ -288,6 +290,7 @@ def run_train_sac(args: argparse.Namespace) -> dict[str, Any]:
         max_steps=args.max_steps,
         device=args.device,
         compile=args.compile,
+        bfloat16=args.bfloat16,
     )
     summary = _train(lambda: SAC(config, args.out, quiet=args.quiet), args.resume)
     if not args.quiet:
@@ -321,6 +324,7 @@ def run_train_mbpo(args: argparse.Namespace) -> dict[str, Any]:
             eval_episodes=args.eval_episodes,
             device=args.device,
             compile=args.compile,
+            bfloat16=args.bfloat16,
         )
         return MBPO(config, args.out, quiet=args.quiet)
 

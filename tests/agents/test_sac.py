@@ -164,3 +164,35 @@ def test_cli(tmp_path):
         main(
             ["train", "sac", "--env", "CartPole-v1", "--steps", "10", "--out", str(tmp_path / "x"), "--quiet"]
         )
+
+
+def test_bfloat16_products_give_nearly_the_float32_gradients():
+    # One pass of each loss at a 64-wide hidden layer: bfloat16 keeps 8 bits, so each
+    # gradient is within a few percent of float32's (a wrong transpose or a missing
+    # float32 accumulation would be far off), and the float32 layers are nearly exact.
+    cfg = SACConfig(hidden=(64, 64))
+    exact, low = (
+        SACLearner(5, 2, cfg, seed=3),
+        SACLearner(5, 2, dataclasses.replace(cfg, bfloat16=True), seed=3),
+    )
+    rng = np.random.default_rng(0)
+    obs, nxt = (torch.as_tensor(rng.normal(size=(128, 5)), dtype=torch.float32) for _ in range(2))
+    act = torch.as_tensor(rng.uniform(-1, 1, (128, 2)), dtype=torch.float32)
+    rew, done = torch.as_tensor(rng.normal(size=128), dtype=torch.float32), torch.zeros(128)
+    eps = torch.as_tensor(rng.normal(size=(256, 2)), dtype=torch.float32)
+    with torch.no_grad():
+        out = {}
+        for name, learner in (("exact", exact), ("low", low)):
+            grads, loss, hs, sq, alpha = learner._critic_pass(
+                obs, act, rew, nxt, done, eps, learner.log_alpha
+            )
+            actor_grads, _ = learner._actor_pass(obs, hs, sq, alpha)
+            out[name] = (grads + actor_grads, float(loss))
+    assert out["low"][1] == pytest.approx(out["exact"][1], rel=1e-2)
+    names = [n for n, _ in exact.critic.named_parameters()] + [n for n, _ in exact.actor.named_parameters()]
+    for name, g, h in zip(names, out["exact"][0], out["low"][0], strict=True):
+        rel = float((g - h).norm() / g.norm())
+        assert rel < 0.05, (name, rel)  # measured 0.1-3% (the actor's, through the critics)
+    assert any(
+        float((g - h).abs().max()) > 0 for g, h in zip(out["exact"][0], out["low"][0], strict=True)
+    )  # it rounded

@@ -160,7 +160,7 @@ class MBPO(SAC):
 
     name = "MBPO"
     # settings older runs were made with before the setting existed
-    LEGACY_SETTINGS = {"model_stop_on": "nll", "model_min_improvement": 0.0}
+    LEGACY_SETTINGS = {**SAC.LEGACY_SETTINGS, "model_stop_on": "nll", "model_min_improvement": 0.0}
 
     def __init__(self, config: MBPOConfig, out: str | Path, quiet: bool = False) -> None:
         if not 0.0 <= config.real_ratio <= 1.0:

@@ -49,9 +49,23 @@ _threshold_backward = torch.ops.aten.threshold_backward.grad_input
 
 
 def _relu_grad(grad: Tensor, out: Tensor) -> Tensor:
-    """``grad * (out > 0)``, a ReLU's backward from its output, in one kernel written
-    over ``grad`` (a fresh product here; no second activation-sized buffer)."""
+    """``grad * (out > 0)``, a ReLU's backward from its output: eagerly one kernel
+    written over ``grad`` (a fresh product here; no second activation-sized buffer);
+    under ``torch.compile`` a ``where`` that its fusion folds into what follows."""
+    if torch.compiler.is_compiling():
+        return torch.where(out > 0, grad, 0.0)
     return _threshold_backward(grad, out, 0, grad_input=grad)
+
+
+#: The precision of the update's hidden-to-hidden products under ``SACConfig.bfloat16``.
+LOW = torch.bfloat16
+
+
+def _low_product(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` (2-D or batched) from bfloat16 copies, accumulated in float32 by the
+    kernel and returned as float32 (rounded to bfloat16's 8 bits on the way)."""
+    product = torch.bmm if a.ndim == 3 else torch.mm
+    return product(a.to(LOW), b.to(LOW)).float()
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -102,24 +116,30 @@ class SquashedGaussianActor(nn.Module):
         """The mean and log-std heads as one ``(2 nu, h)`` layer and its bias."""
         return torch.cat([self.mu.weight, self.log_std.weight]), torch.cat([self.mu.bias, self.log_std.bias])
 
-    def forward_layers(self, x: Tensor, eps: Tensor) -> tuple[list[Tensor], Squashed]:
+    def forward_layers(self, x: Tensor, eps: Tensor, low: bool = False) -> tuple[list[Tensor], Squashed]:
         """The squashed sample for inputs ``x`` ``(R, nx)`` and noise ``eps`` ``(R, nu)``,
-        and each layer's input (``x``, then the ReLU outputs), which :meth:`set_grads`
-        takes."""
+        and each layer's input (``x``, then the ReLU outputs), which :meth:`grads`
+        takes; ``low``: the hidden-to-hidden products in bfloat16."""
         hs = [x]
         h = x
-        for lin in self.body_layers():
-            h = torch.addmm(lin.bias, h, lin.weight.t()).relu_()
+        for i, lin in enumerate(self.body_layers()):
+            if low and i > 0:
+                h = _low_product(h, lin.weight.t()).add_(lin.bias).relu_()
+            else:
+                h = torch.addmm(lin.bias, h, lin.weight.t()).relu_()
             hs.append(h)
         w, b = self.head()
         out = torch.addmm(b, h, w.t())
         nu = eps.shape[1]
         return hs, squash(out[:, :nu], out[:, nu:], eps)
 
-    def grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> list[Tensor]:
+    def grads(
+        self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor, low: bool = False
+    ) -> list[Tensor]:
         """Each parameter's gradient, in ``parameters()`` order, for a loss with ``dL/da``
         ``(n, nu)`` and ``dL/dlog pi`` (the same for every row), over the first ``n`` rows
-        of a :meth:`forward_layers` pass; the same numbers autograd gives.
+        of a :meth:`forward_layers` pass; the same numbers autograd gives (``low``: the
+        hidden-to-hidden products in bfloat16, as in the pass).
 
         With ``pre = mu + sigma eps`` and ``a = tanh(pre)``: ``da/dpre = 1 - a^2``;
         ``dlog pi/dpre = 2a (1 - a^2) / (1 - a^2 + 1e-6)`` (the tanh term; the Gaussian
@@ -145,9 +165,10 @@ class SquashedGaussianActor(nn.Module):
         body: list[Tensor] = []
         for i in range(len(layers) - 1, -1, -1):
             x = hs[i][:n]
-            body = [d.t() @ x, d.sum(0), *body]
+            hidden = low and i > 0
+            body = [_low_product(d.t(), x) if hidden else d.t() @ x, d.sum(0), *body]
             if i > 0:
-                d = _relu_grad(d @ layers[i].weight, x)
+                d = _relu_grad(_low_product(d, layers[i].weight) if hidden else d @ layers[i].weight, x)
         return body + head
 
     def set_grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> None:
@@ -217,38 +238,44 @@ class TwinQ(nn.Module):
         q, _ = self.forward_layers(torch.cat([obs, act], dim=-1))
         return q[0], q[1]
 
-    def forward_layers(self, x: Tensor) -> tuple[Tensor, list[Tensor]]:
+    def forward_layers(self, x: Tensor, low: bool = False) -> tuple[Tensor, list[Tensor]]:
         """``Q`` of both networks ``(2, B)`` for inputs ``x`` ``(B, d)``, and each layer's
-        input (``(2, B, d)``, then the ReLU outputs ``(2, B, h)``), which
-        :meth:`weight_grads` and :meth:`input_grad` take."""
+        input (``(2, B, d)``, then the ReLU outputs ``(2, B, h)``), which :meth:`grads`
+        and :meth:`input_grad` take; ``low``: the hidden-to-hidden products in bfloat16
+        (the first layer and the one that makes ``Q`` stay float32)."""
         h = x.expand(2, *x.shape)
         inputs = [h]
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.bmm(h, w).add_(b)  # cheaper than baddbmm's broadcast copy of b
+            product = _low_product(h, w) if low and 0 < i < last else torch.bmm(h, w)
+            h = product.add_(b)  # cheaper than baddbmm's broadcast copy of b
             if i < last:
                 h = h.relu_()
                 inputs.append(h)
         return h.squeeze(-1), inputs
 
-    def _backward(self, inputs: list[Tensor], dq: Tensor, weights: bool) -> tuple[list[Tensor], Tensor]:
+    def _backward(
+        self, inputs: list[Tensor], dq: Tensor, weights: bool, low: bool = False
+    ) -> tuple[list[Tensor], Tensor]:
         """Back through the layers from ``dL/dQ`` ``(2, B)``: the weights' and biases'
         gradients (when ``weights``) and the gradient at the first layer's output."""
         d = dq.unsqueeze(-1)
         grads: list[Tensor] = []
-        for i in range(len(self.weights) - 1, -1, -1):
+        last = len(self.weights) - 1
+        for i in range(last, -1, -1):
+            mm = _low_product if low and 0 < i < last else torch.bmm
             if weights:
                 grads.append(d.sum(1, keepdim=True))
-                grads.append(torch.bmm(inputs[i].transpose(1, 2), d))
+                grads.append(mm(inputs[i].transpose(1, 2), d))
             if i > 0:
-                d = _relu_grad(torch.bmm(d, self.weights[i].transpose(1, 2)), inputs[i])
+                d = _relu_grad(mm(d, self.weights[i].transpose(1, 2)), inputs[i])
         return grads[::-1], d
 
-    def grads(self, inputs: list[Tensor], dq: Tensor) -> list[Tensor]:
+    def grads(self, inputs: list[Tensor], dq: Tensor, low: bool = False) -> list[Tensor]:
         """Each parameter's gradient, in ``parameters()`` order (the weights, then the
-        biases), from ``dL/dQ`` ``(2, B)`` (``inputs`` from :meth:`forward_layers`); the
-        same numbers autograd gives."""
-        grads, _ = self._backward(inputs, dq, weights=True)
+        biases), from ``dL/dQ`` ``(2, B)`` (``inputs`` from :meth:`forward_layers` with
+        the same ``low``); the same numbers autograd gives."""
+        grads, _ = self._backward(inputs, dq, weights=True, low=low)
         return grads[0::2] + grads[1::2]
 
     def weight_grads(self, inputs: list[Tensor], dq: Tensor) -> None:
@@ -256,10 +283,10 @@ class TwinQ(nn.Module):
         for p, g in zip(self.parameters(), self.grads(inputs, dq), strict=True):
             p.grad = g
 
-    def input_grad(self, inputs: list[Tensor], dq: Tensor, start: int) -> Tensor:
+    def input_grad(self, inputs: list[Tensor], dq: Tensor, start: int, low: bool = False) -> Tensor:
         """``dL/dx[:, start:]`` ``(B, d - start)`` summed over both networks, from
         ``dL/dQ`` ``(2, B)``; the weights' gradients are not formed."""
-        _, d = self._backward(inputs, dq, weights=False)
+        _, d = self._backward(inputs, dq, weights=False, low=low)
         return torch.bmm(d, self.weights[0][:, start:, :].transpose(1, 2)).sum(0)
 
 
@@ -370,6 +397,9 @@ class SACConfig:
         device: ``"cpu"`` or ``"cuda"``.
         compile: ``torch.compile`` the update's two passes (the same numbers to float
             rounding; ~10 s of compiling at the first update).
+        bfloat16: the update's hidden-to-hidden products in bfloat16 (AMX on recent
+            Intel CPUs; float32 accumulation, weights, Adam, sums and the first and last
+            layers); with ``compile``, whose fusion absorbs the casts.
     """
 
     env: str = "Pendulum-v1"
@@ -390,6 +420,7 @@ class SACConfig:
     max_steps: int | None = None
     device: str = "cpu"
     compile: bool = False
+    bfloat16: bool = False
 
 
 class SACLearner:
@@ -423,6 +454,7 @@ class SACLearner:
         self._critic_step = FusedAdamStep(self.critic_opt)
         self._actor_alpha_step = FusedAdamStep(self.actor_opt, self.alpha_opt)
         self.gamma, self.tau = config.gamma, config.tau
+        self.bfloat16 = config.bfloat16
         self._params: list[Tensor] = list(self.critic.parameters())
         self._actor_params: list[Tensor] = list(self.actor.parameters())
         # the two passes are pure functions of tensors, so torch.compile can fuse their
@@ -508,15 +540,16 @@ class SACLearner:
         the critics' gradients (``parameters()`` order) and loss; the policy's layers,
         its squashed sample and ``alpha`` for :meth:`_actor_pass`. No state changes."""
         n = obs.shape[0]
-        hs, sq = self.actor.forward_layers(torch.cat([obs, nxt]), eps)
+        low = self.bfloat16
+        hs, sq = self.actor.forward_layers(torch.cat([obs, nxt]), eps, low)
         alpha = log_alpha.exp()
         # critics: dL/dQ_i = (Q_i - y) / B for L = 1/2 sum_i mean (Q_i - y)^2
-        q_t, _ = self.critic_target.forward_layers(torch.cat([nxt, sq.action[n:]], dim=-1))
+        q_t, _ = self.critic_target.forward_layers(torch.cat([nxt, sq.action[n:]], dim=-1), low)
         y = rew + self.gamma * (1 - done) * (torch.min(q_t[0], q_t[1]) - alpha * sq.log_prob[n:])
-        q, inputs = self.critic.forward_layers(torch.cat([obs, act], dim=-1))
+        q, inputs = self.critic.forward_layers(torch.cat([obs, act], dim=-1), low)
         diff = q - y
         critic_loss = 0.5 * (diff * diff).mean(1).sum()
-        return self.critic.grads(inputs, diff / n), critic_loss, hs, sq, alpha
+        return self.critic.grads(inputs, diff / n, low), critic_loss, hs, sq, alpha
 
     def _actor_pass(
         self, obs: Tensor, hs: list[Tensor], sq: Squashed, alpha: Tensor
@@ -524,12 +557,13 @@ class SACLearner:
         """The actor's gradients (``parameters()`` order) and loss ``mean(alpha log pi -
         min_i Q_i(s, pi))``, through the critics as they are now (after their step)."""
         n = obs.shape[0]
-        q_pi, inputs = self.critic.forward_layers(torch.cat([obs, sq.action[:n]], dim=-1))
+        low = self.bfloat16
+        q_pi, inputs = self.critic.forward_layers(torch.cat([obs, sq.action[:n]], dim=-1), low)
         first = q_pi[0] <= q_pi[1]  # the min's gradient goes to the smaller twin
         actor_loss = (alpha * sq.log_prob[:n] - torch.where(first, q_pi[0], q_pi[1])).mean()
         dq = torch.stack([first, ~first]).to(q_pi.dtype).mul_(-1.0 / n)
-        d_action = self.critic.input_grad(inputs, dq, start=obs.shape[1])
-        return self.actor.grads(hs, sq, n, d_action, alpha / n), actor_loss
+        d_action = self.critic.input_grad(inputs, dq, start=obs.shape[1], low=low)
+        return self.actor.grads(hs, sq, n, d_action, alpha / n, low), actor_loss
 
     def state_dict(self) -> dict[str, Any]:
         """Networks, optimisers, temperature, generator, counter."""
@@ -622,7 +656,7 @@ class SAC:
 
     name = "SAC"
     #: Settings added after checkpoints were written, with the value their code had.
-    LEGACY_SETTINGS: dict[str, Any] = {}
+    LEGACY_SETTINGS: dict[str, Any] = {"bfloat16": False}  # before the setting existed
 
     def __init__(self, config: SACConfig, out: str | Path, quiet: bool = False) -> None:
         if config.total_steps < 1 or config.eval_every < 1:

@@ -12,7 +12,10 @@ env's bounds only when they reach it. The gradients are written out by the chain
 Adam steps call torch's fused kernel directly (:class:`FusedAdamStep`): at SAC's sizes
 autograd's and ``torch.optim``'s bookkeeping cost about as much as the arithmetic, and
 MBPO runs twenty updates per env step. The temperature's Adam step is taken with the
-actor's; its new value is first used by the next update either way.
+actor's; its new value is first used by the next update either way. The arithmetic is
+two pure passes (critics, then actor) between the optimiser steps, so ``compile`` can
+hand them to ``torch.compile``, and ``bfloat16`` runs their hidden-to-hidden products
+in bfloat16 (float32 accumulation, weights and Adam).
 
 :class:`SAC` is the agent: uniform random actions for ``learning_starts`` steps, then
 one update per env step; a deterministic evaluation every ``eval_every`` steps; a
@@ -171,11 +174,6 @@ class SquashedGaussianActor(nn.Module):
                 d = _relu_grad(_low_product(d, layers[i].weight) if hidden else d @ layers[i].weight, x)
         return body + head
 
-    def set_grads(self, hs: list[Tensor], sq: Squashed, n: int, d_action: Tensor, d_logp: Tensor) -> None:
-        """Set each parameter's ``.grad`` to :meth:`grads`."""
-        for p, g in zip(self.parameters(), self.grads(hs, sq, n, d_action, d_logp), strict=True):
-            p.grad = g
-
 
 class Squashed(NamedTuple):
     """One pass of the squashed Gaussian, with what its gradient needs (rows ``B``, ``nu``).
@@ -277,11 +275,6 @@ class TwinQ(nn.Module):
         the same ``low``); the same numbers autograd gives."""
         grads, _ = self._backward(inputs, dq, weights=True, low=low)
         return grads[0::2] + grads[1::2]
-
-    def weight_grads(self, inputs: list[Tensor], dq: Tensor) -> None:
-        """Set each parameter's ``.grad`` to :meth:`grads`."""
-        for p, g in zip(self.parameters(), self.grads(inputs, dq), strict=True):
-            p.grad = g
 
     def input_grad(self, inputs: list[Tensor], dq: Tensor, start: int, low: bool = False) -> Tensor:
         """``dL/dx[:, start:]`` ``(B, d - start)`` summed over both networks, from

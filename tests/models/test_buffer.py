@@ -38,6 +38,16 @@ def test_seeded_sampling_and_bootstraps():
     assert len({tuple(r) for r in idx}) == 4  # members see different resamples
 
 
+@pytest.mark.parametrize("m", [13, 243, 256])  # MBPO's real and model shares of a batch, odd and even
+def test_one_draw_of_g_batches_equals_g_draws(m):
+    # MBPO samples its G batches of an env step at once; that is the same sampling only
+    # because the generator yields the same indices either way
+    a, b = filled(n=50, seed=4), filled(n=50, seed=4)
+    at_once = a.sample(20 * m).reward
+    one_by_one = np.concatenate([b.sample(m).reward for _ in range(20)])
+    np.testing.assert_array_equal(at_once, one_by_one)
+
+
 def test_save_load_round_trips_exactly(tmp_path):
     buf = filled(n=12, capacity=8)
     buf.sample(3)  # advance the RNG

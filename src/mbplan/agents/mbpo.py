@@ -143,9 +143,13 @@ def rollout_length(schedule: tuple[int, int, int, int], epoch: float) -> int:
     return int(k_a + frac * (k_b - k_a))
 
 
-def _concat(a: TransitionBatch, b: TransitionBatch) -> TransitionBatch:
+def _blocks(batch: TransitionBatch, g: int) -> TransitionBatch:
+    """``(g * m, ...)`` fields as ``(g, m, ...)``: ``g`` consecutive batches of ``m``."""
     return TransitionBatch(
-        *(np.concatenate([getattr(a, f), getattr(b, f)]) for f in TransitionBatch.__dataclass_fields__)
+        *(
+            getattr(batch, f).reshape(g, -1, *getattr(batch, f).shape[1:])
+            for f in TransitionBatch.__dataclass_fields__
+        )
     )
 
 
@@ -296,15 +300,30 @@ class MBPO(SAC):
             self._set_rollout_length()
             self._rollout()
             self.model_s += time.perf_counter() - t0
-        n_real = int(round(cfg.batch_size * cfg.real_ratio))
-        for _ in range(cfg.gradient_steps):
-            if n_real >= cfg.batch_size or len(self.model_buffer) == 0:
-                batch = self.buffer.sample(cfg.batch_size)
-            elif n_real == 0:
-                batch = self.model_buffer.sample(cfg.batch_size)
-            else:
-                batch = _concat(self.buffer.sample(n_real), self.model_buffer.sample(cfg.batch_size - n_real))
-            self.learner.update(batch)
+        # All G batches in one draw per buffer: the buffers do not change between the
+        # updates, and each buffer's generator yields the same indices drawn at once as
+        # drawn batch by batch, so this is the same sampling with one gather, not 2 G.
+        g, b = cfg.gradient_steps, cfg.batch_size
+        n_real = int(round(b * cfg.real_ratio))
+        if n_real >= b or len(self.model_buffer) == 0:
+            batches = _blocks(self.buffer.sample(g * b), g)
+        elif n_real == 0:
+            batches = _blocks(self.model_buffer.sample(g * b), g)
+        else:
+            real, model = (
+                _blocks(self.buffer.sample(g * n_real), g),
+                _blocks(self.model_buffer.sample(g * (b - n_real)), g),
+            )
+            batches = TransitionBatch(
+                *(
+                    np.concatenate([getattr(real, f), getattr(model, f)], axis=1)
+                    for f in TransitionBatch.__dataclass_fields__
+                )
+            )
+        for i in range(g):
+            self.learner.update(
+                TransitionBatch(*(getattr(batches, f)[i] for f in TransitionBatch.__dataclass_fields__))
+            )
 
     # ------------------------------------------------------------ checkpoints
     def _extra_state(self, folder: Path) -> dict[str, Any]:

@@ -6,6 +6,7 @@ Stored as numpy arrays (the Gymnasium boundary); models convert batches to tenso
 from __future__ import annotations
 
 import ast
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,11 @@ class TransitionBatch:
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
+
+    def apply(self, fn: Callable[..., np.ndarray], *others: TransitionBatch) -> TransitionBatch:
+        """A batch whose every field is ``fn`` of this batch's field and the same field
+        of each of ``others`` (``batch.apply(lambda a: a[:8])``, ``a.apply(f, b)``)."""
+        return TransitionBatch(*(fn(*(getattr(t, f) for t in (self, *others))) for f in FIELDS))
 
 
 class ReplayBuffer:

@@ -72,3 +72,12 @@ def test_bad_transitions_are_refused_with_a_named_error():
     assert len(buf) == 0
     with pytest.raises(ValueError, match="empty"):
         buf.sample(1)
+
+
+def test_apply_maps_every_field_of_one_or_more_batches():
+    a, b = filled(n=6).get(), filled(n=6, seed=1).get()
+    head = a.apply(lambda x: x[:2])
+    assert len(head) == 2 and head.truncated.shape == (2,)
+    both = a.apply(lambda x, y: np.concatenate([x, y]), b)
+    np.testing.assert_array_equal(both.next_obs, np.concatenate([a.next_obs, b.next_obs]))
+    np.testing.assert_array_equal(both.terminated, np.concatenate([a.terminated, b.terminated]))

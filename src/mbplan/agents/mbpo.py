@@ -145,12 +145,7 @@ def rollout_length(schedule: tuple[int, int, int, int], epoch: float) -> int:
 
 def _blocks(batch: TransitionBatch, g: int) -> TransitionBatch:
     """``(g * m, ...)`` fields as ``(g, m, ...)``: ``g`` consecutive batches of ``m``."""
-    return TransitionBatch(
-        *(
-            getattr(batch, f).reshape(g, -1, *getattr(batch, f).shape[1:])
-            for f in TransitionBatch.__dataclass_fields__
-        )
-    )
+    return batch.apply(lambda a: a.reshape(g, -1, *a.shape[1:]))
 
 
 class MBPO(SAC):
@@ -310,20 +305,11 @@ class MBPO(SAC):
         elif n_real == 0:
             batches = _blocks(self.model_buffer.sample(g * b), g)
         else:
-            real, model = (
-                _blocks(self.buffer.sample(g * n_real), g),
-                _blocks(self.model_buffer.sample(g * (b - n_real)), g),
-            )
-            batches = TransitionBatch(
-                *(
-                    np.concatenate([getattr(real, f), getattr(model, f)], axis=1)
-                    for f in TransitionBatch.__dataclass_fields__
-                )
-            )
+            real = _blocks(self.buffer.sample(g * n_real), g)
+            model = _blocks(self.model_buffer.sample(g * (b - n_real)), g)
+            batches = real.apply(lambda r, m: np.concatenate([r, m], axis=1), model)
         for i in range(g):
-            self.learner.update(
-                TransitionBatch(*(getattr(batches, f)[i] for f in TransitionBatch.__dataclass_fields__))
-            )
+            self.learner.update(batches.apply(lambda a, i=i: a[i]))
 
     # ------------------------------------------------------------ checkpoints
     def _extra_state(self, folder: Path) -> dict[str, Any]:

@@ -139,7 +139,7 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
     if getattr(model, "optimizer_state", None) is not None:
         opt.load_state_dict(model.optimizer_state)
     metrics = TrainingMetrics()
-    best_score, best_state, since_best = math.inf, copy.deepcopy(model.state_dict()), 0
+    best_score, best_state, since_counted = math.inf, copy.deepcopy(model.state_dict()), 0
     counted = math.inf  # the score of the last improvement that reset patience
     best_member_mse = torch.zeros(e)
     bar = tqdm(range(config.epochs), desc="fit model", leave=False, disable=not config.progress)
@@ -174,10 +174,10 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
             best_member_mse = member_mse.detach().cpu()
         margin = max(1e-6, config.min_improvement * abs(counted)) if math.isfinite(counted) else 0.0
         if score < counted - margin:
-            counted, since_best = score, 0
+            counted, since_counted = score, 0
         else:
-            since_best += 1
-            if since_best >= config.patience:
+            since_counted += 1
+            if since_counted >= config.patience:
                 break
     bar.close()
     model.load_state_dict(best_state)

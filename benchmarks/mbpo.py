@@ -94,7 +94,8 @@ def speed(
     def timed(batch: Any) -> dict[str, float]:
         t0 = time.perf_counter()
         result = update(batch)
-        spent[0] += time.perf_counter() - t0
+        if agent.steps > starts:  # the updates of the timed steps only
+            spent[0] += time.perf_counter() - t0
         return result
 
     agent.learner.update = timed

@@ -135,9 +135,12 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
         member_rows = train_idx[torch.randint(0, n_train, (e, n_train), generator=g).to(device)]
     else:
         member_rows = train_idx.unsqueeze(0).expand(e, -1)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    # fused: one kernel per step for all the members' tensors instead of a dozen small
+    # ops per tensor (~10% of an epoch at MBPO's sizes); the same Adam arithmetic
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
     if getattr(model, "optimizer_state", None) is not None:
         opt.load_state_dict(model.optimizer_state)
+        opt.param_groups[0]["fused"] = True  # a state saved before fusing carries its own flag
     metrics = TrainingMetrics()
     best_score, best_state, since_counted = math.inf, copy.deepcopy(model.state_dict()), 0
     counted = math.inf  # the score of the last improvement that reset patience

@@ -72,9 +72,11 @@ def test_the_compiled_update_learns_as_the_eager_one():
     cfg = SACConfig(hidden=(32, 32), learning_rate=1e-2, init_alpha=0.3)
     compiled = SACLearner(5, 2, dataclasses.replace(cfg, compile=True), seed=3)
     eager = SACLearner(5, 2, cfg, seed=3)
-    assert compiled._critic_fn is not compiled._critic_pass and eager._critic_fn == eager._critic_pass
+    assert compiled._update_fn is not compiled._update_pass and eager._update_fn == eager._update_pass
     compiled.warm_up(64)  # compiles; changes nothing, or the two would part below
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     _update_both(compiled, eager)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # warm_up's graph served
     _assert_same_parameters(compiled, eager, atol=1e-5)
 
 
@@ -112,6 +114,30 @@ def test_fused_adam_step_refuses_what_it_cannot_run():
         FusedAdamStep(torch.optim.SGD([p], lr=0.1))
     with pytest.raises(ValueError, match="settings"):
         FusedAdamStep(torch.optim.Adam([p], lr=0.1, fused=True), torch.optim.Adam([p], lr=0.2, fused=True))
+
+
+@pytest.mark.parametrize("decay, betas", [(0.0, (0.9, 0.999)), (1e-2, (0.0, 0.99))])
+def test_the_compiled_adam_arithmetic_steps_as_the_fused_kernel(decay, betas):
+    from mbplan.agents.sac import FusedAdamStep
+
+    gen = torch.Generator().manual_seed(0)
+    init = [torch.randn(7, 5, generator=gen), torch.randn(3, generator=gen)]
+    grads = [[torch.randn(t.shape, generator=gen) * 10.0**-k for t in init] for k in range(6)]
+    stepped = []
+    for compiled in (False, True):
+        params = [torch.nn.Parameter(t.clone()) for t in init]
+        opts = [torch.optim.Adam([p], lr=1e-2, betas=betas, weight_decay=decay, fused=True) for p in params]
+        FusedAdamStep(opts[0]).apply(grads[0][:1])  # a counter ahead of the other: not shared
+        adam = FusedAdamStep(*opts)
+        assert adam.lists()[3][0] is not adam.lists()[3][1]
+        step = torch.compile(adam.apply) if compiled else adam.apply
+        with torch.no_grad():
+            for g in grads[1:]:
+                step(g)
+        stepped.append(params)
+    for p, q in zip(*stepped, strict=True):
+        assert torch.allclose(p, q, rtol=0, atol=1e-6), float((p - q).abs().max())
+    assert not torch.allclose(stepped[1][0], init[0], atol=1e-3)  # it moved
 
 
 def test_updates_move_q_towards_the_bellman_target():

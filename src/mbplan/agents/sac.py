@@ -12,10 +12,12 @@ env's bounds only when they reach it. The gradients are written out by the chain
 Adam steps call torch's fused kernel directly (:class:`FusedAdamStep`): at SAC's sizes
 autograd's and ``torch.optim``'s bookkeeping cost about as much as the arithmetic, and
 MBPO runs twenty updates per env step. The temperature's Adam step is taken with the
-actor's; its new value is first used by the next update either way. The arithmetic is
-two pure passes (critics, then actor) between the optimiser steps, so ``compile`` can
-hand them to ``torch.compile``, and ``bfloat16`` runs their hidden-to-hidden products
-in bfloat16 (float32 accumulation, weights and Adam).
+actor's; its new value is first used by the next update either way. The whole update
+is one function of tensors (two passes, critics then actor, each followed by its Adam
+step, then the Polyak average), so ``compile`` hands it to ``torch.compile`` as one
+graph (Adam's arithmetic fused into the kernels that make the gradients), and
+``bfloat16`` runs its hidden-to-hidden products in bfloat16 (float32 accumulation,
+weights and Adam).
 
 :class:`SAC` is the agent: uniform random actions for ``learning_starts`` steps, then
 one update per env step; a deterministic evaluation every ``eval_every`` steps; a
@@ -30,10 +32,9 @@ import math
 import signal
 import time
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from types import FrameType
-from typing import Any, NamedTuple, cast
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -284,14 +285,18 @@ class TwinQ(nn.Module):
 
 
 class FusedAdamStep:
-    """One call of torch's fused Adam kernel for one or more ``Adam(fused=True)`` optimisers.
+    """Adam steps for one or more ``Adam(fused=True)`` optimisers, on gradients handed in.
 
     ``torch.optim.Adam.step`` spends more time in Python bookkeeping (hooks, grouping,
     argument checks) than its kernel takes on a SAC network, twenty times per env step.
-    This runs the same kernel on the optimisers' own state tensors. While the
-    optimisers have no state yet, a call goes through ``Adam.step`` (which creates it);
-    after that, step them only through this object (see :meth:`_state_lists`), save them
-    with :meth:`state_dict`, and call :meth:`reset` after their ``load_state_dict``.
+    :meth:`apply` runs the same step on the optimisers' own state tensors: eagerly, one
+    call of torch's fused Adam kernel; under ``torch.compile``, the same arithmetic as
+    tensor operations, which the compiler fuses with the work that made the gradients
+    (one pass over each parameter instead of a kernel of its own). The state is
+    created as ``Adam.step`` creates it (zero moments, a float32 step counter on the
+    parameter's device) if it does not exist yet. Step the optimisers only through this
+    object (see :meth:`lists`), save them with :meth:`state_dict`, and call
+    :meth:`reset` after their ``load_state_dict``.
 
     Args:
         optimisers: ``torch.optim.Adam`` objects built with ``fused=True``, one
@@ -321,27 +326,37 @@ class FusedAdamStep:
         """Forget the cached state tensors (after the optimisers' ``load_state_dict``)."""
         self._lists = None
 
-    def step(self) -> None:
-        """Apply each parameter's ``.grad``."""
-        if self._lists is None:
-            if any(p not in o.state for o in self.optimisers for p in o.param_groups[0]["params"]):
-                for o in self.optimisers:  # the first step creates the state
-                    o.step()
-                return
-            self._lists = self._state_lists()
-        params, exp_avgs, exp_avg_sqs, steps = self._lists
+    def apply(self, grads: list[Tensor]) -> None:
+        """One Adam step with ``grads``, in the optimisers' parameter order."""
+        params, exp_avgs, exp_avg_sqs, steps = self.lists()
         g = self.group
         if steps[0] is steps[-1]:
             steps[0].add_(1)
         else:
             torch._foreach_add_(steps, 1)
-        torch._fused_adam_(
-            params, cast(list[Tensor], [p.grad for p in params]), exp_avgs, exp_avg_sqs, [], steps,
-            amsgrad=False, lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
-            weight_decay=g["weight_decay"], eps=g["eps"], maximize=False,
-        )  # fmt: skip
+        lr, (beta1, beta2), eps, decay = g["lr"], g["betas"], g["eps"], g["weight_decay"]
+        if not torch.compiler.is_compiling():
+            torch._fused_adam_(
+                params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=lr,
+                beta1=beta1, beta2=beta2, weight_decay=decay, eps=eps, maximize=False,
+            )  # fmt: skip
+            return
+        # the bias corrections 1 - beta^t as -expm1(t log beta): float32 to a few units in
+        # the last place (1 - beta^t itself loses ~1e-4 near beta = 0.999); once for a
+        # shared counter
+        counters = steps[:1] if steps[0] is steps[-1] else steps
+        log1, log2 = (math.log(b) if b > 0 else -math.inf for b in (beta1, beta2))
+        sizes = [lr / -torch.expm1(t * log1) for t in counters]
+        roots = [(-torch.expm1(t * log2)).sqrt() for t in counters]
+        for i, (p, grad, m, v) in enumerate(zip(params, grads, exp_avgs, exp_avg_sqs, strict=True)):
+            if decay:
+                grad = grad + decay * p
+            m.lerp_(grad, 1 - beta1)
+            v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            j = i if len(counters) > 1 else 0
+            p.sub_(sizes[j] * m / (v.sqrt() / roots[j] + eps))
 
-    def _state_lists(self) -> tuple[list[Tensor], ...]:
+    def lists(self) -> tuple[list[Tensor], ...]:
         """Parameters, first and second moments and step counters, in kernel order.
 
         Equal step counters become one tensor, so a step adds once, not once per
@@ -349,14 +364,25 @@ class FusedAdamStep:
         ``Adam.step`` must then not run on these optimisers, as it would add once per
         parameter to the shared counter; :meth:`state_dict` hands out unshared copies.
         """
+        if self._lists is not None:
+            return self._lists
         params = [p for o in self.optimisers for p in o.param_groups[0]["params"]]
+        for o in self.optimisers:
+            for p in o.param_groups[0]["params"]:
+                if p not in o.state:  # as Adam.step would create it on its first call
+                    o.state[p] = dict(
+                        step=torch.zeros((), dtype=torch.float32, device=p.device),
+                        exp_avg=torch.zeros_like(p, memory_format=torch.preserve_format),
+                        exp_avg_sq=torch.zeros_like(p, memory_format=torch.preserve_format),
+                    )
         states = [o.state[p] for o in self.optimisers for p in o.param_groups[0]["params"]]
         steps = [s["step"] for s in states]
         if len({float(t) for t in steps}) == 1:
             for s in states:
                 s["step"] = steps[0]
             steps = [steps[0]] * len(states)
-        return params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states], steps
+        self._lists = params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states], steps
+        return self._lists
 
     @staticmethod
     def state_dict(optimiser: torch.optim.Optimizer) -> dict[str, Any]:
@@ -388,8 +414,8 @@ class SACConfig:
         eval_episodes: episodes per evaluation.
         max_steps: episode length (the env's limit when None).
         device: ``"cpu"`` or ``"cuda"``.
-        compile: ``torch.compile`` the update's two passes (the same numbers to float
-            rounding; ~10 s of compiling at the first update).
+        compile: ``torch.compile`` the whole update as one graph (the same numbers to
+            float rounding; ~15 s of compiling at the first update).
         bfloat16: the update's hidden-to-hidden products in bfloat16 (AMX on recent
             Intel CPUs; float32 accumulation, weights, Adam, sums and the first and last
             layers); with ``compile``, whose fusion absorbs the casts.
@@ -450,11 +476,12 @@ class SACLearner:
         self.bfloat16 = config.bfloat16
         self._params: list[Tensor] = list(self.critic.parameters())
         self._actor_params: list[Tensor] = list(self.actor.parameters())
-        # the two passes are pure functions of tensors, so torch.compile can fuse their
-        # elementwise work; the optimiser steps between and after them stay eager
-        compile_ = partial(torch.compile, dynamic=False) if config.compile else (lambda f: f)
-        self._critic_fn = compile_(self._critic_pass)
-        self._actor_fn = compile_(self._actor_pass)
+        # under compile, the whole update below (both passes, both Adam steps and the
+        # Polyak average) is one graph, so the compiler fuses each parameter's Adam and
+        # Polyak arithmetic with the kernels that made its gradient
+        self._update_fn = (
+            torch.compile(self._update_pass, dynamic=False) if config.compile else self._update_pass
+        )
         self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
         self.updates = 0
@@ -492,39 +519,47 @@ class SACLearner:
         eps = torch.cat(
             [torch.randn((n, nu), generator=g, device=dev), torch.randn((n, nu), generator=g, device=dev)]
         )
-        critic_grads, critic_loss, hs, sq, alpha = self._critic_fn(
-            obs, act, rew, nxt, done, eps, self.log_alpha
-        )
-        log_pi = sq.log_prob[:n]
-        # temperature: d/dlog(alpha) of -log(alpha) (log pi + H_target), batch mean
-        self.log_alpha.grad = -(log_pi.mean() + self.target_entropy)  # stepped with the actor
-        for p, grad in zip(self._params, critic_grads, strict=True):
-            p.grad = grad
-        self._critic_step.step()
-        actor_grads, actor_loss = self._actor_fn(obs, hs, sq, alpha)
-        for p, grad in zip(self._actor_params, actor_grads, strict=True):
-            p.grad = grad
-        self._actor_alpha_step.step()
-        torch._foreach_lerp_(self._target_params, self._params, self.tau)  # Q' <- Q' + tau (Q - Q')
+        for adam in (self._critic_step, self._actor_alpha_step):
+            adam.lists()  # the Adam state is made (once) outside the compiled graph
+        critic_loss, actor_loss, alpha, entropy = self._update_fn(obs, act, rew, nxt, done, eps).tolist()
         self.updates += 1
-        return dict(
-            critic_loss=critic_loss.item(),
-            actor_loss=actor_loss.item(),
-            alpha=alpha.item(),
-            entropy=-log_pi.mean().item(),
-        )
+        return dict(critic_loss=critic_loss, actor_loss=actor_loss, alpha=alpha, entropy=entropy)
 
     @torch.no_grad()
     def warm_up(self, batch_size: int) -> None:
-        """Run both passes once on zero batches of ``batch_size`` rows, which compiles them
-        under ``compile`` (ahead of the first update, so it is not timed with it); the
-        passes are pure, so no parameter, optimiser or generator changes."""
+        """Run the update once on a zero batch of ``batch_size`` rows and undo it, which
+        compiles it under ``compile`` (ahead of the first update, so it is not timed with
+        it): every parameter, moment, step counter and the generator are as before."""
         dev, obs_dim, nu = self.device, self.actor.body_layers()[0].in_features, self.actor.mu.out_features
-        obs, act = torch.zeros(batch_size, obs_dim, device=dev), torch.zeros(batch_size, nu, device=dev)
-        rew = torch.zeros(batch_size, device=dev)
-        eps = torch.zeros(2 * batch_size, nu, device=dev)
-        _, _, hs, sq, alpha = self._critic_fn(obs, act, rew, obs, rew, eps, self.log_alpha)
-        self._actor_fn(obs, hs, sq, alpha)
+        # distinct tensors: the compiled graph is specialised on which inputs alias
+        obs, nxt = (torch.zeros(batch_size, obs_dim, device=dev) for _ in range(2))
+        rew, done = (torch.zeros(batch_size, device=dev) for _ in range(2))
+        act, eps = torch.zeros(batch_size, nu, device=dev), torch.zeros(2 * batch_size, nu, device=dev)
+        lists = [*self._critic_step.lists(), *self._actor_alpha_step.lists()]
+        state = {id(t): t for ts in [*lists, self._target_params] for t in ts}  # steps are shared
+        saved = {k: t.clone() for k, t in state.items()}
+        self._update_fn(obs, act, rew, nxt, done, eps)
+        for k, t in state.items():
+            t.copy_(saved[k])
+
+    def _update_pass(
+        self, obs: Tensor, act: Tensor, rew: Tensor, nxt: Tensor, done: Tensor, eps: Tensor
+    ) -> Tensor:
+        """One update on tensors (see :meth:`update`; ``eps`` ``(2B, nu)`` the policy's
+        noise on ``s`` and ``s'``): critics' pass and Adam step, actor's pass and its and
+        the temperature's Adam step, Polyak average. Returns ``(4,)``: the critics' and
+        the actor's loss, ``alpha`` (before its step) and the policy's entropy estimate."""
+        n = obs.shape[0]
+        critic_grads, critic_loss, hs, sq, alpha = self._critic_pass(
+            obs, act, rew, nxt, done, eps, self.log_alpha
+        )
+        log_pi = sq.log_prob[:n]
+        self._critic_step.apply(critic_grads)
+        actor_grads, actor_loss = self._actor_pass(obs, hs, sq, alpha)
+        # temperature: d/dlog(alpha) of -log(alpha) (log pi + H_target), batch mean
+        self._actor_alpha_step.apply([*actor_grads, -(log_pi.mean() + self.target_entropy)])
+        torch._foreach_lerp_(self._target_params, self._params, self.tau)  # Q' <- Q' + tau (Q - Q')
+        return torch.stack([critic_loss, actor_loss, alpha, -log_pi.mean()])
 
     def _critic_pass(
         self, obs: Tensor, act: Tensor, rew: Tensor, nxt: Tensor, done: Tensor, eps: Tensor, log_alpha: Tensor

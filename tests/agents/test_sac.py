@@ -140,6 +140,35 @@ def test_the_compiled_adam_arithmetic_steps_as_the_fused_kernel(decay, betas):
     assert not torch.allclose(stepped[1][0], init[0], atol=1e-3)  # it moved
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+def test_adam_moments_do_not_linger_below_the_normal_range(compiled):
+    # Gradients that fall to zero and stay there: torch's Adam leaves the first moment
+    # decaying through the subnormal range (slow arithmetic on x86); FusedAdamStep sets
+    # it to zero there (at step 896, a flush step of the eager path), at no cost in the steps.
+    from mbplan.agents.sac import FusedAdamStep
+
+    p, ref = torch.nn.Parameter(torch.ones(4)), torch.nn.Parameter(torch.ones(4))
+    adam = FusedAdamStep(torch.optim.Adam([p], lr=1e-3, fused=True))
+    ref_opt = torch.optim.Adam([ref], lr=1e-3, fused=True)  # torch's own call of the same kernel
+    adam.lists()  # the state, made before compiling (as SACLearner.update does)
+    step = torch.compile(adam.apply) if compiled else adam.apply
+    grads = [torch.tensor([1.0, 1e-3, 0.0, 1.0])] + [torch.tensor([0.0, 0.0, 0.0, 1.0])] * 895
+    with torch.no_grad():
+        for g in grads:
+            step([g])
+            ref.grad = g
+            ref_opt.step()
+
+    def subnormal(t):
+        return int(((t != 0) & (t.abs() < torch.finfo(t.dtype).tiny)).sum())
+
+    assert subnormal(ref_opt.state[ref]["exp_avg"]) == 2  # the case arises
+    _, (m,), (v,), _ = adam.lists()
+    assert subnormal(m) == 0 and subnormal(v) == 0
+    # eagerly the same numbers; compiled, float32 rounding over 896 steps
+    assert torch.allclose(p, ref, rtol=0, atol=0 if not compiled else 1e-5)
+
+
 def test_updates_move_q_towards_the_bellman_target():
     cfg = SACConfig(hidden=(32, 32), batch_size=64, learning_rate=1e-3)
     learner = SACLearner(2, 1, cfg, seed=0)

@@ -307,6 +307,8 @@ class FusedAdamStep:
     """
 
     KEYS = ("lr", "betas", "eps", "weight_decay", "amsgrad", "maximize")
+    #: Eager steps between flushes of subnormal moments (see :meth:`apply`).
+    FLUSH_EVERY = 64
 
     def __init__(self, *optimisers: torch.optim.Optimizer) -> None:
         groups = [o.param_groups for o in optimisers]
@@ -321,13 +323,22 @@ class FusedAdamStep:
         self.optimisers = optimisers
         self.group = groups[0][0]
         self._lists: tuple[list[Tensor], ...] | None = None
+        self._taken = 0  # steps so far, read from the counters by lists()
 
     def reset(self) -> None:
         """Forget the cached state tensors (after the optimisers' ``load_state_dict``)."""
         self._lists = None
 
     def apply(self, grads: list[Tensor]) -> None:
-        """One Adam step with ``grads``, in the optimisers' parameter order."""
+        """One Adam step with ``grads``, in the optimisers' parameter order.
+
+        Moments that fall below the dtype's normal range are set to zero (every step
+        under compile, where it is one more operation in the fused kernel; every
+        :attr:`FLUSH_EVERY` steps eagerly). A gradient that stays zero (a dead ReLU's
+        weights) decays its moments through the subnormal range, where x86 arithmetic
+        is ~100x slower: a tenth of SAC's moments were there after 10 000 MBPO updates,
+        making its update ~1.3x slower. At that size they change no step.
+        """
         params, exp_avgs, exp_avg_sqs, steps = self.lists()
         g = self.group
         if steps[0] is steps[-1]:
@@ -340,6 +351,10 @@ class FusedAdamStep:
                 params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=lr,
                 beta1=beta1, beta2=beta2, weight_decay=decay, eps=eps, maximize=False,
             )  # fmt: skip
+            self._taken += 1
+            if self._taken % self.FLUSH_EVERY == 0:
+                for t in (*exp_avgs, *exp_avg_sqs):
+                    t.masked_fill_(t.abs() < torch.finfo(t.dtype).tiny, 0.0)
             return
         # the bias corrections 1 - beta^t as -expm1(t log beta): float32 to a few units in
         # the last place (1 - beta^t itself loses ~1e-4 near beta = 0.999); once for a
@@ -351,8 +366,9 @@ class FusedAdamStep:
         for i, (p, grad, m, v) in enumerate(zip(params, grads, exp_avgs, exp_avg_sqs, strict=True)):
             if decay:
                 grad = grad + decay * p
-            m.lerp_(grad, 1 - beta1)
-            v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            tiny = torch.finfo(m.dtype).tiny
+            m.lerp_(grad, 1 - beta1).masked_fill_(m.abs() < tiny, 0.0)
+            v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2).masked_fill_(v < tiny, 0.0)
             j = i if len(counters) > 1 else 0
             p.sub_(sizes[j] * m / (v.sqrt() / roots[j] + eps))
 
@@ -382,6 +398,7 @@ class FusedAdamStep:
                 s["step"] = steps[0]
             steps = [steps[0]] * len(states)
         self._lists = params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states], steps
+        self._taken = int(steps[0])  # so a resumed run flushes at the same steps
         return self._lists
 
     @staticmethod

@@ -79,7 +79,7 @@ def speed(
     env: str, learning_steps: int, seed: int, out: Path, compile: bool = False, bfloat16: bool = False
 ) -> None:
     """Seconds per env step at G = 20 once learning runs, with where the time goes
-    (``compile``: the SAC update's passes compiled before the clock starts; ``bfloat16``:
+    (``compile``: the SAC update compiled before the clock starts; ``bfloat16``:
     its hidden-to-hidden products in bfloat16)."""
     starts = 1000
     every = math.gcd(starts, learning_steps)  # an evaluation row where learning starts and at the end

@@ -4,8 +4,8 @@ Times, on the same fixed random batches (11-D observations, 3-D actions, SB3's 2
 networks), interleaved round by round so drift on a shared machine hits all alike:
 
 - ``mbplan``: :class:`mbplan.agents.SACLearner`, the hand-written gradients;
-- ``mbplan-compiled``: the same with ``compile=True`` (its two passes under
-  ``torch.compile``; compiled before timing starts);
+- ``mbplan-compiled``: the same with ``compile=True`` (the update as one
+  ``torch.compile`` graph; compiled before timing starts);
 - ``mbplan-compiled-bf16``: compiled, with ``bfloat16=True`` (hidden-to-hidden
   products in bfloat16);
 - ``autograd``: :class:`mbplan.agents.sac.AutogradSACLearner`, the same losses and

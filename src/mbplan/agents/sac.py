@@ -336,7 +336,7 @@ class FusedAdamStep:
         under compile, where it is one more operation in the fused kernel; every
         :attr:`FLUSH_EVERY` steps eagerly). A gradient that stays zero (a dead ReLU's
         weights) decays its moments through the subnormal range, where x86 arithmetic
-        is ~100x slower: a tenth of SAC's moments were there after 10 000 MBPO updates,
+        is ~100x slower: a tenth of SAC's moments were there after 6 000 MBPO updates,
         making its update ~1.3x slower. At that size they change no step.
         """
         params, exp_avgs, exp_avg_sqs, steps = self.lists()
@@ -492,7 +492,6 @@ class SACLearner:
         self.gamma, self.tau = config.gamma, config.tau
         self.bfloat16 = config.bfloat16
         self._params: list[Tensor] = list(self.critic.parameters())
-        self._actor_params: list[Tensor] = list(self.actor.parameters())
         # under compile, the whole update below (both passes, both Adam steps and the
         # Polyak average) is one graph, so the compiler fuses each parameter's Adam and
         # Polyak arithmetic with the kernels that made its gradient
@@ -552,12 +551,15 @@ class SACLearner:
         obs, nxt = (torch.zeros(batch_size, obs_dim, device=dev) for _ in range(2))
         rew, done = (torch.zeros(batch_size, device=dev) for _ in range(2))
         act, eps = torch.zeros(batch_size, nu, device=dev), torch.zeros(2 * batch_size, nu, device=dev)
-        lists = [*self._critic_step.lists(), *self._actor_alpha_step.lists()]
+        adams = (self._critic_step, self._actor_alpha_step)
+        lists = [ts for adam in adams for ts in adam.lists()]
         state = {id(t): t for ts in [*lists, self._target_params] for t in ts}  # steps are shared
-        saved = {k: t.clone() for k, t in state.items()}
+        saved, taken = {k: t.clone() for k, t in state.items()}, [adam._taken for adam in adams]
         self._update_fn(obs, act, rew, nxt, done, eps)
         for k, t in state.items():
             t.copy_(saved[k])
+        for adam, n in zip(adams, taken, strict=True):
+            adam._taken = n
 
     def _update_pass(
         self, obs: Tensor, act: Tensor, rew: Tensor, nxt: Tensor, done: Tensor, eps: Tensor

@@ -128,6 +128,25 @@ class RunDir:
         """``summary.json``: the run's final figures."""
         return self.write_json("summary.json", summary)
 
+    def resume_progress(self, rows: int) -> None:
+        """Continue ``progress.csv`` after its first ``rows`` rows, those the checkpoint
+        being resumed holds: rows written after it (by a run killed before its next
+        checkpoint) are dropped, and the next :meth:`append_progress` appends to the
+        file instead of starting a new one."""
+        out = self.path / "progress.csv"
+        if not out.exists():
+            return
+        with out.open(newline="") as f:
+            lines = list(csv.reader(f))
+        if not lines:
+            return
+        header, body = lines[0], lines[1 : rows + 1]
+        with out.open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(header)
+            writer.writerows(body)
+        self._progress_fields, self._rows = header, len(body)
+
     def append_progress(self, row: dict[str, Any], step: int | None = None) -> None:
         """Append one row (one episode or evaluation) to ``progress.csv``.
 

@@ -165,6 +165,8 @@ def test_seeded_run_writes_its_files_and_resume_equals_an_uninterrupted_run(tmp_
     summary = rest.train(resume=True)
     assert summary["eval_returns"] == pytest.approx(whole["eval_returns"])
     assert summary["model_holdout_mse"] == pytest.approx(whole["model_holdout_mse"])
+    split_rows = (tmp_path / "split" / "progress.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in split_rows] == [r.split(",")[0] for r in rows]  # no row lost
     with pytest.raises(ValueError, match="changed settings"):
         cfg = MBPOConfig.for_env("Pendulum-v1", **{**SMALL, "real_ratio": 0.5})
         MBPO(cfg, tmp_path / "split", quiet=True).train(resume=True)

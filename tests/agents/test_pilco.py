@@ -35,6 +35,8 @@ def test_resume_continues_with_every_transition(tmp_path):
     again = PILCO(PILCOConfig(trials=3, seed=1, **SMALL), out, quiet=True)
     summary = again.train(resume=True)
     assert len(summary["trial_costs"]) == 4
+    trials = [ln.split(",")[0] for ln in (out / "progress.csv").read_text().splitlines()]
+    assert trials == ["trial", "0", "1", "2", "3"]  # the first run's rows kept, then the rest
     for old, new in zip(data, again.inputs, strict=False):
         assert (old == new).all()  # nothing collected before the stop was lost or changed
     with pytest.raises(ValueError, match="already holds a run"):

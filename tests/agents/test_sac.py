@@ -205,6 +205,9 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     rest = SAC(SACConfig(**SMALL), tmp_path / "split", quiet=True).train(resume=True)
     assert rest["env_steps"] == 300
     assert rest["eval_returns"] == pytest.approx(whole["eval_returns"])
+    # progress.csv keeps the first part's rows and continues after them
+    rows = [ln.split(",")[0] for ln in (tmp_path / "split" / "progress.csv").read_text().splitlines()]
+    assert rows == ["env_steps", "150", "300"]
     with pytest.raises(ValueError, match="changed settings"):
         SAC(SACConfig(**{**SMALL, "seed": 5}), tmp_path / "split", quiet=True).train(resume=True)
 

@@ -239,15 +239,7 @@ class PETS:
 
     def _trim_progress(self) -> None:
         """Drop progress rows of episodes the checkpoint does not hold (a kill in between)."""
-        csv_path = self.run.path / "progress.csv"
-        if not csv_path.exists():
-            return
-        lines = csv_path.read_text().splitlines()
-        if not lines:
-            return
-        kept = [lines[0]] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) < self.episodes_done]
-        csv_path.write_text("\n".join(kept) + "\n")
-        self.run._progress_fields = lines[0].split(",")
+        self.run.resume_progress(self.episodes_done)  # one row per episode, in order
 
     # ------------------------------------------------------------------ loop
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:

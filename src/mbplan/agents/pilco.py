@@ -432,6 +432,7 @@ class PILCO:
             raise ValueError(f"--resume with changed settings {sorted(changed)}; use the run's own")
         self.inputs, self.targets = state["inputs"], state["targets"]
         self.records = [TrialRecord(**r) for r in state["records"]]
+        self.run.resume_progress(len(self.records))  # one row per trial
         self.trial, self.wall_s = state["trial"], state["wall_s"]
         self.policy.load_state_dict(state["policy"])
         self.gp.load_state_dict(state["gp"])

@@ -787,6 +787,7 @@ class SAC:
         self.rng.bit_generator.state = state["rng"]
         self.steps, self.episodes = state["steps"], state["episodes"]
         self.evals, self.wall_s = list(state["evals"]), state["wall_s"]
+        self.run.resume_progress(len(self.evals))  # one row per evaluation
         self._restore_extra(path, state)
         if state["obs"] is not None:
             self.env.reset(seed=self.config.seed)  # then put the episode back where it was

@@ -241,9 +241,7 @@ def test_bfloat16_products_give_nearly_the_float32_gradients():
     with torch.no_grad():
         out = {}
         for name, learner in (("exact", exact), ("low", low)):
-            grads, loss, hs, sq, alpha = learner._critic_pass(
-                obs, act, rew, nxt, done, eps, learner.log_alpha
-            )
+            grads, loss, hs, sq, alpha = learner._critic_pass(obs, act, rew, nxt, done, eps)
             actor_grads, _ = learner._actor_pass(obs, hs, sq, alpha)
             out[name] = (grads + actor_grads, float(loss))
     assert out["low"][1] == pytest.approx(out["exact"][1], rel=1e-2)

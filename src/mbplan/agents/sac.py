@@ -569,9 +569,7 @@ class SACLearner:
         the temperature's Adam step, Polyak average. Returns ``(4,)``: the critics' and
         the actor's loss, ``alpha`` (before its step) and the policy's entropy estimate."""
         n = obs.shape[0]
-        critic_grads, critic_loss, hs, sq, alpha = self._critic_pass(
-            obs, act, rew, nxt, done, eps, self.log_alpha
-        )
+        critic_grads, critic_loss, hs, sq, alpha = self._critic_pass(obs, act, rew, nxt, done, eps)
         log_pi = sq.log_prob[:n]
         self._critic_step.apply(critic_grads)
         actor_grads, actor_loss = self._actor_pass(obs, hs, sq, alpha)
@@ -581,7 +579,7 @@ class SACLearner:
         return torch.stack([critic_loss, actor_loss, alpha, -log_pi.mean()])
 
     def _critic_pass(
-        self, obs: Tensor, act: Tensor, rew: Tensor, nxt: Tensor, done: Tensor, eps: Tensor, log_alpha: Tensor
+        self, obs: Tensor, act: Tensor, rew: Tensor, nxt: Tensor, done: Tensor, eps: Tensor
     ) -> tuple[list[Tensor], Tensor, list[Tensor], Squashed, Tensor]:
         """The policy on ``s`` and ``s'`` (rows ``2B``, noise ``eps``), the TD target and
         the critics' gradients (``parameters()`` order) and loss; the policy's layers,
@@ -589,7 +587,7 @@ class SACLearner:
         n = obs.shape[0]
         low = self.bfloat16
         hs, sq = self.actor.forward_layers(torch.cat([obs, nxt]), eps, low)
-        alpha = log_alpha.exp()
+        alpha = self.log_alpha.exp()
         # critics: dL/dQ_i = (Q_i - y) / B for L = 1/2 sum_i mean (Q_i - y)^2
         q_t, _ = self.critic_target.forward_layers(torch.cat([nxt, sq.action[n:]], dim=-1), low)
         y = rew + self.gamma * (1 - done) * (torch.min(q_t[0], q_t[1]) - alpha * sq.log_prob[n:])

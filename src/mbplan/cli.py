@@ -30,7 +30,7 @@ from mbplan.planners import PLANNERS, make_planner
 from mbplan.plotting import plot_episodes
 from mbplan.runs import RunDir
 from mbplan.tasks import MUJOCO_TASKS, TASKS, MujocoTask, make_task
-from mbplan.training import STOP_ON
+from mbplan.training import IMPROVEMENT, STOP_ON
 
 OBS_LABELS = {
     "Pendulum-v1": ["cos th", "sin th", "th_dot"],
@@ -185,6 +185,13 @@ def _add_train_parser(sub: Any) -> None:
         type=float,
         help="relative holdout gain that resets a refit's patience (0.01)",
     )
+    mbpo.add_argument(
+        "--model-improvement",
+        choices=IMPROVEMENT,
+        help="member: any member beats its own best (the paper's code); mean: the members' mean "
+        "(member; Pendulum, IP mean)",
+    )
+    mbpo.add_argument("--model-max-holdout", type=int, help="most holdout rows per refit (5000)")
     mbpo.add_argument("--rollout-batch-size", type=int, help="branches per refit (100000)")
     mbpo.add_argument("--rollout-schedule", type=int, nargs=4, metavar=("EPOCH_A", "EPOCH_B", "K_A", "K_B"),
                       help="k = K_A until EPOCH_A, K_B from EPOCH_B, linear between")  # fmt: skip
@@ -315,6 +322,8 @@ def run_train_mbpo(args: argparse.Namespace) -> dict[str, Any]:
             model_train_freq=args.model_train_freq,
             model_stop_on=args.model_stop_on,
             model_min_improvement=args.model_min_improvement,
+            model_improvement=args.model_improvement,
+            model_max_holdout=args.model_max_holdout,
             rollout_batch_size=args.rollout_batch_size,
             rollout_schedule=args.rollout_schedule,
             retain_epochs=args.retain_epochs,

@@ -7,9 +7,12 @@ deterministic members always the MSE) has not improved for ``patience`` epochs, 
 the best weights are restored. An improvement resets the patience only when it beats
 the score of the last one that did by ``min_improvement`` (relative), so a fit that
 creeps down by hundredths of a percent per epoch stops; the weights restored are still
-the lowest-scoring ones seen. (MBPO's code counts a 1% drop of any member's holdout
-loss; this rule watches the members' mean score.) The members with the lowest holdout
-MSE become the elites.
+the lowest-scoring ones seen. With ``improvement="member"`` the rule is MBPO's code's
+instead: each member keeps its own best holdout MSE and its own weights at it, an epoch
+counts as an improvement when any member beats its own best by ``min_improvement``, and
+each member's best weights are restored (the shared log-variance bounds stay as
+trained). ``max_holdout`` caps the holdout rows (MBPO's code: 5 000). The members with
+the lowest holdout MSE become the elites.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from tqdm import tqdm
 
 #: The holdout scores early stopping can watch (:attr:`TrainConfig.stop_on`).
 STOP_ON = ("nll", "mse")
+#: How an epoch's holdout scores count as an improvement (:attr:`TrainConfig.improvement`).
+IMPROVEMENT = ("mean", "member")
 
 
 @dataclass
@@ -43,6 +48,10 @@ class TrainConfig:
         stop_on: the holdout score early stopping watches: ``"nll"`` (probabilistic
             members' Gaussian NLL, which also scores the variance head) or ``"mse"``
             (the mean's error alone; always used for deterministic members).
+        improvement: ``"mean"``: the members' mean score must drop; ``"member"``:
+            any member's own holdout MSE must drop below its own best (MBPO's code),
+            and each member's best weights are restored.
+        max_holdout: the most holdout rows (``None``: no cap).
         bootstrap: resample the training rows per member (with replacement).
         seed: seed of the split, bootstraps and minibatch order.
         progress: show a progress bar.
@@ -56,6 +65,8 @@ class TrainConfig:
     patience: int = 10
     min_improvement: float = 0.0
     stop_on: str = "nll"
+    improvement: str = "mean"
+    max_holdout: int | None = None
     bootstrap: bool = True
     seed: int = 0
     progress: bool = False
@@ -69,6 +80,10 @@ class TrainConfig:
             raise ValueError(f"holdout_ratio must be in [0, 1), got {self.holdout_ratio}")
         if self.stop_on not in STOP_ON:
             raise ValueError(f"stop_on must be 'nll' or 'mse', got {self.stop_on!r}")
+        if self.improvement not in IMPROVEMENT:
+            raise ValueError(f"improvement must be 'mean' or 'member', got {self.improvement!r}")
+        if self.max_holdout is not None and self.max_holdout < 1:
+            raise ValueError(f"max_holdout must be >= 1 or None, got {self.max_holdout}")
 
 
 @dataclass
@@ -111,6 +126,20 @@ def _holdout_scores(model: Any, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     return mse, nll
 
 
+def _stacked(t: Tensor, e: int) -> bool:
+    """Whether a state entry holds one slice per member along its first dimension."""
+    return t.ndim >= 2 and t.shape[0] == e and e > 1
+
+
+def _copy_members(model: Any, state: dict[str, Tensor], members: Tensor) -> None:
+    """Copy the members flagged in ``members (E,)`` from ``model`` into ``state`` in place."""
+    e = members.numel()
+    for key, value in model.state_dict().items():
+        if _stacked(value, e):
+            rows = members.to(value.device)
+            state[key][rows] = value[rows].detach()
+
+
 def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> TrainingMetrics:
     """Fit a :class:`~mbplan.models.ensemble.ProbabilisticEnsemble` to ``x (n, in)``, ``y (n, out)``.
 
@@ -127,6 +156,8 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
     n = x.shape[0]
     perm = torch.randperm(n, generator=g)
     n_hold = int(round(n * config.holdout_ratio)) if n >= 10 else 0
+    if config.max_holdout is not None:
+        n_hold = min(n_hold, config.max_holdout)
     hold_idx, train_idx = perm[:n_hold].to(device), perm[n_hold:].to(device)
     model.set_normalizers(x[train_idx], y[train_idx])
     xn, yn = (x - model.x_mean) / model.x_std, (y - model.y_mean) / model.y_std
@@ -145,6 +176,8 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
     best_score, best_state, since_counted = math.inf, copy.deepcopy(model.state_dict()), 0
     counted = math.inf  # the score of the last improvement that reset patience
     best_member_mse = torch.zeros(e)
+    per_member = config.improvement == "member"
+    member_best = torch.full((e,), math.inf)  # "member": each member's own best holdout MSE
     bar = tqdm(range(config.epochs), desc="fit model", leave=False, disable=not config.progress)
     for epoch in bar:
         model.train()
@@ -171,18 +204,34 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
         use_nll = config.stop_on == "nll" and model.probabilistic and n_hold
         score = metrics.holdout_nll[-1] if use_nll else metrics.holdout_mse[-1]
         bar.set_postfix(holdout_mse=f"{score:.4f}")
-        if score < best_score - 1e-6:
-            best_score, metrics.best_epoch = score, epoch
-            best_state = copy.deepcopy(model.state_dict())
-            best_member_mse = member_mse.detach().cpu()
-        margin = max(1e-6, config.min_improvement * abs(counted)) if math.isfinite(counted) else 0.0
-        if score < counted - margin:
-            counted, since_counted = score, 0
+        if per_member:
+            current = member_mse.detach().cpu()
+            gain = (member_best - current) / member_best  # inf -> nan on the first epoch
+            better = torch.where(torch.isfinite(member_best), gain > config.min_improvement, True)
+            if bool(better.any()):
+                _copy_members(model, best_state, better)
+                member_best = torch.where(better, current, member_best)
+                best_member_mse, metrics.best_epoch = member_best.clone(), epoch
+            improved = bool(better.any())
+        else:
+            if score < best_score - 1e-6:
+                best_score, metrics.best_epoch = score, epoch
+                best_state = copy.deepcopy(model.state_dict())
+                best_member_mse = member_mse.detach().cpu()
+            margin = max(1e-6, config.min_improvement * abs(counted)) if math.isfinite(counted) else 0.0
+            improved = score < counted - margin
+            if improved:
+                counted = score
+        if improved:
+            since_counted = 0
         else:
             since_counted += 1
             if since_counted >= config.patience:
                 break
     bar.close()
+    if per_member:  # each member's best weights; what is not per member stays as trained
+        final = model.state_dict()
+        best_state = {k: v if _stacked(v, e) else final[k] for k, v in best_state.items()}
     model.load_state_dict(best_state)
     model.optimizer_state = copy.deepcopy(opt.state_dict())
     model.set_elites(best_member_mse)

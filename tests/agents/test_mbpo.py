@@ -42,12 +42,15 @@ def test_defaults_come_from_the_paper_configs():
     hopper = MBPOConfig.for_env("Hopper-v5")
     assert (hopper.gradient_steps, hopper.rollout_schedule, hopper.target_entropy) == (
         20,
-        (20, 100, 1, 15),
+        (20, 150, 1, 15),
         -1.0,
     )
     assert (hopper.model_train_freq, hopper.rollout_batch_size, hopper.real_ratio) == (250, 100_000, 0.05)
     # the paper's holdout MSE; an improvement counts when over 1%, as in the paper's code
-    assert (hopper.model_patience, hopper.model_stop_on, hopper.model_min_improvement) == (5, "mse", 0.01)
+    # the paper's code breaks once 5 epochs since the last update are exceeded: after 6
+    assert (hopper.model_patience, hopper.model_stop_on, hopper.model_min_improvement) == (6, "mse", 0.01)
+    assert (hopper.model_improvement, hopper.model_max_holdout) == ("member", 5000)
+    assert MBPOConfig.for_env("Pendulum-v1").model_improvement == "mean"  # as its figures were measured
     assert MBPOConfig.for_env("Pendulum-v1").model_min_improvement == 0.0  # as its figures were measured
     assert (hopper.ensemble_size, hopper.num_elites, hopper.model_depth, hopper.model_hidden) == (
         7,
@@ -118,7 +121,11 @@ def test_the_model_buffer_follows_k_and_keeps_the_newest_rollouts(tmp_path):
     assert agent.model_buffer.capacity == 400 * 1 * 1 * 2  # batch x k x refits per epoch x epochs kept
     for i in range(800):
         agent.model_buffer.add([1.0, 0.0, float(i)], [0.0], [1.0, 0.0, 0.0], 0.0)
-    agent.steps = 300  # epoch 3: k = 3
+    agent.steps = 300  # epoch 2 of learning (the paper's epochs start after the random phase)
+    assert agent.epoch == 2.0
+    agent._set_rollout_length()
+    assert agent.k == 2
+    agent.steps = 400  # epoch 3: k = 3
     agent._set_rollout_length()
     assert agent.k == 3 and agent.model_buffer.capacity == 2400
     assert np.array_equal(agent.model_buffer.get().obs[:, 2], np.arange(800))

@@ -220,6 +220,30 @@ def test_a_relative_improvement_threshold_ends_a_creeping_fit_and_keeps_its_best
         ProbabilisticEnsemble(1, 1, 2).fit(x, y, min_improvement=1.5)
 
 
+def test_the_per_member_rule_restores_each_members_own_best_weights_and_stops_as_mbpos_code():
+    # MBPO's code: an epoch counts when any member beats its own best holdout MSE by 1%,
+    # each member's weights at its own best are restored, and the fit stops once
+    # `patience` epochs in a row count for no member; holdout rows are capped.
+    x, y = interval_data(n=400, noise=0.2)
+    ens = ProbabilisticEnsemble(1, 1, 4, hidden=32, depth=2, seed=1, num_elites=2)
+    m = ens.fit(x, y, epochs=300, patience=6, stop_on="mse", min_improvement=0.01,
+                improvement="member", holdout_ratio=0.25, max_holdout=50, seed=2)  # fmt: skip
+    assert m.epochs_run < 300 and m.epochs_run == m.best_epoch + 1 + 6
+    # the holdout split as train_ensemble draws it: 100 rows by the ratio, capped at 50
+    hold = torch.randperm(400, generator=torch.Generator().manual_seed(2))[:50]
+    with torch.no_grad():
+        mean, _ = ens.predict(x[hold])
+        per_member = (((mean - y[hold]) / ens.y_std) ** 2).mean(dim=(1, 2))
+    assert per_member.tolist() == pytest.approx(m.member_holdout_mse, rel=1e-5)
+    # restored members score lower than the last epoch's mean: they are not the final weights
+    assert float(per_member.mean()) < m.holdout_mse[-1]
+    assert sorted(ens.elites) == sorted(np.argsort(m.member_holdout_mse)[:2].tolist())
+    with pytest.raises(ValueError, match="improvement must be 'mean' or 'member'"):
+        ProbabilisticEnsemble(1, 1, 2).fit(x, y, improvement="any")
+    with pytest.raises(ValueError, match="max_holdout must be >= 1"):
+        ProbabilisticEnsemble(1, 1, 2).fit(x, y, max_holdout=0)
+
+
 def test_early_stopping_can_watch_the_holdout_mse_instead_of_the_nll():
     # A small noisy set: the holdout NLL is best at another epoch than the holdout MSE
     # (the variance head keeps changing after the mean); each criterion restores its own.

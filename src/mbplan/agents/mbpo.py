@@ -43,6 +43,7 @@ from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.tasks import make_task
+from mbplan.training import IMPROVEMENT
 
 #: Per-env defaults, from the MBPO paper's configurations where it has the env
 #: (InvertedPendulum: 250-step epochs, k = 1, and G = 20, the issue's default, where
@@ -63,15 +64,25 @@ from mbplan.tasks import make_task
 #: the MSE was no faster on two seeds, BENCHMARKS.md). The paper's code counts a holdout
 #: improvement only when it is over 1% (relative), which ends Hopper's refits once they
 #: creep; the small envs keep "any improvement", as their figures were measured.
+#: The refits' defaults are the paper's code's (``mbpo/models/bnn.py``): each member
+#: keeps its own best holdout MSE and weights, an epoch counts when any member gains
+#: over 1% on its own best, a refit stops after 6 epochs that do not count (its
+#: ``max_epochs_since_update = 5`` breaks once the count exceeds 5), and at most 5 000
+#: rows are held out; the small envs keep the members' mean score and the uncapped
+#: holdout their figures were measured with. The rollout schedule counts epochs from
+#: the end of the random phase, as the paper's epoch counter does, and Hopper's is the
+#: paper's ``[20, 150, 1, 15]``.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
                         rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25,
-                        model_stop_on="nll", model_min_improvement=0.0, gradient_steps=30),
+                        model_stop_on="nll", model_min_improvement=0.0, model_improvement="mean",
+                        model_max_holdout=None, gradient_steps=30),
     "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
                                 rollout_schedule=(1, 15, 1, 1), model_patience=25,
-                                model_stop_on="nll", model_min_improvement=0.0),
+                                model_stop_on="nll", model_min_improvement=0.0, model_improvement="mean",
+                                model_max_holdout=None),
     "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
-                      target_entropy=-1.0, rollout_schedule=(20, 100, 1, 15)),
+                      target_entropy=-1.0, rollout_schedule=(20, 150, 1, 15)),
     "HalfCheetah-v5": dict(total_steps=400_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
                            target_entropy=-3.0, rollout_schedule=(20, 100, 1, 1)),
 }  # fmt: skip
@@ -105,6 +116,10 @@ class MBPOConfig(SACConfig):
             paper's) or ``"nll"``.
         model_min_improvement: the relative holdout improvement that resets the
             patience (the paper's code: 0.01).
+        model_improvement: ``"member"`` (the paper's code: any member beats its own
+            best, each member's best weights restored) or ``"mean"`` (the members'
+            mean score); see :class:`mbplan.training.TrainConfig`.
+        model_max_holdout: the most holdout rows (the paper's code: 5 000).
         holdout_ratio: share of the real data held out for early stopping and elites.
     """
 
@@ -120,9 +135,11 @@ class MBPOConfig(SACConfig):
     model_hidden: int = 200
     model_depth: int = 4
     model_epochs: int = 200
-    model_patience: int = 5
+    model_patience: int = 6
     model_stop_on: str = "mse"
     model_min_improvement: float = 0.01
+    model_improvement: str = "member"
+    model_max_holdout: int | None = 5000
     holdout_ratio: float = 0.2
 
     @classmethod
@@ -159,7 +176,13 @@ class MBPO(SAC):
 
     name = "MBPO"
     # settings older runs were made with before the setting existed
-    LEGACY_SETTINGS = {**SAC.LEGACY_SETTINGS, "model_stop_on": "nll", "model_min_improvement": 0.0}
+    LEGACY_SETTINGS = {
+        **SAC.LEGACY_SETTINGS,
+        "model_stop_on": "nll",
+        "model_min_improvement": 0.0,
+        "model_improvement": "mean",
+        "model_max_holdout": None,
+    }
 
     def __init__(self, config: MBPOConfig, out: str | Path, quiet: bool = False) -> None:
         if not 0.0 <= config.real_ratio <= 1.0:
@@ -168,6 +191,8 @@ class MBPO(SAC):
             raise ValueError("model_train_freq, epoch_length and rollout_batch_size must be >= 1")
         if min(config.rollout_schedule[2:]) < 1:
             raise ValueError(f"rollout lengths must be >= 1, got schedule {config.rollout_schedule}")
+        if config.model_improvement not in IMPROVEMENT:
+            raise ValueError(f"model_improvement must be 'mean' or 'member': {config.model_improvement!r}")
         if config.learning_starts < 1:
             raise ValueError("MBPO needs learning_starts >= 1 real steps before its first model")
         self.task = make_task(config.env)  # unknown env ids fail here, before anything is built
@@ -210,15 +235,23 @@ class MBPO(SAC):
             patience=cfg.model_patience,
             stop_on=cfg.model_stop_on,
             min_improvement=cfg.model_min_improvement,
+            improvement=cfg.model_improvement,
+            max_holdout=cfg.model_max_holdout,
             holdout_ratio=cfg.holdout_ratio,
             seed=cfg.seed + self.model_fits,
         )
         self.model_fits += 1
-        self.holdout_mse = float(metrics.holdout_mse[metrics.best_epoch])
+        self.holdout_mse = float(np.mean(metrics.member_holdout_mse))  # the restored members'
+
+    @property
+    def epoch(self) -> float:
+        """Epochs of learning so far: env steps after the random phase over ``epoch_length``
+        (the paper's epoch counter starts after its initial exploration)."""
+        return max(0, self.steps - self.config.learning_starts) / self.config.epoch_length
 
     def _set_rollout_length(self) -> None:
         """``k`` for the current epoch; the model buffer grows or shrinks with it (newest kept)."""
-        k = rollout_length(self.config.rollout_schedule, self.steps / self.config.epoch_length)
+        k = rollout_length(self.config.rollout_schedule, self.epoch)
         if k == self.k:
             return
         self.k = k

@@ -28,7 +28,7 @@ from mbplan.models.simulator import MujocoSimulator
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
 from mbplan.plotting import plot_episodes
-from mbplan.runs import RunDir
+from mbplan.runs import RunDir, RunError
 from mbplan.tasks import MUJOCO_TASKS, TASKS, MujocoTask, make_task
 from mbplan.training import IMPROVEMENT, STOP_ON
 
@@ -362,6 +362,7 @@ def run_demo_command(args: argparse.Namespace) -> list[Any]:
     kwargs = {"push": args.push} if args.push is not None and args.name == "mpc-vs-open-loop" else {}
     if args.push is not None and args.name != "mpc-vs-open-loop":
         raise SystemExit("error: --push belongs to the mpc-vs-open-loop demo")
+    _claim(args.out, "demo", reuse=True)  # demos redraw the same pictures into their own folder
     t0 = time.perf_counter()
     demos = run_demo(args.name, args.out, seed=args.seed, **kwargs)
     for d in demos:
@@ -378,10 +379,21 @@ def _check_device(device: str) -> str:
     return device
 
 
+def _claim(out: Path, command: str, reuse: bool = False) -> RunDir:
+    """The run folder ``out`` taken for ``command`` under the run-folder rule, or a one-line exit."""
+    try:
+        run = RunDir(out)
+        run.claim(command, reuse=reuse)
+    except RunError as err:
+        raise SystemExit(f"error: {err}") from None
+    return run
+
+
 def run_plan(args: argparse.Namespace) -> dict[str, Any]:
     """Run ``mbplan plan``; returns the summary it writes."""
     try:
         task = make_task(args.env, **dict(args.env_arg))
+        RunDir(args.out).claim("plan", dry_run=True)  # refused before any work
     except (ValueError, TypeError) as err:
         raise SystemExit(f"error: {err}") from None
     model_kind = args.model
@@ -454,7 +466,7 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
         open_loop=args.open_loop,
         compile=args.compile,
     )
-    run = RunDir(args.out)
+    run = _claim(args.out, "plan")
     run.write_config(settings)
     returns, plan_ms, all_obs, all_costs = [], [], [], []
     t_start = time.perf_counter()

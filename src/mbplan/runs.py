@@ -5,6 +5,19 @@ and scripted. ``progress.csv`` is appended and flushed one row at a time, so a r
 is stopped keeps every finished row. With ``tensorboard=True`` every numeric field of
 each row is also logged as a TensorBoard scalar under ``DIR/tensorboard`` (needs the
 optional ``tensorboard`` package: ``pip install 'mbplan[tensorboard]'``).
+
+One rule for every command (:meth:`RunDir.claim`): a command writes only into a new or
+empty folder, or, resuming, into a run of the same command; anything else is refused
+in one line naming what is there. ``--out`` is checked (not a file, creatable,
+writable) before any work. ``run.json`` records the command, the mbplan version and
+the command line that made the run.
+
+Checkpoints are data, not code: :func:`save_state` stores numpy arrays as tensors and
+:func:`load_state` reads with ``torch.load(weights_only=True)``, so a ``state.pt``
+whose pickle would call anything else is refused without running it. Each checkpoint
+is written into ``checkpoint.tmp`` and swapped in; the one before is kept as
+``checkpoint.old``, and :meth:`RunDir.load_checkpoint` falls back to it, saying so,
+when the newest is damaged (a truncated file, a kill inside the swap).
 """
 
 from __future__ import annotations
@@ -13,9 +26,147 @@ import csv
 import json
 import math
 import os
+import pickle
 import shutil
+import sys
+import zipfile
+from collections.abc import Callable, Iterator
+from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+
+T = TypeVar("T")
+
+#: The file that marks a folder as an mbplan run and names the command that made it.
+RUN_FILE = "run.json"
+
+
+class RunError(ValueError):
+    """A run folder or checkpoint that cannot be used; the message names the path and why."""
+
+
+class CheckpointError(RunError):
+    """A checkpoint file that is damaged, missing, or would need code to load."""
+
+
+def mbplan_version() -> str:
+    """The installed mbplan's version (``"unknown"`` when run from a bare source tree)."""
+    try:
+        from importlib.metadata import version
+
+        return version("mbplan")
+    except Exception:  # noqa: BLE001 - any metadata failure means "not installed"
+        return "unknown"
+
+
+def check_out(path: str | Path) -> Path:
+    """Check that ``path`` can be a run folder, before any work is done.
+
+    It may exist as a folder, or not yet exist below a writable folder; a file in its
+    place or on the way to it, or a folder it cannot write, is refused.
+
+    Raises:
+        RunError: naming the path and the reason.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise RunError(f"--out {path}: is a file, not a folder")
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise RunError(f"--out {path}: {probe} is a file, so no folder can be made there")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise RunError(f"--out {path}: {probe} is not writable")
+    return path
+
+
+def _to_safe(value: Any) -> Any:
+    """``value`` with numpy arrays as tagged tensors and numpy scalars as Python numbers."""
+    if isinstance(value, np.ndarray):
+        return {"__ndarray__": torch.from_numpy(np.ascontiguousarray(value).copy())}
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: _to_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_to_safe(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(_to_safe(v) for v in value)
+    return value
+
+
+def _from_safe(value: Any) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {"__ndarray__"}:
+            return value["__ndarray__"].numpy()
+        return {k: _from_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_from_safe(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(_from_safe(v) for v in value)
+    return value
+
+
+def save_state(state: dict[str, Any], file: str | Path) -> None:
+    """Write a checkpoint's state (tensors, numbers, strings, numpy arrays, containers).
+
+    Raises:
+        CheckpointError: when ``state`` holds an object :func:`load_state` would refuse.
+    """
+    safe = _to_safe(state)
+    torch.save(safe, file)
+    try:  # a state this cannot read back is a bug of the writer, found here, not on resume
+        torch.load(file, weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(f"{file}: the state holds an object that is not plain data: {err}") from None
+
+
+def load_state(file: str | Path) -> dict[str, Any]:
+    """Read a checkpoint's state written by :func:`save_state`, as data only.
+
+    Raises:
+        CheckpointError: the file is missing, damaged, or its pickle would call code
+            (refused before any of it runs).
+    """
+    file = Path(file)
+    if not file.exists():
+        raise CheckpointError(f"{file}: missing")
+    try:
+        state = torch.load(file, weights_only=True)
+    except pickle.UnpicklingError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{file}: refused, its pickle would run code ({first})") from None
+    except (EOFError, RuntimeError, OSError, zipfile.BadZipFile, ValueError) as err:
+        raise CheckpointError(f"{file}: damaged ({type(err).__name__}: {str(err)[:120]})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{file}: holds {type(state).__name__}, not a checkpoint's state")
+    return _from_safe(state)
+
+
+def check_command(state: dict[str, Any], command: str, path: Path) -> None:
+    """Refuse to resume a checkpoint written by another command (older ones name none)."""
+    wrote = state.get("command")
+    if wrote is not None and wrote != command:
+        raise RunError(f"--resume: {path} was written by `mbplan {wrote}`, not `mbplan {command}`")
+
+
+def read_file(file: str | Path, reader: Callable[[Path], T]) -> T:
+    """``reader(file)``, with a missing or damaged file raised as :class:`CheckpointError`."""
+    file = Path(file)
+    if not file.exists():
+        raise CheckpointError(f"{file}: missing")
+    try:
+        return reader(file)
+    except (EOFError, OSError, zipfile.BadZipFile, KeyError, ValueError, SyntaxError) as err:
+        if isinstance(err, RunError):
+            raise
+        raise CheckpointError(f"{file}: damaged ({type(err).__name__}: {str(err)[:120]})") from None
 
 
 def _jsonable(value: Any) -> Any:
@@ -64,11 +215,11 @@ class RunDir:
     """
 
     def __init__(self, path: str | Path, *, tensorboard: bool = False) -> None:
-        self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
+        self.path = check_out(path)
         self._progress_fields: list[str] | None = None
         self._rows = 0
         self._writer: Any = None
+        self._writer_class: Any = None
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -76,7 +227,72 @@ class RunDir:
                 raise ImportError(
                     "TensorBoard logging needs the tensorboard package: pip install 'mbplan[tensorboard]'"
                 ) from err
-            self._writer = SummaryWriter(log_dir=str(self.path / "tensorboard"))
+            self._writer_class = SummaryWriter
+
+    def _ensure(self) -> None:
+        self.path.mkdir(parents=True, exist_ok=True)
+        if self._writer_class is not None and self._writer is None:
+            self._writer = self._writer_class(log_dir=str(self.path / "tensorboard"))
+
+    def owner(self) -> str | None:
+        """The command that made the run in this folder (None: no mbplan run here).
+
+        A folder from before ``run.json`` that holds a checkpoint counts as a run of
+        an unknown command (``"?"``).
+        """
+        marker = self.path / RUN_FILE
+        if marker.exists():
+            try:
+                return str(json.loads(marker.read_text())["command"])
+            except (ValueError, KeyError, TypeError):
+                return "?"
+        legacy = ("checkpoint", "checkpoint.old", "checkpoint.pt")
+        return "?" if any((self.path / name).exists() for name in legacy) else None
+
+    def claim(self, command: str, resume: bool = False, reuse: bool = False, dry_run: bool = False) -> None:
+        """Take the folder for ``command`` under the run-folder rule, before any work.
+
+        Args:
+            command: e.g. ``"train pets"`` or ``"plan"``.
+            resume: continue the run of the same command that is there.
+            reuse: the command may write again over its own earlier output (demos,
+                which redraw the same pictures).
+            dry_run: only check; nothing is created or written.
+
+        Raises:
+            RunError: the folder holds something else, another command's run, or
+                (resuming) no run; the message names what is there.
+        """
+        owner = self.owner() if self.path.is_dir() else None
+        entries = sorted(p.name for p in self.path.iterdir()) if self.path.is_dir() else []
+        if resume:
+            if owner is None:
+                raise RunError(f"--resume: {self.path} holds no run to continue")
+            if owner not in (command, "?"):
+                raise RunError(
+                    f"--resume: {self.path} holds a `mbplan {owner}` run, not `mbplan {command}`; "
+                    "resume it with the command that wrote it"
+                )
+        elif entries and not (reuse and owner == command):
+            shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+            what = f"a `mbplan {owner}` run" if owner not in (None, "?") else ("a run" if owner else "files")
+            hint = (
+                "pass --resume to continue it, or another --out" if owner == command else "pass another --out"
+            )
+            raise RunError(f"--out {self.path} already holds {what} ({shown}); {hint}")
+        if dry_run:
+            return
+        self._ensure()
+        if not (self.path / RUN_FILE).exists() or not resume:
+            self.write_json(
+                RUN_FILE,
+                dict(
+                    command=command,
+                    mbplan_version=mbplan_version(),
+                    argv=list(sys.argv),
+                    created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                ),
+            )
 
     @property
     def checkpoint_dir(self) -> Path:
@@ -93,27 +309,77 @@ class RunDir:
     def commit_checkpoint(self, tmp: Path) -> Path:
         """Make the fully written ``tmp`` the checkpoint, so that one always exists.
 
-        The old checkpoint is renamed aside before ``tmp`` takes its name, and removed
-        only after; a kill between the two renames leaves ``checkpoint.old``, which
-        :meth:`last_checkpoint` falls back to.
+        The checkpoint before becomes ``checkpoint.old`` (the one before that is
+        removed first), then ``tmp`` takes the name: a kill at any moment leaves
+        ``checkpoint`` or ``checkpoint.old`` whole, and a damaged newest checkpoint has
+        the previous one to fall back to (:meth:`load_checkpoint`).
         """
         old = self.path / "checkpoint.old"
         if self.checkpoint_dir.exists():
+            if old.exists():
+                shutil.rmtree(old)
             os.replace(self.checkpoint_dir, old)
         os.replace(tmp, self.checkpoint_dir)
-        if old.exists():
-            shutil.rmtree(old)
         return self.checkpoint_dir
 
+    def write_checkpoint(self, write: Callable[[Path], None]) -> Path:
+        """Write a checkpoint with ``write(folder)`` into a fresh folder and swap it in.
+
+        Raises:
+            RunError: the write failed (e.g. a full disk); the previous checkpoint is
+                left as it was and the message says so.
+        """
+        tmp = self.fresh_checkpoint_dir()
+        try:
+            write(tmp)
+        except OSError as err:
+            shutil.rmtree(tmp, ignore_errors=True)
+            reason = os.strerror(err.errno) if err.errno else str(err)
+            kept = "the previous checkpoint is kept" if self.checkpoint_dir.exists() else "no checkpoint yet"
+            raise RunError(f"writing a checkpoint into {self.path} failed ({reason}); {kept}") from None
+        return self.commit_checkpoint(tmp)
+
+    def checkpoints(self) -> Iterator[Path]:
+        """The checkpoint folders to try, newest first."""
+        yield self.checkpoint_dir
+        yield self.path / "checkpoint.old"
+
     def last_checkpoint(self, marker: str = "state.pt") -> Path | None:
-        """The folder of the last complete checkpoint (holding ``marker``), or None."""
-        for path in (self.checkpoint_dir, self.path / "checkpoint.old"):  # .old: killed between renames
+        """The folder of the newest checkpoint holding ``marker``, or None."""
+        for path in self.checkpoints():
             if (path / marker).exists():
                 return path
         return None
 
+    def load_checkpoint(self, load: Callable[[Path], T], quiet: bool = False) -> T | None:
+        """``load(folder)`` on the newest usable checkpoint; None when there is none.
+
+        A checkpoint whose files are missing or damaged (``load`` raises
+        :class:`CheckpointError`) is passed over for the one before, with a line saying
+        which file and why. Other errors (e.g. changed settings) end the resume.
+
+        Raises:
+            CheckpointError: checkpoints exist but none is usable; every reason named.
+        """
+        problems = []
+        for path in self.checkpoints():
+            if not path.exists():
+                continue
+            try:
+                result = load(path)
+            except CheckpointError as err:
+                problems.append(str(err))
+                continue
+            if problems and not quiet:
+                print(f"{problems[-1]}; resuming from {path.name} instead", file=sys.stderr)
+            return result
+        if problems:
+            raise CheckpointError("no usable checkpoint: " + "; ".join(problems))
+        return None
+
     def write_json(self, name: str, data: dict[str, Any]) -> Path:
         """Write ``data`` as pretty JSON to ``name`` in the folder."""
+        self._ensure()
         out = self.path / name
         tmp = out.with_suffix(out.suffix + ".tmp")
         tmp.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n")
@@ -154,6 +420,7 @@ class RunDir:
             row: the row; its keys must be the same on every call.
             step: the TensorBoard step (the row's number by default).
         """
+        self._ensure()
         if self._writer is not None:
             n = step if step is not None else self._rows
             for key, value in row.items():

@@ -53,7 +53,7 @@ def test_evaluation_plays_fixed_seeds_without_collecting(tmp_path):
 def test_resume_continues_and_refuses_other_settings(tmp_path):
     out = tmp_path / "run"
     PETS(tiny_config(episodes=2), out, quiet=True).train()
-    with pytest.raises(ValueError, match="already holds a run"):
+    with pytest.raises(ValueError, match="already holds a `mbplan train"):
         PETS(tiny_config(episodes=3), out, quiet=True).train()
     with pytest.raises(ValueError, match=r"differ from the checkpoint's: \['population'\]"):
         PETS(tiny_config(episodes=3, population=50), out, quiet=True).train(resume=True)

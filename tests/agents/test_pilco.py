@@ -4,10 +4,10 @@ import csv
 import json
 
 import pytest
-import torch
 
 from mbplan.agents import PILCO, PILCOConfig
 from mbplan.cli import main
+from mbplan.runs import load_state
 
 SMALL = dict(horizon=10, basis_functions=5, opt_iterations=3, gp_iterations=20)
 
@@ -23,23 +23,24 @@ def test_a_short_run_writes_everything(tmp_path):
     assert [int(r["trial"]) for r in rows] == [0, 1, 2]
     assert float(rows[1]["opt_s"]) > 0 and float(rows[1]["gp_s"]) > 0
     assert (out / "trial_01.png").stat().st_size > 10_000
-    assert (out / "checkpoint.pt").exists()
+    assert (out / "checkpoint" / "state.pt").exists()
 
 
 def test_resume_continues_with_every_transition(tmp_path):
     out = tmp_path / "run"
     first = PILCO(PILCOConfig(trials=1, seed=1, **SMALL), out, quiet=True)
     first.train()
-    data = torch.load(out / "checkpoint.pt", weights_only=False)["inputs"]
+    data = load_state(out / "checkpoint" / "state.pt")["inputs"]
     assert len(data) == 2
     again = PILCO(PILCOConfig(trials=3, seed=1, **SMALL), out, quiet=True)
     summary = again.train(resume=True)
     assert len(summary["trial_costs"]) == 4
     trials = [ln.split(",")[0] for ln in (out / "progress.csv").read_text().splitlines()]
     assert trials == ["trial", "0", "1", "2", "3"]  # the first run's rows kept, then the rest
-    for old, new in zip(data, again.inputs, strict=False):
+    assert len(again.inputs) == 4
+    for old, new in zip(data, again.inputs[:2], strict=True):
         assert (old == new).all()  # nothing collected before the stop was lost or changed
-    with pytest.raises(ValueError, match="already holds a run"):
+    with pytest.raises(ValueError, match="already holds a `mbplan train"):
         PILCO(PILCOConfig(trials=3, seed=1, **SMALL), out, quiet=True).train()
     with pytest.raises(ValueError, match="changed settings"):
         PILCO(PILCOConfig(trials=3, seed=2, **SMALL), out, quiet=True).train(resume=True)

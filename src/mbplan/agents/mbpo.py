@@ -42,6 +42,7 @@ from torch import Tensor
 from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.runs import read_file
 from mbplan.tasks import make_task
 from mbplan.training import IMPROVEMENT
 
@@ -356,11 +357,14 @@ class MBPO(SAC):
             model_s=self.model_s,
         )
 
-    def _restore_extra(self, folder: Path, state: dict[str, Any]) -> None:
+    def _read_extra(self, folder: Path, state: dict[str, Any]) -> Any:
+        return read_file(folder / "model_buffer.npz", ReplayBuffer.load)
+
+    def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
         self.ensemble.restore(state["ensemble"])
         self.model_rng.set_state(state["model_rng"])
         self.k = int(state["k"])
-        self.model_buffer = ReplayBuffer.load(folder / "model_buffer.npz")
+        self.model_buffer = extra
         self.model_fits = int(state["model_fits"])
         self.holdout_mse = float(state["holdout_mse"])
         self.model_s = float(state["model_s"])

@@ -37,7 +37,16 @@ from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.mpc import MPC
 from mbplan.planners import make_planner
 from mbplan.rollout import TrajectorySampler
-from mbplan.runs import RunDir, changed_settings
+from mbplan.runs import (
+    RunDir,
+    RunError,
+    changed_settings,
+    check_command,
+    load_state,
+    mbplan_version,
+    read_file,
+    save_state,
+)
 from mbplan.tasks import make_task
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
@@ -137,6 +146,8 @@ class PETS:
 
     #: Settings added after checkpoints were written, with the value their code had.
     LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll"}
+    #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
+    command = "train pets"
 
     def __init__(self, config: PETSConfig, out: str | Path, quiet: bool = False) -> None:
         if config.episodes < 1 or config.seed_episodes < 0:
@@ -196,9 +207,9 @@ class PETS:
     # ------------------------------------------------------------ checkpoints
     def save_checkpoint(self) -> Path:
         """Write everything needed to continue, atomically (a temp folder, then rename)."""
-        tmp = self.run.fresh_checkpoint_dir()
-        self.buffer.save(tmp / "buffer.npz")
         state = {
+            "command": self.command,
+            "mbplan_version": mbplan_version(),
             "ensemble": self.ensemble.checkpoint(),
             "planner_rng": self.planner.generator.get_state(),
             "sampler_rng": self.sampler.generator.get_state(),
@@ -210,21 +221,32 @@ class PETS:
             "wall_s": self.wall_s,
             "config": dataclasses.asdict(self.config),
         }
-        torch.save(state, tmp / "state.pt")
-        return self.run.commit_checkpoint(tmp)
+
+        def write(folder: Path) -> None:
+            self.buffer.save(folder / "buffer.npz")
+            save_state(state, folder / "state.pt")
+
+        return self.run.write_checkpoint(write)
 
     def load_checkpoint(self) -> bool:
-        """Restore the last checkpoint if there is one; returns whether one was found."""
-        path = self.run.last_checkpoint()
-        if path is None:
-            return False
-        state = torch.load(path / "state.pt", weights_only=False)
+        """Restore the newest usable checkpoint; returns whether one was found.
+
+        Raises:
+            RunError: settings or command differ from the checkpoint's, or no
+                checkpoint is usable (each damaged file named).
+        """
+        return self.run.load_checkpoint(self._load_from, quiet=self.quiet) is not None
+
+    def _load_from(self, path: Path) -> bool:
+        state = load_state(path / "state.pt")
+        check_command(state, self.command, path)
         diff = changed_settings(state["config"], dataclasses.asdict(self.config),
                                 free=("episodes", "device", "tensorboard"),  # may change on resume
                                 legacy=self.LEGACY_SETTINGS)  # fmt: skip
         if diff:
-            raise ValueError(f"--resume with settings that differ from the checkpoint's: {diff}")
-        self.buffer = ReplayBuffer.load(path / "buffer.npz")
+            raise RunError(f"--resume with settings that differ from the checkpoint's: {diff}")
+        buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
+        self.buffer = buffer
         self.ensemble.restore(state["ensemble"])
         self.planner.generator.set_state(state["planner_rng"])
         self.sampler.generator.set_state(state["sampler_rng"])
@@ -290,12 +312,9 @@ class PETS:
 
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) the loop; returns the summary it writes."""
+        self.run.claim(self.command, resume)
         if resume and self.load_checkpoint() and not self.quiet:
             print(f"resumed after episode {self.episodes_done} with {len(self.buffer)} transitions")
-        elif not resume and self.ckpt_dir.exists():
-            raise ValueError(
-                f"{self.run.path} already holds a run; pass resume=True (--resume) or a new --out"
-            )
         self.run.write_config(dataclasses.asdict(self.config))
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:

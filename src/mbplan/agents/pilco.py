@@ -21,7 +21,6 @@ continues after the last trial.
 from __future__ import annotations
 
 import math
-import os
 import signal
 import time
 from dataclasses import asdict, dataclass, field
@@ -42,7 +41,7 @@ from mbplan.agents.pilco_math import (
     squash_moments,
 )
 from mbplan.models.gp import GaussianProcess
-from mbplan.runs import RunDir
+from mbplan.runs import RunDir, RunError, check_command, load_state, mbplan_version, save_state
 from mbplan.tasks import make_task
 
 
@@ -267,6 +266,9 @@ class PILCO:
         ValueError: for an env PILCO has no spec for, or a bad policy name.
     """
 
+    #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
+    command = "train pilco"
+
     def __init__(self, config: PILCOConfig, out: str | Path, quiet: bool = False) -> None:
         if config.env not in SPECS:
             raise ValueError(f"PILCO knows {sorted(SPECS)}, not {config.env!r}")
@@ -294,7 +296,6 @@ class PILCO:
         self.records: list[TrialRecord] = []
         self.trial = 0  # next trial to run; trial 0 is the random one
         self.wall_s = 0.0
-        self.ckpt = self.run.path / "checkpoint.pt"
 
     # ------------------------------------------------------------------ parts
     def _new_policy(self, seed: int) -> LinearPolicy | RBFPolicy:
@@ -400,8 +401,10 @@ class PILCO:
 
     # ------------------------------------------------------------- persistence
     def save_checkpoint(self) -> None:
-        """Everything needed to continue, written atomically."""
+        """Everything needed to continue, written atomically (a temp folder, then rename)."""
         state = dict(
+            command=self.command,
+            mbplan_version=mbplan_version(),
             config=asdict(self.config),
             inputs=self.inputs,
             targets=self.targets,
@@ -412,25 +415,26 @@ class PILCO:
             gp=self.gp.state_dict(),
             rng=self.rng.bit_generator.state,
         )
-        tmp = self.ckpt.with_suffix(".tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, self.ckpt)
+        self.run.write_checkpoint(lambda folder: save_state(state, folder / "state.pt"))
 
     def load_checkpoint(self) -> bool:
-        """Restore the last checkpoint; False if there is none.
+        """Restore the newest usable checkpoint; False if there is none.
 
         Raises:
-            ValueError: if the checkpoint was written with other settings.
+            RunError: the checkpoint was written with other settings or by another
+                command, or none is usable (each damaged file named).
         """
-        if not self.ckpt.exists():
-            return False
-        state = torch.load(self.ckpt, weights_only=False)
+        return self.run.load_checkpoint(self._load_from, quiet=self.quiet) is not None
+
+    def _load_from(self, path: Path) -> bool:
+        state = load_state(path / "state.pt")
+        check_command(state, self.command, path)
         saved = state["config"]
         mine = asdict(self.config)
         changed = {k for k in mine if k != "trials" and saved.get(k) != mine[k]}
         if changed:
-            raise ValueError(f"--resume with changed settings {sorted(changed)}; use the run's own")
-        self.inputs, self.targets = state["inputs"], state["targets"]
+            raise RunError(f"--resume with changed settings {sorted(changed)}; use the run's own")
+        self.inputs, self.targets = list(state["inputs"]), list(state["targets"])
         self.records = [TrialRecord(**r) for r in state["records"]]
         self.run.resume_progress(len(self.records))  # one row per trial
         self.trial, self.wall_s = state["trial"], state["wall_s"]
@@ -462,11 +466,9 @@ class PILCO:
 
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) the trials; returns the summary."""
-        if resume:
-            if not self.load_checkpoint():
-                raise ValueError(f"--resume: no checkpoint in {self.run.path}")
-        elif self.ckpt.exists():
-            raise ValueError(f"{self.run.path} already holds a run; pass --resume or another --out")
+        self.run.claim(self.command, resume)
+        if resume and not self.load_checkpoint():
+            raise RunError(f"--resume: no checkpoint in {self.run.path}")
         self.run.write_config(asdict(self.config))
         old = signal.signal(signal.SIGTERM, self._on_signal)
         try:
@@ -475,8 +477,8 @@ class PILCO:
                 real = self.rollout(random=True)
                 self.trial = 1
                 self.wall_s = time.perf_counter() - t_start
+                self._log(0, real, math.nan, 0.0, 0.0)  # before the checkpoint, which holds its row
                 self.save_checkpoint()
-                self._log(0, real, math.nan, 0.0, 0.0)
             while self.trial <= self.config.trials:
                 if self.config.stop_when_solved and any(r.solved for r in self.records):
                     break

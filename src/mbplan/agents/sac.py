@@ -45,7 +45,16 @@ from tqdm import tqdm
 
 from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer, TransitionBatch
-from mbplan.runs import RunDir, changed_settings
+from mbplan.runs import (
+    RunDir,
+    RunError,
+    changed_settings,
+    check_command,
+    load_state,
+    mbplan_version,
+    read_file,
+    save_state,
+)
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -735,12 +744,19 @@ class SAC:
             np.float32
         )
 
+    @property
+    def command(self) -> str:
+        """The command whose runs this agent writes and resumes (``run.json``, checkpoints)."""
+        return f"train {self.name.lower()}"
+
     def save_checkpoint(self) -> None:
         """Everything needed to continue, atomically (temp folder, then rename)."""
-        tmp = self.run.fresh_checkpoint_dir()
-        self.buffer.save(tmp / "buffer.npz")
-        torch.save(
-            dict(
+
+        def write(folder: Path) -> None:
+            self.buffer.save(folder / "buffer.npz")
+            state = dict(
+                command=self.command,
+                mbplan_version=mbplan_version(),
                 config=dataclasses.asdict(self.config),
                 learner=self.learner.state_dict(),
                 rng=self.rng.bit_generator.state,
@@ -751,42 +767,51 @@ class SAC:
                 obs=self._obs,
                 env_rng=self.env.unwrapped.np_random.bit_generator.state,
                 env_state=_env_state(self.env),
-                **self._extra_state(tmp),
-            ),
-            tmp / "state.pt",
-        )
-        self.run.commit_checkpoint(tmp)
+                **self._extra_state(folder),
+            )
+            save_state(state, folder / "state.pt")
+
+        self.run.write_checkpoint(write)
 
     def _extra_state(self, folder: Path) -> dict[str, Any]:
         """What a subclass adds to the checkpoint (it may also write files into ``folder``)."""
         return {}
 
-    def _restore_extra(self, folder: Path, state: dict[str, Any]) -> None:
-        """Restore what :meth:`_extra_state` saved."""
+    def _read_extra(self, folder: Path, state: dict[str, Any]) -> Any:
+        """Read the files :meth:`_extra_state` wrote (raising :class:`CheckpointError` when
+        one is damaged), before anything is restored."""
+        return None
+
+    def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
+        """Restore what :meth:`_extra_state` saved (``extra``: what :meth:`_read_extra` read)."""
 
     def load_checkpoint(self) -> bool:
-        """Restore the last checkpoint; False if none.
+        """Restore the newest usable checkpoint; False if none.
 
         Raises:
-            ValueError: when the checkpoint was written with other settings.
+            RunError: the checkpoint was written with other settings or by another
+                command, or none is usable (each damaged file named).
         """
-        path = self.run.last_checkpoint()
-        if path is None:
-            return False
-        state = torch.load(path / "state.pt", weights_only=False)
+        return self.run.load_checkpoint(self._load_from, quiet=self.quiet) is not None
+
+    def _load_from(self, path: Path) -> bool:
+        state = load_state(path / "state.pt")
+        check_command(state, self.command, path)
         mine = dataclasses.asdict(self.config)
         diff = changed_settings(
             state["config"], mine, free=("total_steps", "device", "compile"), legacy=self.LEGACY_SETTINGS
         )
         if diff:
-            raise ValueError(f"--resume with changed settings: {diff}")
-        self.buffer = ReplayBuffer.load(path / "buffer.npz")
+            raise RunError(f"--resume with changed settings: {diff}")
+        buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
+        extra = self._read_extra(path, state)
+        self.buffer = buffer
         self.learner.load_state_dict(state["learner"])
         self.rng.bit_generator.state = state["rng"]
         self.steps, self.episodes = state["steps"], state["episodes"]
         self.evals, self.wall_s = list(state["evals"]), state["wall_s"]
         self.run.resume_progress(len(self.evals))  # one row per evaluation
-        self._restore_extra(path, state)
+        self._restore_extra(path, state, extra)
         if state["obs"] is not None:
             self.env.reset(seed=self.config.seed)  # then put the episode back where it was
             self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
@@ -800,11 +825,9 @@ class SAC:
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) to ``total_steps``; returns the summary."""
         cfg = self.config
-        if resume:
-            if not self.load_checkpoint():
-                raise ValueError(f"--resume: no checkpoint in {self.run.path}")
-        elif self.ckpt_dir.exists():
-            raise ValueError(f"{self.run.path} already holds a run; pass --resume or another --out")
+        self.run.claim(self.command, resume)
+        if resume and not self.load_checkpoint():
+            raise RunError(f"--resume: no checkpoint in {self.run.path}")
         self.run.write_config(dataclasses.asdict(cfg))
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         t0 = time.perf_counter() - self.wall_s

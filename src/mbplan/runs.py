@@ -27,6 +27,7 @@ import json
 import math
 import os
 import pickle
+import re
 import shutil
 import sys
 import zipfile
@@ -140,8 +141,13 @@ def load_state(file: str | Path) -> dict[str, Any]:
     try:
         state = torch.load(file, weights_only=True)
     except pickle.UnpicklingError as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CheckpointError(f"{file}: refused, its pickle would run code ({first})") from None
+        text = str(err)
+        code = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if code:  # torch's data-only unpickler stopped at a callable: nothing of it ran
+            raise CheckpointError(f"{file}: refused, its pickle would run code ({code.group(1)})") from None
+        detail = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\n\n|$)", text, re.S)
+        reason = " ".join((detail.group(1) if detail else text).split())[:120]
+        raise CheckpointError(f"{file}: damaged (not a readable checkpoint: {reason})") from None
     except (EOFError, RuntimeError, OSError, zipfile.BadZipFile, ValueError) as err:
         raise CheckpointError(f"{file}: damaged ({type(err).__name__}: {str(err)[:120]})") from None
     if not isinstance(state, dict):
@@ -254,20 +260,21 @@ class RunDir:
 
         Args:
             command: e.g. ``"train pets"`` or ``"plan"``.
-            resume: continue the run of the same command that is there.
+            resume: continue the run of the same command that is there (a new or
+                empty folder starts one).
             reuse: the command may write again over its own earlier output (demos,
                 which redraw the same pictures).
             dry_run: only check; nothing is created or written.
 
         Raises:
-            RunError: the folder holds something else, another command's run, or
-                (resuming) no run; the message names what is there.
+            RunError: the folder holds something else or another command's run; the
+                message names what is there.
         """
         owner = self.owner() if self.path.is_dir() else None
         entries = sorted(p.name for p in self.path.iterdir()) if self.path.is_dir() else []
-        if resume:
-            if owner is None:
-                raise RunError(f"--resume: {self.path} holds no run to continue")
+        if resume and owner is None and entries:
+            raise RunError(f"--resume: {self.path} holds files but no mbplan run ({', '.join(entries[:4])})")
+        if resume and owner is not None:
             if owner not in (command, "?"):
                 raise RunError(
                     f"--resume: {self.path} holds a `mbplan {owner}` run, not `mbplan {command}`; "
@@ -351,7 +358,14 @@ class RunDir:
                 return path
         return None
 
-    def load_checkpoint(self, load: Callable[[Path], T], quiet: bool = False) -> T | None:
+    def start_over(self, quiet: bool = False) -> None:
+        """A resumed run with no checkpoint yet starts from the beginning: rows written
+        before its first checkpoint are dropped, as the data behind them is gone."""
+        if not quiet:
+            print(f"no checkpoint in {self.path} yet: starting from the beginning", file=sys.stderr)
+        self.resume_progress(0)
+
+    def load_checkpoint(self, load: Callable[[Path], T]) -> T | None:
         """``load(folder)`` on the newest usable checkpoint; None when there is none.
 
         A checkpoint whose files are missing or damaged (``load`` raises
@@ -370,7 +384,7 @@ class RunDir:
             except CheckpointError as err:
                 problems.append(str(err))
                 continue
-            if problems and not quiet:
+            if problems:  # a warning, not progress: printed also when quiet
                 print(f"{problems[-1]}; resuming from {path.name} instead", file=sys.stderr)
             return result
         if problems:

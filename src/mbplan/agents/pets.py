@@ -235,7 +235,7 @@ class PETS:
             RunError: settings or command differ from the checkpoint's, or no
                 checkpoint is usable (each damaged file named).
         """
-        return self.run.load_checkpoint(self._load_from, quiet=self.quiet) is not None
+        return self.run.load_checkpoint(self._load_from) is not None
 
     def _load_from(self, path: Path) -> bool:
         state = load_state(path / "state.pt")
@@ -313,7 +313,9 @@ class PETS:
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) the loop; returns the summary it writes."""
         self.run.claim(self.command, resume)
-        if resume and self.load_checkpoint() and not self.quiet:
+        if resume and not self.load_checkpoint():
+            self.run.start_over(self.quiet)
+        elif resume and not self.quiet:
             print(f"resumed after episode {self.episodes_done} with {len(self.buffer)} transitions")
         self.run.write_config(dataclasses.asdict(self.config))
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

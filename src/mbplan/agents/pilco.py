@@ -424,7 +424,7 @@ class PILCO:
             RunError: the checkpoint was written with other settings or by another
                 command, or none is usable (each damaged file named).
         """
-        return self.run.load_checkpoint(self._load_from, quiet=self.quiet) is not None
+        return self.run.load_checkpoint(self._load_from) is not None
 
     def _load_from(self, path: Path) -> bool:
         state = load_state(path / "state.pt")
@@ -468,7 +468,7 @@ class PILCO:
         """Run (or continue) the trials; returns the summary."""
         self.run.claim(self.command, resume)
         if resume and not self.load_checkpoint():
-            raise RunError(f"--resume: no checkpoint in {self.run.path}")
+            self.run.start_over(self.quiet)
         self.run.write_config(asdict(self.config))
         old = signal.signal(signal.SIGTERM, self._on_signal)
         try:

@@ -792,7 +792,7 @@ class SAC:
             RunError: the checkpoint was written with other settings or by another
                 command, or none is usable (each damaged file named).
         """
-        return self.run.load_checkpoint(self._load_from, quiet=self.quiet) is not None
+        return self.run.load_checkpoint(self._load_from) is not None
 
     def _load_from(self, path: Path) -> bool:
         state = load_state(path / "state.pt")
@@ -827,7 +827,7 @@ class SAC:
         cfg = self.config
         self.run.claim(self.command, resume)
         if resume and not self.load_checkpoint():
-            raise RunError(f"--resume: no checkpoint in {self.run.path}")
+            self.run.start_over(self.quiet)
         self.run.write_config(dataclasses.asdict(cfg))
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         t0 = time.perf_counter() - self.wall_s

@@ -66,3 +66,83 @@ def test_console_script_help():
     )
     assert result.returncode == 0
     assert "--planner" in result.stdout
+
+
+TINY_PETS = [
+    "--episodes",
+    "1",
+    "--max-steps",
+    "5",
+    "--population",
+    "20",
+    "--iterations",
+    "1",
+    "--horizon",
+    "3",
+]
+
+
+def _plan(out, *extra):
+    return main(["plan", "--env", "Pendulum-v1", "--planner", "random", "--samples", "20", "--horizon", "5",
+                 "--max-steps", "5", "--out", str(out), "--quiet", *extra])  # fmt: skip
+
+
+def test_a_command_writes_only_into_a_new_or_empty_folder_or_its_own_run(tmp_path, capsys):
+    # the case: a plan into a training run's folder overwrote its record
+    run = tmp_path / "pets"
+    main(["train", "pets", "--env", "Pendulum-v1", *TINY_PETS, "--out", str(run), "--quiet"])
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(SystemExit, match=r"already holds a `mbplan train pets` run .*pass another --out"):
+        _plan(run)
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # untouched
+    marker = json.loads((run / "run.json").read_text())
+    assert marker["command"] == "train pets" and marker["mbplan_version"]
+    # resuming with another command is refused by name, and so is training over it
+    with pytest.raises(SystemExit, match=r"holds a `mbplan train pets` run, not `mbplan train sac`"):
+        main(["train", "sac", "--env", "Pendulum-v1", "--out", str(run), "--resume", "--quiet"])
+    with pytest.raises(SystemExit, match="pass --resume to continue it"):
+        main(["train", "pets", "--env", "Pendulum-v1", "--episodes", "2", "--out", str(run), "--quiet"])
+    # a plan twice into one folder: the second is refused
+    assert _plan(tmp_path / "plan") == 0
+    with pytest.raises(SystemExit, match="already holds a `mbplan plan` run"):
+        _plan(tmp_path / "plan")
+    # a folder of someone else's files is not a run
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    with pytest.raises(SystemExit, match=r"already holds files \(notes.txt\)"):
+        _plan(other)
+    with pytest.raises(SystemExit, match=r"holds files but no mbplan run \(notes.txt\)"):
+        main(["train", "pets", "--env", "Pendulum-v1", "--out", str(other), "--resume", "--quiet"])
+    assert (other / "notes.txt").read_text() == "keep me" and len(list(other.iterdir())) == 1
+    # an empty folder is fine, and --resume on a new folder starts the run
+    (tmp_path / "empty").mkdir()
+    assert _plan(tmp_path / "empty") == 0
+    main(["train", "pets", "--env", "Pendulum-v1", *TINY_PETS, "--out", str(tmp_path / "new"), "--resume"])
+    assert "no checkpoint in" in capsys.readouterr().err
+    assert json.loads((tmp_path / "new" / "summary.json").read_text())["episodes"] == 1
+
+
+@pytest.mark.parametrize("command", ["plan", "pets", "sac", "mbpo", "pilco", "demo"])
+def test_an_out_that_cannot_be_a_folder_is_refused_in_one_line_before_any_work(command, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    argv = {
+        "plan": ["plan", "--env", "Pendulum-v1"],
+        "pets": ["train", "pets", "--env", "Pendulum-v1"],
+        "sac": ["train", "sac", "--env", "Pendulum-v1"],
+        "mbpo": ["train", "mbpo", "--env", "Pendulum-v1"],
+        "pilco": ["train", "pilco", "--env", "mbplan/CartPoleSwingUp-v0"],
+        "demo": ["demo", "cem"],
+    }[command]
+    with pytest.raises(SystemExit, match=r"file is not a folder, so none can be made there"):
+        main(
+            [*argv, "--out", str(blocker / "x"), "--quiet"]
+            if command != "demo"
+            else [*argv, "--out", str(blocker / "x")]
+        )
+    with pytest.raises(SystemExit, match=r"is a file, not a folder"):
+        main(
+            [*argv, "--out", str(blocker), "--quiet"] if command != "demo" else [*argv, "--out", str(blocker)]
+        )
+    assert blocker.read_text() == ""

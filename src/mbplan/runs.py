@@ -81,7 +81,7 @@ def check_out(path: str | Path) -> Path:
             break
         probe = probe.parent
     if not probe.is_dir():
-        raise RunError(f"--out {path}: {probe} is a file, so no folder can be made there")
+        raise RunError(f"--out {path}: {probe} is not a folder, so none can be made there")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise RunError(f"--out {path}: {probe} is not writable")
     return path

@@ -11,3 +11,30 @@ def test_changed_settings_names_every_difference_and_fills_settings_added_later(
     assert changed_settings(saved, {**saved, "stop_on": "mse"}, legacy={"stop_on": "nll"}) == ["stop_on"]
     assert changed_settings(saved, newer) == ["stop_on"]  # no legacy value: a change
     assert changed_settings({**saved, "gone": 1}, dict(saved)) == ["gone"]
+
+
+def test_states_round_trip_as_data_and_checkpoints_of_earlier_versions_still_load(tmp_path):
+    import numpy as np
+    import torch
+
+    from mbplan.runs import load_state, save_state
+
+    g = torch.Generator().manual_seed(3)
+    state = {
+        "obs": np.arange(5, dtype=np.float32),
+        "qpos": ("mujoco", np.linspace(0, 1, 4), np.zeros(3), 7),
+        "rng": np.random.default_rng(1).bit_generator.state,
+        "gen": g.get_state(),
+        "scalar": np.float64(2.5),
+        "rows": [(1000, 3.5)],
+    }
+    save_state(state, tmp_path / "new.pt")
+    back = load_state(tmp_path / "new.pt")
+    assert back["obs"].dtype == np.float32 and np.array_equal(back["obs"], state["obs"])
+    assert back["qpos"][0] == "mujoco" and np.array_equal(back["qpos"][1], state["qpos"][1])
+    assert back["rng"] == state["rng"] and torch.equal(back["gen"], state["gen"]) and back["scalar"] == 2.5
+    assert back["rows"] == [(1000, 3.5)]
+    # written as mbplan wrote checkpoints before save_state: numpy arrays pickled as such
+    torch.save(state, tmp_path / "old.pt")
+    old = load_state(tmp_path / "old.pt")
+    assert np.array_equal(old["obs"], state["obs"]) and old["scalar"] == 2.5

@@ -114,6 +114,18 @@ def _from_safe(value: Any) -> Any:
     return value
 
 
+def _numpy_data() -> list[Any]:
+    """The numpy callables a pickle of plain arrays, dtypes and scalars needs (checkpoints
+    written before :func:`save_state` hold numpy arrays): each builds data, none runs code
+    a pickle chooses (``_reconstruct`` makes an empty array of an allowed class)."""
+    core = getattr(np, "_core", None) or np.core
+    dtypes = [type(np.dtype(t)) for t in ("f4", "f8", "i4", "i8", "u1", "u4", "u8", "b1")]
+    return [core.multiarray._reconstruct, core.multiarray.scalar, np.ndarray, np.dtype, *dtypes]
+
+
+_NUMPY_DATA = _numpy_data()
+
+
 def save_state(state: dict[str, Any], file: str | Path) -> None:
     """Write a checkpoint's state (tensors, numbers, strings, numpy arrays, containers).
 
@@ -123,7 +135,8 @@ def save_state(state: dict[str, Any], file: str | Path) -> None:
     safe = _to_safe(state)
     torch.save(safe, file)
     try:  # a state this cannot read back is a bug of the writer, found here, not on resume
-        torch.load(file, weights_only=True)
+        with torch.serialization.safe_globals(_NUMPY_DATA):
+            torch.load(file, weights_only=True)
     except pickle.UnpicklingError as err:
         raise CheckpointError(f"{file}: the state holds an object that is not plain data: {err}") from None
 
@@ -139,7 +152,8 @@ def load_state(file: str | Path) -> dict[str, Any]:
     if not file.exists():
         raise CheckpointError(f"{file}: missing")
     try:
-        state = torch.load(file, weights_only=True)
+        with torch.serialization.safe_globals(_NUMPY_DATA):
+            state = torch.load(file, weights_only=True)
     except pickle.UnpicklingError as err:
         text = str(err)
         code = re.search(r"Unsupported global: GLOBAL (\S+)", text)

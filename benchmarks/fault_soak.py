@@ -1,6 +1,6 @@
 """Soak test: one PETS run SIGKILLed at many seeded random moments, resumed after each.
 
-The run (``tests/fault_driver.py pets --long``: 120 short Pendulum episodes) is started,
+The run (``tests/fault_driver.py pets --long``: 200 short Pendulum episodes) is started,
 killed after a random delay, started again on the same folder, and so on until it has
 been killed ``--kills`` times; then it runs to the end. Its transitions, progress rows
 and summary are compared with an uninterrupted run of the same seed, and what was lost
@@ -60,7 +60,7 @@ def main() -> None:
         proc = _start("pets", out, "--long")
         starts += 1
         # most of a start is imports (~2-3 s); delays reach past them into the episodes
-        delay, t0 = rng.uniform(1.5, 6.0), time.time()
+        delay, t0 = rng.uniform(2.0, 4.0), time.time()
         while proc.poll() is None and time.time() - t0 < delay:
             time.sleep(0.01)
         if proc.poll() is not None:

@@ -20,13 +20,13 @@ from typing import Any
 
 
 def make_agent(name: str, out: Path, long: bool = False) -> Any:
-    """The agent ``name`` in a configuration that runs in seconds (``long``: PETS for ~a minute)."""
+    """The agent ``name`` in a configuration that runs in seconds (``long``: PETS for a few minutes)."""
     from mbplan.agents import MBPO, PETS, PILCO, SAC, MBPOConfig, PETSConfig, PILCOConfig, SACConfig
 
     if name == "pets":
         cfg = PETSConfig.for_env(
             "Pendulum-v1", population=40, iterations=2, particles=4, horizon=5, ensemble_size=2,
-            hidden=16, depth=1, epochs=5, max_steps=20, episodes=120 if long else 4,
+            hidden=16, depth=1, epochs=5, max_steps=20, episodes=200 if long else 4,
         )  # fmt: skip
         return PETS(cfg, out, quiet=True)
     small = dict(

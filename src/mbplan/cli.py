@@ -32,12 +32,15 @@ from mbplan.runs import RunDir, RunError
 from mbplan.tasks import MUJOCO_TASKS, TASKS, MujocoTask, make_task
 from mbplan.training import IMPROVEMENT, STOP_ON
 
-OBS_LABELS = {
-    "Pendulum-v1": ["cos th", "sin th", "th_dot"],
-    "mbplan/CartPoleSwingUp-v0": ["x", "x_dot", "theta", "theta_dot"],
-    "mbplan/PointObstacle-v0": ["px", "py", "vx", "vy"],
-    "mbplan/Cart1D-v0": ["x", "v"],
-}
+
+def _env_id(env: str) -> str:
+    """The task id of ``--env`` (a ``module:attr`` reference is imported and registered)."""
+    if ":" not in env:
+        return env
+    try:
+        return make_task(env).env_id
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
 
 
 def _env_arg(text: str) -> tuple[str, Any]:
@@ -52,7 +55,9 @@ def _env_arg(text: str) -> tuple[str, Any]:
 
 def _add_plan_parser(sub: Any) -> None:
     p = sub.add_parser("plan", help="MPC with the true model (or the simulator) in the real env")
-    p.add_argument("--env", required=True, help=f"one of: {', '.join(sorted(TASKS))}")
+    p.add_argument(
+        "--env", required=True, help=f"a task id ({', '.join(sorted(TASKS))}, or registered) or module:attr"
+    )
     p.add_argument(
         "--model",
         choices=["auto", "true", "simulator"],
@@ -99,8 +104,8 @@ def _add_train_parser(sub: Any) -> None:
     pets.add_argument(
         "--env",
         required=True,
-        help="Pendulum-v1, mbplan/CartPoleSwingUp-v0, InvertedPendulum-v5, Reacher-v5, HalfCheetah-v5 "
-        "or Hopper-v5",
+        help="a task id (Pendulum-v1, mbplan/CartPoleSwingUp-v0, InvertedPendulum-v5, Reacher-v5, "
+        "HalfCheetah-v5, Hopper-v5, or registered) or module:attr",
     )
     pets.add_argument(
         "--episodes", type=int, default=10, help="total episodes, random seed episodes included"
@@ -134,7 +139,11 @@ def _add_train_parser(sub: Any) -> None:
     pets.add_argument("--quiet", action="store_true")
 
     pilco = algos.add_parser("pilco", help="GP dynamics, moment matching, analytic policy gradients")
-    pilco.add_argument("--env", required=True, help="mbplan/CartPoleSwingUp-v0 or Pendulum-v1")
+    pilco.add_argument(
+        "--env",
+        required=True,
+        help="a task with a pilco_spec (mbplan/CartPoleSwingUp-v0, Pendulum-v1) or module:attr",
+    )
     pilco.add_argument("--trials", type=int, default=10, help="policy trials after the random one")
     pilco.add_argument("--seed", type=int, default=0)
     pilco.add_argument("--horizon", type=int, help="steps per trial (cart-pole 40, pendulum 60)")
@@ -150,7 +159,9 @@ def _add_train_parser(sub: Any) -> None:
     pilco.add_argument("--quiet", action="store_true")
 
     sac = algos.add_parser("sac", help="soft actor-critic (model-free baseline)")
-    sac.add_argument("--env", required=True, help="any Gymnasium id with a Box action space")
+    sac.add_argument(
+        "--env", required=True, help="any Gymnasium id with a Box action space, a task id, or module:attr"
+    )
     sac.add_argument("--steps", type=int, default=20_000, help="env steps in all")
     sac.add_argument("--seed", type=int, default=0)
     sac.add_argument("--learning-starts", type=int, default=100)
@@ -167,7 +178,10 @@ def _add_train_parser(sub: Any) -> None:
 
     mbpo = algos.add_parser("mbpo", help="SAC on short branched rollouts of a probabilistic ensemble")
     mbpo.add_argument(
-        "--env", required=True, help="Pendulum-v1, InvertedPendulum-v5, Hopper-v5, HalfCheetah-v5"
+        "--env",
+        required=True,
+        help="a task id (Pendulum-v1, InvertedPendulum-v5, Hopper-v5, HalfCheetah-v5, or registered) "
+        "or module:attr",
     )
     mbpo.add_argument("--steps", type=int, help="env steps in all (per-env default)")
     mbpo.add_argument("--seed", type=int, default=0)
@@ -262,7 +276,7 @@ def run_train_pilco(args: argparse.Namespace) -> dict[str, Any]:
     from mbplan.agents import PILCO, PILCOConfig
 
     config = PILCOConfig(
-        env=args.env,
+        env=_env_id(args.env),
         trials=args.trials,
         seed=args.seed,
         horizon=args.horizon,
@@ -287,7 +301,7 @@ def run_train_sac(args: argparse.Namespace) -> dict[str, Any]:
 
     _check_device(args.device)
     config = SACConfig(
-        env=args.env,
+        env=_env_id(args.env),
         total_steps=args.steps,
         seed=args.seed,
         learning_starts=args.learning_starts,
@@ -394,6 +408,7 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
     try:
         task = make_task(args.env, **dict(args.env_arg))
         RunDir(args.out).claim("plan", dry_run=True)  # refused before any work
+        task.check(task.make_env())
     except (ValueError, TypeError) as err:
         raise SystemExit(f"error: {err}") from None
     model_kind = args.model
@@ -508,7 +523,7 @@ def run_plan(args: argparse.Namespace) -> dict[str, Any]:
         all_costs,
         run.path / "trajectory.png",
         title=f"{args.env}: {args.planner}{' open-loop' if args.open_loop else ' MPC'}",
-        obs_labels=OBS_LABELS.get(args.env),
+        obs_labels=task.obs_labels,
     )
     summary = dict(
         mean_return=float(np.mean(returns)),

@@ -58,5 +58,5 @@ def test_cli_and_its_errors(tmp_path):
     main(["train", "pilco", "--env", "mbplan/CartPoleSwingUp-v0", "--trials", "1", "--horizon", "8",
           "--basis-functions", "4", "--opt-iterations", "2", "--out", str(out), "--quiet"])  # fmt: skip
     assert json.loads((out / "summary.json").read_text())["trials"] == 1
-    with pytest.raises(SystemExit, match="PILCO knows"):
+    with pytest.raises(SystemExit, match="PILCO needs a task with a pilco_spec .* 'HalfCheetah-v5' has none"):
         main(["train", "pilco", "--env", "HalfCheetah-v5", "--out", str(tmp_path / "x"), "--quiet"])

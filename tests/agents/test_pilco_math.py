@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from mbplan.agents.pilco import PILCO, SPECS, PILCOConfig, predict_trajectory, propagate
+from mbplan.agents.pilco import PILCO, PILCOConfig, predict_trajectory, propagate, spec_for
 from mbplan.agents.pilco_math import (
     LinearPolicy,
     RBFPolicy,
@@ -16,6 +16,7 @@ from mbplan.agents.pilco_math import (
     squash,
     squash_moments,
 )
+from mbplan.tasks import make_task
 
 N_MC = 200_000
 F64 = torch.float64
@@ -204,9 +205,7 @@ def test_autograd_gradient_matches_central_differences(agent):
 
 
 def test_specs_cost_is_the_env_cost_for_the_cart_pole():
-    spec = SPECS["mbplan/CartPoleSwingUp-v0"]
-    from mbplan.tasks import make_task
-
+    spec = spec_for(make_task("mbplan/CartPoleSwingUp-v0"))
     task = make_task(spec.env)
     x = torch.randn(100, 4, dtype=F64) * torch.tensor([1.0, 1.0, 3.0, 3.0], dtype=F64)
     assert torch.allclose(spec.cost(x), task.cost(x, torch.zeros(100, 1, dtype=F64), x), atol=1e-12)

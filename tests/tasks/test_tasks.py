@@ -19,7 +19,7 @@ def test_check_env_passes(env_id):
     assert env.spec is not None and env.spec.max_episode_steps is not None
 
 
-@pytest.mark.parametrize("env_id", sorted(k for k, t in TASKS.items() if t(**{}).has_dynamics))
+@pytest.mark.parametrize("env_id", sorted(k for k in TASKS if make_task(k).has_dynamics))
 def test_batched_model_and_cost_match_the_env(env_id):
     kwargs = {"push": 0.0} if env_id == "mbplan/Cart1D-v0" else {}
     task = make_task(env_id, **kwargs)

@@ -43,10 +43,11 @@ from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.runs import read_file
-from mbplan.tasks import make_task
+from mbplan.tasks import Task, make_task
 from mbplan.training import IMPROVEMENT
 
-#: Per-env defaults, from the MBPO paper's configurations where it has the env
+#: The per-env defaults live on each task (``Task.mbpo_defaults``); why they are what
+#: they are. From the MBPO paper's configurations where it has the env
 #: (InvertedPendulum: 250-step epochs, k = 1, and G = 20, the issue's default, where
 #: the paper's config has 10: measured, 20 reaches the 1 000 ceiling after a median
 #: 1 750 env steps on 3 seeds against 2 250 with 10; Hopper: k from 1 to
@@ -73,21 +74,6 @@ from mbplan.training import IMPROVEMENT
 #: holdout their figures were measured with. The rollout schedule counts epochs from
 #: the end of the random phase, as the paper's epoch counter does, and Hopper's is the
 #: paper's ``[20, 150, 1, 15]``.
-ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "Pendulum-v1": dict(total_steps=3000, epoch_length=250, learning_starts=250, eval_every=250,
-                        rollout_schedule=(1, 15, 5, 5), model_train_freq=100, model_patience=25,
-                        model_stop_on="nll", model_min_improvement=0.0, model_improvement="mean",
-                        model_max_holdout=None, gradient_steps=30),
-    "InvertedPendulum-v5": dict(total_steps=5000, epoch_length=250, learning_starts=500, eval_every=250,
-                                rollout_schedule=(1, 15, 1, 1), model_patience=25,
-                                model_stop_on="nll", model_min_improvement=0.0, model_improvement="mean",
-                                model_max_holdout=None),
-    "Hopper-v5": dict(total_steps=125_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
-                      target_entropy=-1.0, rollout_schedule=(20, 150, 1, 15)),
-    "HalfCheetah-v5": dict(total_steps=400_000, epoch_length=1000, learning_starts=5000, eval_every=1000,
-                           target_entropy=-3.0, rollout_schedule=(20, 100, 1, 1)),
-}  # fmt: skip
-
 #: Rows per ensemble call during rollouts (bounds the forward's memory).
 ROLLOUT_CHUNK = 25_000
 
@@ -144,12 +130,17 @@ class MBPOConfig(SACConfig):
     holdout_ratio: float = 0.2
 
     @classmethod
-    def for_env(cls, env: str, **overrides: Any) -> MBPOConfig:
-        """The env's defaults, then ``overrides`` (``None`` values ignored)."""
-        values = {**ENV_DEFAULTS.get(env, {}), **{k: v for k, v in overrides.items() if v is not None}}
+    def for_env(cls, env: str | Task, **overrides: Any) -> MBPOConfig:
+        """The task's defaults (``Task.mbpo_defaults``), then ``overrides`` (``None`` values ignored).
+
+        Args:
+            env: a task, or the id (or ``module:attr``) of one.
+        """
+        task = make_task(env)
+        values = {**task.mbpo_defaults, **{k: v for k, v in overrides.items() if v is not None}}
         if "rollout_schedule" in values:
             values["rollout_schedule"] = tuple(int(v) for v in values["rollout_schedule"])
-        return cls(env=env, **values)
+        return cls(env=task.env_id, **values)
 
 
 def rollout_length(schedule: tuple[int, int, int, int], epoch: float) -> int:
@@ -185,7 +176,9 @@ class MBPO(SAC):
         "model_max_holdout": None,
     }
 
-    def __init__(self, config: MBPOConfig, out: str | Path, quiet: bool = False) -> None:
+    def __init__(
+        self, config: MBPOConfig, out: str | Path, quiet: bool = False, task: Task | None = None
+    ) -> None:
         if not 0.0 <= config.real_ratio <= 1.0:
             raise ValueError(f"real_ratio must be in [0, 1], got {config.real_ratio}")
         if config.model_train_freq < 1 or config.epoch_length < 1 or config.rollout_batch_size < 1:
@@ -196,8 +189,10 @@ class MBPO(SAC):
             raise ValueError(f"model_improvement must be 'mean' or 'member': {config.model_improvement!r}")
         if config.learning_starts < 1:
             raise ValueError("MBPO needs learning_starts >= 1 real steps before its first model")
-        self.task = make_task(config.env)  # unknown env ids fail here, before anything is built
-        super().__init__(config, out, quiet)
+        task = make_task(config.env) if task is None else task  # unknown ids fail here, before any work
+        task.check(task.make_env())  # and a bad task (a cost of the wrong shape, ...)
+        super().__init__(config, out, quiet, task=task)
+        self.task: Task = task
         self.config: MBPOConfig = config
         dev = torch.device(config.device)
         self.ensemble = ProbabilisticEnsemble(

@@ -47,7 +47,8 @@ from mbplan.runs import (
     read_file,
     save_state,
 )
-from mbplan.tasks import make_task
+from mbplan.tasks import Task, make_task
+
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
 #: iterations, 10% elites, 20 particles, 5 members) it is used; horizons are chosen
@@ -64,16 +65,6 @@ from mbplan.tasks import make_task
 #: explained 73-74%, and a 25-episode run rose instead of falling (BENCHMARKS.md). The
 #: PETS paper and mbrl-lib use no holdout at all for this env; MBPO stops on the MSE.
 #: Hopper, driven by contacts alike, stops on the MSE too (by analogy; not measured).
-ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mbplan/CartPoleSwingUp-v0": dict(horizon=25, hidden=200, depth=3, patience=100, epochs=2000),
-    "Pendulum-v1": dict(horizon=25, hidden=200, depth=3),
-    "InvertedPendulum-v5": dict(horizon=25, hidden=200, depth=3),
-    "Reacher-v5": dict(horizon=25, hidden=200, depth=3),
-    "HalfCheetah-v5": dict(horizon=30, hidden=200, depth=4, stop_on="mse"),
-    "Hopper-v5": dict(horizon=30, hidden=200, depth=4, stop_on="mse"),
-}
-
-
 @dataclass
 class PETSConfig:
     """Every setting of a PETS run (written to ``config.json``).
@@ -125,10 +116,15 @@ class PETSConfig:
     tensorboard: bool = False
 
     @classmethod
-    def for_env(cls, env: str, **overrides: Any) -> PETSConfig:
-        """The env's defaults, then ``overrides`` (``None`` values ignored)."""
-        values = {**ENV_DEFAULTS.get(env, {}), **{k: v for k, v in overrides.items() if v is not None}}
-        return cls(env=env, **values)
+    def for_env(cls, env: str | Task, **overrides: Any) -> PETSConfig:
+        """The task's defaults (``Task.pets_defaults``), then ``overrides`` (``None`` values ignored).
+
+        Args:
+            env: a task, or the id (or ``module:attr``) of one.
+        """
+        task = make_task(env)
+        values = {**task.pets_defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(env=task.env_id, **values)
 
 
 class _Interrupted(Exception):
@@ -149,14 +145,19 @@ class PETS:
     #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
     command = "train pets"
 
-    def __init__(self, config: PETSConfig, out: str | Path, quiet: bool = False) -> None:
+    def __init__(
+        self, config: PETSConfig, out: str | Path, quiet: bool = False, task: Task | None = None
+    ) -> None:
         if config.episodes < 1 or config.seed_episodes < 0:
             raise ValueError(f"need episodes >= 1 and seed_episodes >= 0, got {config}")
         self.config = config
         self.quiet = quiet
-        self.task = make_task(config.env)
+        self.task = make_task(config.env) if task is None else task
+        if self.task.env_id != config.env:
+            raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
         self._env_kwargs: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
         self.env = self.task.make_env(**self._env_kwargs)
+        self.task.check(self.task.make_env(**self._env_kwargs))  # a bad task fails here, before any data
         obs_space, act_space = self.env.observation_space, self.env.action_space
         assert obs_space.shape is not None and act_space.shape is not None
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])

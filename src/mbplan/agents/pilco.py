@@ -42,7 +42,7 @@ from mbplan.agents.pilco_math import (
 )
 from mbplan.models.gp import GaussianProcess
 from mbplan.runs import RunDir, RunError, check_command, load_state, mbplan_version, save_state
-from mbplan.tasks import make_task
+from mbplan.tasks import Task, make_task
 
 
 @dataclass
@@ -105,43 +105,26 @@ class PILCOSpec:
         return 1 - torch.exp(-0.5 * ((y @ w) * y).sum(-1))
 
 
-#: PILCO's cart-pole (dt 0.1 s, 4 s, x_0 ~ N(0, 0.1^2 I) hanging down, |F| <= 10 N, cost
-#: width 0.25 on the tip's distance from upright) and Gymnasium's pendulum started
-#: hanging down (|u| <= 2, 3 s at 0.05 s, cost width 0.5 on the tip of the 1 m pole).
-SPECS: dict[str, PILCOSpec] = {
-    "mbplan/CartPoleSwingUp-v0": PILCOSpec(
-        env="mbplan/CartPoleSwingUp-v0",
-        angles=[2],
-        policy_inputs=[0, 1, 3, 4, 5],
-        dyn_inputs=[0, 1, 3, 4, 5],
-        cost_inputs=[0, 4, 5],
-        cost_target=[0.0, 0.0, -1.0],
-        cost_matrix=[[1.0, 0.5, 0.0], [0.0, 0.0, -0.5]],
-        cost_width=0.25,
-        u_max=[10.0],
-        horizon=40,
-        init_mean=[0.0, 0.0, 0.0, 0.0],
-        init_std=0.1,
-        dt=0.1,
-        labels=["x (m)", "x_dot (m/s)", "theta (rad)", "theta_dot (rad/s)"],
-    ),
-    "Pendulum-v1": PILCOSpec(
-        env="Pendulum-v1",
-        angles=[0],
-        policy_inputs=[1, 2, 3],
-        dyn_inputs=[1, 2, 3],
-        cost_inputs=[2, 3],
-        cost_target=[0.0, 1.0],
-        cost_matrix=[[1.0, 0.0], [0.0, 1.0]],
-        cost_width=0.5,
-        u_max=[2.0],
-        horizon=60,
-        init_mean=[math.pi, 0.0],
-        init_std=0.1,
-        dt=0.05,
-        labels=["theta (rad)", "theta_dot (rad/s)"],
-    ),
-}
+def spec_for(task: Task) -> PILCOSpec:
+    """The :class:`PILCOSpec` a task carries (``Task.pilco_spec``).
+
+    Raises:
+        ValueError: the task has none; the message says what PILCO needs.
+    """
+    if task.pilco_spec is None:
+        raise ValueError(
+            f"PILCO needs a task with a pilco_spec (the state it propagates: angles, policy, dynamics and "
+            f"cost inputs, cost target and width, u_max, horizon, start distribution, dt); "
+            f"{task.env_id!r} has none. Tasks that have one: {', '.join(pilco_tasks())}"
+        )
+    return PILCOSpec(env=task.env_id, **task.pilco_spec)
+
+
+def pilco_tasks() -> list[str]:
+    """Ids of the registered tasks PILCO can learn."""
+    from mbplan.tasks import TASKS
+
+    return sorted(k for k, t in TASKS.items() if getattr(t, "pilco_spec", None) is not None)
 
 
 def propagate(
@@ -209,7 +192,7 @@ class PILCOConfig:
     """Every setting of a PILCO run (written to ``config.json``).
 
     Attributes:
-        env: a key of :data:`SPECS`.
+        env: the id of a task with a ``pilco_spec`` (:func:`pilco_tasks`).
         trials: real trials after the random one.
         seed: seeds the env, the initial policy and the GP's subsets.
         horizon: steps per trial (the spec's by default).
@@ -269,19 +252,21 @@ class PILCO:
     #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
     command = "train pilco"
 
-    def __init__(self, config: PILCOConfig, out: str | Path, quiet: bool = False) -> None:
-        if config.env not in SPECS:
-            raise ValueError(f"PILCO knows {sorted(SPECS)}, not {config.env!r}")
+    def __init__(
+        self, config: PILCOConfig, out: str | Path, quiet: bool = False, task: Task | None = None
+    ) -> None:
+        self.task = make_task(config.env) if task is None else task
+        if self.task.env_id != config.env:
+            raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
+        base = spec_for(self.task)
         if config.policy not in ("rbf", "linear"):
             raise ValueError(f"policy must be 'rbf' or 'linear', got {config.policy!r}")
         if config.trials < 1:
             raise ValueError(f"trials must be at least 1, got {config.trials}")
         self.config = config
-        base = SPECS[config.env]
         self.spec = PILCOSpec(**{**asdict(base), "horizon": config.horizon or base.horizon})
         self.run = RunDir(out)
         self.quiet = quiet
-        self.task = make_task(config.env)
         self.env = self.task.make_env(max_episode_steps=self.spec.horizon)
         self.gp = GaussianProcess(
             sparse_threshold=config.sparse_threshold,

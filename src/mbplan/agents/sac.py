@@ -32,6 +32,7 @@ import math
 import signal
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from types import FrameType
 from typing import Any, NamedTuple
@@ -55,6 +56,7 @@ from mbplan.runs import (
     read_file,
     save_state,
 )
+from mbplan.tasks import Task, find_task
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -712,14 +714,21 @@ class SAC:
     #: Settings added after checkpoints were written, with the value their code had.
     LEGACY_SETTINGS: dict[str, Any] = {"bfloat16": False}  # before the setting existed
 
-    def __init__(self, config: SACConfig, out: str | Path, quiet: bool = False) -> None:
+    def __init__(
+        self, config: SACConfig, out: str | Path, quiet: bool = False, task: Task | None = None
+    ) -> None:
         if config.total_steps < 1 or config.eval_every < 1:
             raise ValueError(f"need total_steps >= 1 and eval_every >= 1, got {config}")
         self.config = config
         self.quiet = quiet
+        # SAC needs no torch cost: a plain Gymnasium id without a task is built by gym.make
+        self.task = find_task(config.env) if task is None else task
+        if self.task is not None and self.task.env_id != config.env:
+            raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
         kw: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
-        self.env = gym.make(config.env, **kw)
-        self.eval_env = gym.make(config.env, **kw)
+        make = self.task.make_env if self.task is not None else partial(gym.make, config.env)
+        self.env = make(**kw)
+        self.eval_env = make(**kw)
         space = self.env.action_space
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"SAC needs a continuous (Box) action space, got {space}")

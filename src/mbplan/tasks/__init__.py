@@ -4,6 +4,10 @@ Importing this package registers mbplan's own envs with Gymnasium:
 ``mbplan/CartPoleSwingUp-v0``, ``mbplan/PointObstacle-v0`` and ``mbplan/Cart1D-v0``.
 Gymnasium's MuJoCo envs (``HalfCheetah-v5``, ``Hopper-v5``, ``InvertedPendulum-v5``,
 ``Reacher-v5``) have tasks too, with rewards from observations and from physics states.
+
+A user's task (a :class:`Task` subclass, or :meth:`Task.from_functions`) is found by
+its id once it is registered (:func:`register`, or an entry point in the
+``mbplan.tasks`` group of an installed package), or named as ``module:attr``.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from mbplan.tasks.base import Task, TorchTaskEnv
+from mbplan.tasks.base import FunctionTask, Task, TorchTaskEnv
 from mbplan.tasks.cart1d import Cart1DEnv, Cart1DTask
 from mbplan.tasks.cartpole_swingup import CartPoleSwingUpEnv, CartPoleSwingUpTask
 from mbplan.tasks.mujoco_tasks import (
@@ -27,7 +31,11 @@ from mbplan.tasks.pendulum import PendulumTask
 from mbplan.tasks.point_obstacle import PointObstacleEnv, PointObstacleTask
 
 _ALL: tuple[type[Task], ...] = (PendulumTask, CartPoleSwingUpTask, PointObstacleTask, Cart1DTask)
-TASKS: dict[str, type[Task]] = {t.env_id: t for t in (*_ALL, *MUJOCO_TASKS)}
+#: Every task mbplan can find by id: classes (built with the env settings) or instances.
+TASKS: dict[str, type[Task] | Task] = {t.env_id: t for t in (*_ALL, *MUJOCO_TASKS)}
+#: The entry-point group through which an installed package adds its tasks.
+ENTRY_POINT_GROUP = "mbplan.tasks"
+_loaded_entry_points = False
 
 _REGISTRATIONS = {
     "mbplan/CartPoleSwingUp-v0": ("mbplan.tasks.cartpole_swingup:CartPoleSwingUpEnv", 40),
@@ -39,18 +47,128 @@ for _id, (_entry, _steps) in _REGISTRATIONS.items():
         gym.register(id=_id, entry_point=_entry, max_episode_steps=_steps)
 
 
-def make_task(env_id: str, **env_kwargs: Any) -> Task:
-    """The task for a Gymnasium id, with env settings shared by env and cost.
+def register(task: Task | type[Task], *, replace: bool = False) -> Task | type[Task]:
+    """Make a task findable by its id from every entry point (Python and CLI).
+
+    Args:
+        task: a :class:`Task` subclass (built with each caller's env settings) or an
+            instance (e.g. from :meth:`Task.from_functions`).
+        replace: allow taking an id that another task holds.
+
+    Returns:
+        ``task``, so it can be used as a class decorator.
+
+    Raises:
+        ValueError: ``task`` is not a task, has no id, or its id is taken.
+    """
+    if not (isinstance(task, Task) or (isinstance(task, type) and issubclass(task, Task))):
+        raise ValueError(f"register takes a Task subclass or instance, got {task!r}")
+    env_id = getattr(task, "env_id", None)
+    if not isinstance(env_id, str) or not env_id:
+        raise ValueError(f"task {task!r} has no env_id")
+    held = TASKS.get(env_id)
+    if held is not None and held is not task and not replace:
+        raise ValueError(
+            f"task id {env_id!r} is already registered (by {_name(held)}); "
+            "pick another id or pass replace=True"
+        )
+    TASKS[env_id] = task
+    return task
+
+
+def _name(task: Task | type[Task]) -> str:
+    cls = task if isinstance(task, type) else type(task)
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def _load_entry_points() -> None:
+    """Register the tasks installed packages declare under ``mbplan.tasks`` (once)."""
+    global _loaded_entry_points
+    if _loaded_entry_points:
+        return
+    _loaded_entry_points = True
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        obj = ep.load()
+        task = obj() if callable(obj) and not isinstance(obj, type) and not isinstance(obj, Task) else obj
+        if getattr(task, "env_id", None) not in TASKS:
+            register(task)
+
+
+def load_reference(ref: str) -> Task:
+    """The task a ``module:attr`` reference names (a task, a Task subclass, or a function
+    returning a task), registered under its id.
+
+    Raises:
+        ValueError: the module cannot be imported, has no such attribute, or it is not a task.
+    """
+    import importlib
+
+    module_name, _, attr = ref.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ValueError(f"--env {ref}: cannot import {module_name!r} ({err})") from None
+    try:
+        obj: Any = getattr(module, attr)
+    except AttributeError:
+        raise ValueError(f"--env {ref}: module {module_name!r} has no {attr!r}") from None
+    if isinstance(obj, type) and issubclass(obj, Task):
+        obj = obj()
+    elif callable(obj) and not isinstance(obj, Task):
+        obj = obj()
+    if not isinstance(obj, Task):
+        raise ValueError(f"--env {ref}: {attr!r} is {type(obj).__name__}, not a mbplan Task")
+    if TASKS.get(obj.env_id) is not obj:
+        held = TASKS.get(obj.env_id)
+        if held is None or _name(held) != _name(obj):  # the same task loaded again is fine
+            register(obj)
+        else:
+            TASKS[obj.env_id] = obj
+    return obj
+
+
+def find_task(env: str | Task) -> Task | None:
+    """The task for ``env`` if mbplan has one (None for a Gymnasium id it has none for).
+
+    Raises:
+        ValueError: a ``module:attr`` reference that does not name a task.
+    """
+    if isinstance(env, Task):
+        return env
+    if env not in TASKS:
+        _load_entry_points()
+    if env in TASKS or ":" in env:
+        return make_task(env)
+    return None
+
+
+def make_task(env: str | Task, **env_kwargs: Any) -> Task:
+    """The task for a Gymnasium id (or a ``module:attr`` reference, or a task itself),
+    with env settings shared by env and cost.
 
     Raises:
         ValueError: for an id mbplan has no task for.
     """
+    if isinstance(env, Task):
+        return env.with_env_kwargs(**env_kwargs) if env_kwargs else env
+    if env not in TASKS:
+        _load_entry_points()
+    if env not in TASKS and ":" in env:
+        task = load_reference(env)
+        return task.with_env_kwargs(**env_kwargs) if env_kwargs else task
     try:
-        cls = TASKS[env_id]
+        held = TASKS[env]
     except KeyError:
         known = ", ".join(sorted(TASKS))
-        raise ValueError(f"unknown env id {env_id!r}; mbplan knows: {known}") from None
-    return cls(**env_kwargs)
+        raise ValueError(
+            f"unknown env id {env!r}; mbplan knows: {known} (a task of your own: register it, "
+            f"or pass module:attr)"
+        ) from None
+    if isinstance(held, Task):
+        return held.with_env_kwargs(**env_kwargs) if env_kwargs else held
+    return held(**env_kwargs)
 
 
 __all__ = [
@@ -70,5 +188,10 @@ __all__ = [
     "ReacherTask",
     "Task",
     "TorchTaskEnv",
+    "ENTRY_POINT_GROUP",
+    "find_task",
+    "FunctionTask",
+    "load_reference",
     "make_task",
+    "register",
 ]

@@ -7,7 +7,10 @@ All torch functions take batch-first tensors of observations ``(B, nx)`` and act
 
 from __future__ import annotations
 
+import copy
+import inspect
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -28,11 +31,15 @@ def stack_columns(columns: list[Tensor]) -> Tensor:
 
 
 class Task(ABC):
-    """A control task.
+    """A control task: the one place that knows an env.
 
     Subclasses set ``env_id`` and implement :meth:`cost`; tasks whose equations are
     known also implement :meth:`dynamics`, and tasks that can end early
-    :meth:`terminated`.
+    :meth:`terminated`. A task from plain functions: :meth:`from_functions`. What each
+    entry point needs to know about the env lives here too, as plain settings: the
+    planner's (:attr:`defaults`), PETS's and MBPO's config overrides, PILCO's spec, the
+    plots' observation labels. Register a task with :func:`mbplan.tasks.register` (or
+    a ``mbplan.tasks`` entry point) and every entry point finds it by its id.
 
     Args:
         **env_kwargs: keyword arguments passed to ``gymnasium.make`` (and used by the
@@ -42,6 +49,14 @@ class Task(ABC):
     env_id: ClassVar[str]
     #: Planner settings that work for this task: horizon, samples, noise, temperature.
     defaults: ClassVar[dict[str, Any]] = {}
+    #: :class:`~mbplan.agents.PETSConfig` fields this task sets (a user's flags win).
+    pets_defaults: ClassVar[dict[str, Any]] = {}
+    #: :class:`~mbplan.agents.MBPOConfig` fields this task sets (a user's flags win).
+    mbpo_defaults: ClassVar[dict[str, Any]] = {}
+    #: :class:`~mbplan.agents.pilco.PILCOSpec` fields, for tasks PILCO can learn.
+    pilco_spec: ClassVar[dict[str, Any] | None] = None
+    #: Names of the observation's entries, for plots.
+    obs_labels: ClassVar[list[str] | None] = None
 
     def __init__(self, **env_kwargs: Any) -> None:
         self.env_kwargs = env_kwargs
@@ -49,6 +64,102 @@ class Task(ABC):
     def make_env(self, **kwargs: Any) -> gym.Env:
         """A fresh env with this task's settings (``kwargs`` override them)."""
         return gym.make(self.env_id, **{**self.env_kwargs, **kwargs})
+
+    @classmethod
+    def from_functions(
+        cls,
+        env: str | Callable[..., gym.Env],
+        cost: Callable[[Tensor, Tensor, Tensor], Tensor],
+        *,
+        env_id: str | None = None,
+        terminated: Callable[[Tensor], Tensor] | None = None,
+        dynamics: Callable[[Tensor, Tensor], Tensor] | None = None,
+        preprocess: Callable[[Tensor], Tensor] | None = None,
+        cost_to_go: Callable[[Tensor], Tensor] | None = None,
+        defaults: dict[str, Any] | None = None,
+        pets_defaults: dict[str, Any] | None = None,
+        mbpo_defaults: dict[str, Any] | None = None,
+        pilco_spec: dict[str, Any] | None = None,
+        obs_labels: list[str] | None = None,
+        **env_kwargs: Any,
+    ) -> Task:
+        """A task from plain functions, without writing a subclass.
+
+        Args:
+            env: a Gymnasium id, or a factory ``env(**kwargs) -> gym.Env`` (a
+                ``max_episode_steps`` keyword is applied with Gymnasium's ``TimeLimit``
+                when the factory does not take it).
+            cost: ``cost(state (B, nx), action (B, nu), next_state (B, nx)) -> (B,)``,
+                the negated reward.
+            env_id: the id the task is known by (the Gymnasium id by default; needed
+                for a factory).
+            terminated: ``terminated(next_state (B, nx)) -> (B,)`` bool; never by default.
+            dynamics: the true ``dynamics(state, action) -> next_state``, if known.
+            preprocess: model input features of observations (identity by default).
+            cost_to_go: a terminal cost ``V(x_H) (B,)``, if there is one.
+            defaults, pets_defaults, mbpo_defaults, pilco_spec, obs_labels: as the
+                class attributes of the same names.
+            **env_kwargs: settings of the env, passed to ``gymnasium.make`` or the factory.
+
+        Raises:
+            ValueError: a factory without ``env_id``, or a ``cost`` that is not callable.
+        """
+        if not callable(cost):
+            raise ValueError(f"cost must be a function (state, action, next_state) -> (B,), got {cost!r}")
+        if env_id is None:
+            if not isinstance(env, str):
+                raise ValueError("a task made from an env factory needs env_id=")
+            env_id = env
+        return FunctionTask(
+            env_id, env, cost, terminated=terminated, dynamics=dynamics, preprocess=preprocess,
+            cost_to_go=cost_to_go, defaults=defaults or {}, pets_defaults=pets_defaults or {},
+            mbpo_defaults=mbpo_defaults or {}, pilco_spec=pilco_spec, obs_labels=obs_labels, **env_kwargs,
+        )  # fmt: skip
+
+    def check(self, env: gym.Env) -> None:
+        """Check the task against its env before any data is collected.
+
+        The spaces must be 1-D boxes; :meth:`cost` must map a batch ``(B, nx)``,
+        ``(B, nu)``, ``(B, nx)`` to ``(B,)`` finite values, and :meth:`terminated` to
+        ``(B,)`` booleans (tried on the env's first observation and random actions).
+
+        Raises:
+            ValueError: naming the task and the problem.
+        """
+        name = f"task {self.env_id!r}"
+        act, obs_space = env.action_space, env.observation_space
+        if not isinstance(act, gym.spaces.Box) or len(act.shape) != 1:
+            raise ValueError(f"{name}: mbplan plans over continuous actions (a 1-D Box), the env has {act}")
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise ValueError(f"{name}: mbplan needs 1-D Box observations, the env has {obs_space}")
+        obs, _ = env.reset(seed=0)
+        b = 4
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(1, -1).repeat(b, 1)
+        low, high = (torch.as_tensor(v, dtype=torch.float32) for v in (act.low, act.high))
+        u = low + (high - low) * torch.rand(b, act.shape[0], generator=torch.Generator().manual_seed(0))
+        try:
+            c = self.cost(x, u, x)
+        except Exception as err:  # the user's function: say which failed and how
+            msg = f"{name}: cost(state, action, next_state) failed on a batch of {b}: {err}"
+            raise ValueError(msg) from None
+        if not isinstance(c, Tensor) or tuple(c.shape) != (b,):
+            got = str(tuple(c.shape)) if isinstance(c, Tensor) else type(c).__name__
+            raise ValueError(f"{name}: cost must return a ({b},) tensor for a batch of {b}, got {got}")
+        if not bool(torch.isfinite(c).all()):
+            raise ValueError(f"{name}: cost returned NaN or inf on the env's first observation")
+        try:
+            done = self.terminated(x)
+        except Exception as err:
+            raise ValueError(f"{name}: terminated(next_state) failed on a batch of {b}: {err}") from None
+        if not isinstance(done, Tensor) or tuple(done.shape) != (b,) or done.dtype != torch.bool:
+            got = f"{tuple(done.shape)} {done.dtype}" if isinstance(done, Tensor) else type(done).__name__
+            raise ValueError(f"{name}: terminated must return a ({b},) bool tensor, got {got}")
+
+    def with_env_kwargs(self, **env_kwargs: Any) -> Task:
+        """This task with more env settings (a copy; ``self`` is unchanged)."""
+        twin = copy.copy(self)
+        twin.env_kwargs = {**self.env_kwargs, **env_kwargs}
+        return twin
 
     @abstractmethod
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
@@ -91,6 +202,85 @@ class Task(ABC):
     def can_terminate(self) -> bool:
         """Whether :meth:`terminated` can ever be True."""
         return type(self).terminated is not Task.terminated
+
+
+class FunctionTask(Task):
+    """A task whose parts are plain functions (made by :meth:`Task.from_functions`)."""
+
+    def __init__(
+        self,
+        env_id: str,
+        env: str | Callable[..., gym.Env],
+        cost: Callable[[Tensor, Tensor, Tensor], Tensor],
+        *,
+        terminated: Callable[[Tensor], Tensor] | None,
+        dynamics: Callable[[Tensor, Tensor], Tensor] | None,
+        preprocess: Callable[[Tensor], Tensor] | None,
+        cost_to_go: Callable[[Tensor], Tensor] | None,
+        defaults: dict[str, Any],
+        pets_defaults: dict[str, Any],
+        mbpo_defaults: dict[str, Any],
+        pilco_spec: dict[str, Any] | None,
+        obs_labels: list[str] | None,
+        **env_kwargs: Any,
+    ) -> None:
+        super().__init__(**env_kwargs)
+        self.env_id = env_id  # type: ignore[misc]
+        self._env, self._cost, self._terminated = env, cost, terminated
+        self._dynamics, self._preprocess, self._cost_to_go = dynamics, preprocess, cost_to_go
+        self.defaults, self.pets_defaults, self.mbpo_defaults = defaults, pets_defaults, mbpo_defaults  # type: ignore[misc]
+        self.pilco_spec, self.obs_labels = pilco_spec, obs_labels  # type: ignore[misc]
+
+    def make_env(self, **kwargs: Any) -> gym.Env:
+        settings = {**self.env_kwargs, **kwargs}
+        if isinstance(self._env, str):
+            return gym.make(self._env, **settings)
+        steps = settings.pop("max_episode_steps", None)
+        params = inspect.signature(self._env).parameters
+        takes_steps = "max_episode_steps" in params or any(
+            p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()
+        )
+        if steps is not None and takes_steps:
+            settings["max_episode_steps"] = steps
+            steps = None
+        env = self._env(**settings)
+        if not isinstance(env, gym.Env):
+            got = type(env).__name__
+            raise ValueError(f"the env factory of task {self.env_id!r} returned {got}, not a gym.Env")
+        return gym.wrappers.TimeLimit(env, max_episode_steps=steps) if steps is not None else env
+
+    def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
+        return self._cost(state, action, next_state)
+
+    def terminated(self, next_state: Tensor) -> Tensor:
+        if self._terminated is None:
+            return super().terminated(next_state)
+        return self._terminated(next_state)
+
+    def dynamics(self, state: Tensor, action: Tensor) -> Tensor:
+        if self._dynamics is None:
+            return super().dynamics(state, action)
+        return self._dynamics(state, action)
+
+    def preprocess(self, state: Tensor) -> Tensor:
+        return state if self._preprocess is None else self._preprocess(state)
+
+    def cost_to_go(self, state: Tensor) -> Tensor:
+        if self._cost_to_go is None:
+            return super().cost_to_go(state)
+        return self._cost_to_go(state)
+
+    @property
+    def has_dynamics(self) -> bool:
+        return self._dynamics is not None
+
+    @property
+    def has_cost_to_go(self) -> bool:
+        return self._cost_to_go is not None
+
+    @property
+    def can_terminate(self) -> bool:
+        return self._terminated is not None
 
 
 class TorchTaskEnv(gym.Env[np.ndarray, np.ndarray]):

@@ -27,6 +27,7 @@ class Cart1DTask(Task):
     """
 
     env_id = "mbplan/Cart1D-v0"
+    obs_labels: ClassVar[list[str] | None] = ["x", "v"]
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=50, samples=500, noise_std=0.5, temperature=0.5, iterations=5, max_steps=50
     )

@@ -26,6 +26,16 @@ class CartPoleSwingUpTask(Task):
     """Swing the pole up from hanging down and balance it with the cart near 0."""
 
     env_id = "mbplan/CartPoleSwingUp-v0"
+    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3, patience=100, epochs=2000)
+    obs_labels: ClassVar[list[str] | None] = ["x", "x_dot", "theta", "theta_dot"]
+    #: PILCO's cart-pole: dt 0.1 s, 4 s, x_0 ~ N(0, 0.1^2 I) hanging down, |F| <= 10 N,
+    #: cost width 0.25 on the tip's distance from upright.
+    pilco_spec: ClassVar[dict[str, Any] | None] = dict(
+        angles=[2], policy_inputs=[0, 1, 3, 4, 5], dyn_inputs=[0, 1, 3, 4, 5], cost_inputs=[0, 4, 5],
+        cost_target=[0.0, 0.0, -1.0], cost_matrix=[[1.0, 0.5, 0.0], [0.0, 0.0, -0.5]], cost_width=0.25,
+        u_max=[10.0], horizon=40, init_mean=[0.0, 0.0, 0.0, 0.0], init_std=0.1, dt=0.1,
+        labels=["x (m)", "x_dot (m/s)", "theta (rad)", "theta_dot (rad/s)"],
+    )  # fmt: skip
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=25, samples=500, noise_std=5.0, temperature=0.1, iterations=5, max_steps=40
     )

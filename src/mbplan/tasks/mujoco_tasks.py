@@ -83,6 +83,15 @@ class HalfCheetahTask(MujocoTask):
     env_id = "HalfCheetah-v5"
     nq, nv, dt = 9, 9, 0.05
     CTRL_WEIGHT = 0.1
+    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
+    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
+        total_steps=400_000,
+        epoch_length=1000,
+        learning_starts=5000,
+        eval_every=1000,
+        target_entropy=-3.0,
+        rollout_schedule=(20, 100, 1, 1),
+    )
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=20, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
     )
@@ -116,6 +125,15 @@ class HopperTask(MujocoTask):
     env_id = "Hopper-v5"
     nq, nv, dt = 6, 6, 0.008
     CTRL_WEIGHT = 1e-3
+    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
+    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
+        total_steps=125_000,
+        epoch_length=1000,
+        learning_starts=5000,
+        eval_every=1000,
+        target_entropy=-1.0,
+        rollout_schedule=(20, 150, 1, 15),
+    )
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=30, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
     )
@@ -157,6 +175,19 @@ class InvertedPendulumTask(MujocoTask):
 
     env_id = "InvertedPendulum-v5"
     nq, nv, dt = 2, 2, 0.04
+    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
+    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
+        total_steps=5000,
+        epoch_length=250,
+        learning_starts=500,
+        eval_every=250,
+        rollout_schedule=(1, 15, 1, 1),
+        model_patience=25,
+        model_stop_on="nll",
+        model_min_improvement=0.0,
+        model_improvement="mean",
+        model_max_holdout=None,
+    )
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=15, samples=200, noise_std=1.0, temperature=0.1, iterations=3, max_steps=1000
     )
@@ -210,6 +241,7 @@ class ReacherTask(MujocoTask):
     nq, nv, dt = 4, 4, 0.02
     CTRL_WEIGHT = 1.0
     LINK1, LINK2 = 0.1, 0.11
+    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=15, samples=200, noise_std=0.5, temperature=0.05, iterations=3, max_steps=50
     )

@@ -8,6 +8,7 @@ Observation ``(cos th, sin th, th_dot)``, torque in ``[-2, 2]``. Gymnasium's ste
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import torch
@@ -20,6 +21,29 @@ class PendulumTask(Task):
     """Swing the pendulum up and hold it (Gymnasium ``Pendulum-v1``)."""
 
     env_id = "Pendulum-v1"
+    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
+    obs_labels: ClassVar[list[str] | None] = ["cos th", "sin th", "th_dot"]
+    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
+        total_steps=3000,
+        epoch_length=250,
+        learning_starts=250,
+        eval_every=250,
+        rollout_schedule=(1, 15, 5, 5),
+        model_train_freq=100,
+        model_patience=25,
+        model_stop_on="nll",
+        model_min_improvement=0.0,
+        model_improvement="mean",
+        model_max_holdout=None,
+        gradient_steps=30,
+    )
+    #: Gymnasium's pendulum started hanging down: |u| <= 2, 3 s at 0.05 s, cost width
+    #: 0.5 on the tip of the 1 m pole.
+    pilco_spec: ClassVar[dict[str, Any] | None] = dict(
+        angles=[0], policy_inputs=[1, 2, 3], dyn_inputs=[1, 2, 3], cost_inputs=[2, 3], cost_target=[0.0, 1.0],
+        cost_matrix=[[1.0, 0.0], [0.0, 1.0]], cost_width=0.5, u_max=[2.0], horizon=60,
+        init_mean=[math.pi, 0.0], init_std=0.1, dt=0.05, labels=["theta (rad)", "theta_dot (rad/s)"],
+    )  # fmt: skip
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=30, samples=1000, noise_std=1.0, temperature=1.0, iterations=5, max_steps=200
     )

@@ -25,6 +25,7 @@ class PointObstacleTask(Task):
     """Reach the goal at ``(1, 0)`` from ``(-1, 0)`` without touching the wall."""
 
     env_id = "mbplan/PointObstacle-v0"
+    obs_labels: ClassVar[list[str] | None] = ["px", "py", "vx", "vy"]
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=30, samples=500, noise_std=1.0, temperature=1.0, iterations=5, max_steps=60
     )

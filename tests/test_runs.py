@@ -38,3 +38,31 @@ def test_states_round_trip_as_data_and_checkpoints_of_earlier_versions_still_loa
     torch.save(state, tmp_path / "old.pt")
     old = load_state(tmp_path / "old.pt")
     assert np.array_equal(old["obs"], state["obs"]) and old["scalar"] == 2.5
+
+
+def test_trimming_progress_on_resume_is_atomic(tmp_path, monkeypatch):
+    # a kill while progress.csv is rewritten lost every row (found by benchmarks/fault_soak.py)
+    import os
+
+    import pytest
+
+    from mbplan.runs import RunDir
+
+    run = RunDir(tmp_path / "r")
+    for i in range(3):
+        run.append_progress({"episode": i, "ret": float(i)})
+    before = (tmp_path / "r" / "progress.csv").read_text()
+
+    def killed(*args):
+        raise KeyboardInterrupt("killed before the swap")
+
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        RunDir(tmp_path / "r").resume_progress(2)
+    assert (tmp_path / "r" / "progress.csv").read_text() == before
+    monkeypatch.undo()
+    again = RunDir(tmp_path / "r")
+    again.resume_progress(2)
+    again.append_progress({"episode": 2, "ret": 5.0})
+    rows = (tmp_path / "r" / "progress.csv").read_text().splitlines()
+    assert rows == ["episode,ret", "0,0.0", "1,1.0", "2,5.0"]

@@ -435,10 +435,12 @@ class RunDir:
         if not lines:
             return
         header, body = lines[0], lines[1 : rows + 1]
-        with out.open("w", newline="") as f:
+        tmp = out.with_suffix(".csv.tmp")  # a kill mid-rewrite must not leave a cut file
+        with tmp.open("w", newline="") as f:
             writer = csv.writer(f)
             writer.writerow(header)
             writer.writerows(body)
+        os.replace(tmp, out)
         self._progress_fields, self._rows = header, len(body)
 
     def append_progress(self, row: dict[str, Any], step: int | None = None) -> None:

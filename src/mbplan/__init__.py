@@ -8,7 +8,7 @@ from mbplan.buffer import ReplayBuffer
 from mbplan.mpc import MPC
 from mbplan.planners import CEM, ICEM, MPPI, Planner, RandomShooting, cem_refit, mppi_weights
 from mbplan.rollout import RolloutCost, TrajectorySampler, rollout_states
-from mbplan.tasks import make_task
+from mbplan.tasks import Task, make_task, register
 from mbplan.types import IterationStats, PlanningError, PlanResult
 
 __version__ = "0.1.0"
@@ -25,10 +25,12 @@ __all__ = [
     "RandomShooting",
     "ReplayBuffer",
     "RolloutCost",
+    "Task",
     "TrajectorySampler",
     "cem_refit",
     "make_task",
     "mppi_weights",
+    "register",
     "rollout_states",
     "models",
     "tasks",

@@ -12,6 +12,8 @@ its id once it is registered (:func:`register`, or an entry point in the
 
 from __future__ import annotations
 
+import os
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -106,6 +108,8 @@ def load_reference(ref: str) -> Task:
     import importlib
 
     module_name, _, attr = ref.partition(":")
+    if os.getcwd() not in sys.path:  # as `python -m` would: the user's module beside them
+        sys.path.append(os.getcwd())
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:

@@ -1,7 +1,8 @@
 """Soak test: one PETS run SIGKILLed at many seeded random moments, resumed after each.
 
 The run (``tests/fault_driver.py pets --long``: 200 short Pendulum episodes) is started,
-killed after a random delay, started again on the same folder, and so on until it has
+killed a random 0-2 s after its imports are done (while it resumes, refits, plans
+or writes a checkpoint), started again on the same folder, and so on until it has
 been killed ``--kills`` times; then it runs to the end. Its transitions, progress rows
 and summary are compared with an uninterrupted run of the same seed, and what was lost
 is printed (the target: nothing).
@@ -59,10 +60,11 @@ def main() -> None:
         rows_before = _rows(out)
         proc = _start("pets", out, "--long")
         starts += 1
-        # most of a start is imports (~2-3 s); delays reach past them into the episodes
-        delay, t0 = rng.uniform(2.0, 4.0), time.time()
+        assert proc.stdout is not None
+        proc.stdout.readline()  # "ready": imports done, the agent built; the kill lands in the run
+        delay, t0 = rng.uniform(0.0, 2.0), time.time()
         while proc.poll() is None and time.time() - t0 < delay:
-            time.sleep(0.01)
+            time.sleep(0.005)
         if proc.poll() is not None:
             if proc.returncode != 0:
                 raise SystemExit(f"a resumed run failed: {proc.communicate()[1].decode()[-2000:]}")
@@ -72,7 +74,7 @@ def main() -> None:
         proc.communicate()
         kills += 1
         rows_after = _rows(out)
-        in_run += int(rows_after > 0)
+        in_run += int(rows_after > rows_before)
         print(f"kill {kills}: after {delay:.2f} s, progress rows {rows_before} -> {rows_after}")
     _finish("pets", out, "--long")
     got, ref = _outcome(out), _outcome(args.out / "ref")
@@ -84,7 +86,7 @@ def main() -> None:
     prefix = k if equal_rows.all() else int(np.argmin(equal_rows))  # transitions that match in order
     result = dict(
         kills=kills,
-        kills_after_the_first_row=in_run,
+        kills_after_new_rows=in_run,
         starts=starts + 1,
         transitions=len(buf["obs"]),
         transitions_uninterrupted=n,

@@ -83,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.kill_in_commit:
         _kill_in_commit(args.kill_in_commit)
     agent = make_agent(args.agent, args.out, args.long)
+    print("ready", flush=True)  # imports done: a kill from now on lands inside the run
     agent.train(resume=(args.out / "run.json").exists())
     return 0
 

@@ -5,6 +5,7 @@ import io
 import json
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -252,3 +253,39 @@ def test_bfloat16_products_give_nearly_the_float32_gradients():
     assert any(
         float((g - h).abs().max()) > 0 for g, h in zip(out["exact"][0], out["low"][0], strict=True)
     )  # it rounded
+
+
+class _Opaque(gym.Env):
+    """An env whose state mbplan cannot read: obs = (t / 10, noise)."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._t = 0
+        return np.array([0.0, self.np_random.normal()], np.float32), {}
+
+    def step(self, action):
+        self._t += 1
+        obs = np.array([self._t / 10, self.np_random.normal()], np.float32)
+        return obs, -float(np.square(action).sum()), False, False, {}
+
+
+def test_resuming_on_an_env_whose_state_cannot_be_restored_never_makes_up_a_transition(tmp_path, capsys):
+    from mbplan import Task
+
+    task = Task.from_functions(_Opaque, lambda s, a, n: (a**2).sum(dim=1), env_id="tests/Opaque-v0")
+    cfg = dict(env=task.env_id, learning_starts=20, eval_every=40, eval_episodes=1, batch_size=8,
+               hidden=(8, 8), max_steps=30)  # fmt: skip
+    SAC(
+        SACConfig(total_steps=40, **cfg), tmp_path / "run", quiet=True, task=task
+    ).train()  # stops mid-episode
+    agent = SAC(SACConfig(total_steps=80, **cfg), tmp_path / "run", quiet=True, task=task)
+    agent.train(resume=True)
+    assert "cannot be restored" in capsys.readouterr().err
+    data = agent.buffer.get()
+    assert len(data.obs) == 80
+    # every stored transition is one the env made: t advances by one step within an episode
+    np.testing.assert_allclose(data.next_obs[:, 0], data.obs[:, 0] + 0.1, atol=1e-6)
+    assert data.obs[40, 0] == 0.0  # the resumed run started a new episode

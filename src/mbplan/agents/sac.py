@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -824,8 +825,17 @@ class SAC:
         if state["obs"] is not None:
             self.env.reset(seed=self.config.seed)  # then put the episode back where it was
             self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
-            _set_env_state(self.env, state["env_state"])
-            self._obs = state["obs"]
+            if state["env_state"] is not None:
+                _set_env_state(self.env, state["env_state"])
+                self._obs = state["obs"]
+            else:  # the env's state cannot be put back: never pair the saved obs with another state
+                self._obs, _ = self.env.reset()
+                self.episodes += 1
+                print(
+                    f"{self.config.env}: the env's state cannot be restored, so the episode interrupted at "
+                    f"step {self.steps} ends at the checkpoint and a new one starts",
+                    file=sys.stderr,
+                )
         return True
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:

@@ -72,11 +72,9 @@ def _assert_same(a: dict, b: dict) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("agent", ["pets", "sac", "mbpo", "pilco"])
 def test_sigkill_in_the_swap_and_at_random_moments_then_resume_ends_as_an_uninterrupted_run(agent, tmp_path):
-    t0 = time.time()
     ref = _start(agent, tmp_path / "ref")
     _, err = ref.communicate(timeout=600)
     assert ref.returncode == 0, err.decode()
-    length = time.time() - t0  # a whole run, imports included
     out = tmp_path / "killed"
     # a kill inside the second checkpoint's swap: checkpoint.old is then the newest whole one
     proc = _start(agent, out, "--kill-in-commit", "2")
@@ -88,9 +86,11 @@ def test_sigkill_in_the_swap_and_at_random_moments_then_resume_ends_as_an_uninte
     kills = 0
     for _ in range(8):
         proc = _start(agent, out)
-        delay, t0 = rng.uniform(0.4, 0.9) * length, time.time()
+        assert proc.stdout is not None
+        proc.stdout.readline()  # "ready": imports done, so the kill lands inside the run
+        delay, t0 = rng.uniform(0.05, 0.6), time.time()
         while proc.poll() is None and time.time() - t0 < delay:
-            time.sleep(0.01)
+            time.sleep(0.005)
         if proc.poll() is not None:  # it finished first
             break
         proc.kill()

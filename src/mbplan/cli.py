@@ -29,7 +29,7 @@ from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
 from mbplan.plotting import plot_episodes
 from mbplan.runs import RunDir, RunError
-from mbplan.tasks import MUJOCO_TASKS, TASKS, MujocoTask, make_task
+from mbplan.tasks import MUJOCO_TASKS, TASKS, MujocoTask, find_task, make_task
 from mbplan.training import IMPROVEMENT, STOP_ON
 
 
@@ -41,6 +41,13 @@ def _env_id(env: str) -> str:
         return make_task(env).env_id
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
+
+
+def _reward(env: str, choice: str) -> str:
+    """``--reward``: ``auto`` is the task's reward where mbplan has a task for ``env``, else learned."""
+    if choice != "auto":
+        return choice
+    return "task" if find_task(env) is not None else "learned"
 
 
 def _env_arg(text: str) -> tuple[str, Any]:
@@ -134,6 +141,13 @@ def _add_train_parser(sub: Any) -> None:
     pets.add_argument("--bfloat16", action="store_true", default=None, help="plan with a bfloat16 forward")
     pets.add_argument("--device", default="cpu")
     pets.add_argument("--tensorboard", action="store_true", default=None, help="also log to DIR/tensorboard")
+    pets.add_argument(
+        "--reward",
+        choices=("auto", "task", "learned"),
+        default="auto",
+        help="task: the task's torch reward and termination; learned: both learned from the env's "
+        "transitions beside the dynamics; auto (default): task where mbplan has one, else learned",
+    )
     pets.add_argument("--out", type=Path, default=Path("runs/pets"))
     pets.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     pets.add_argument("--quiet", action="store_true")
@@ -217,6 +231,13 @@ def _add_train_parser(sub: Any) -> None:
     mbpo.add_argument("--device", default="cpu")
     mbpo.add_argument("--compile", action="store_true", help="torch.compile the SAC update as one graph")
     mbpo.add_argument("--bfloat16", action="store_true", help="the SAC update's hidden products in bfloat16")
+    mbpo.add_argument(
+        "--reward",
+        choices=("auto", "task", "learned"),
+        default="auto",
+        help="task: the task's torch reward and termination; learned: both learned from the env's "
+        "transitions beside the dynamics; auto (default): task where mbplan has one, else learned",
+    )
     mbpo.add_argument("--out", type=Path, default=Path("runs/mbpo"))
     mbpo.add_argument("--resume", action="store_true")
     mbpo.add_argument("--quiet", action="store_true")
@@ -244,6 +265,7 @@ def run_train_pets(args: argparse.Namespace) -> dict[str, Any]:
             epochs=args.epochs,
             patience=args.patience,
             stop_on=args.stop_on,
+            reward=_reward(args.env, args.reward),
             planner=args.planner,
             propagation=args.propagation,
             max_steps=args.max_steps,
@@ -338,6 +360,7 @@ def run_train_mbpo(args: argparse.Namespace) -> dict[str, Any]:
             model_min_improvement=args.model_min_improvement,
             model_improvement=args.model_improvement,
             model_max_holdout=args.model_max_holdout,
+            reward=_reward(args.env, args.reward),
             rollout_batch_size=args.rollout_batch_size,
             rollout_schedule=args.rollout_schedule,
             retain_epochs=args.retain_epochs,

@@ -39,11 +39,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mbplan.agents.pets import REWARDS
 from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.models.learned_task import LearnedTask
 from mbplan.runs import read_file
-from mbplan.tasks import Task, make_task
+from mbplan.tasks import Task, find_task, make_task
 from mbplan.training import IMPROVEMENT
 
 #: The per-env defaults live on each task (``Task.mbpo_defaults``); why they are what
@@ -107,6 +109,10 @@ class MBPOConfig(SACConfig):
             best, each member's best weights restored) or ``"mean"`` (the members'
             mean score); see :class:`mbplan.training.TrainConfig`.
         model_max_holdout: the most holdout rows (the paper's code: 5 000).
+        reward: ``"task"`` (the task's torch reward and termination inside the model)
+            or ``"learned"`` (both learned from the real transitions at every refit, as
+            the paper's code learns the reward:
+            :class:`~mbplan.models.learned_task.LearnedTask`).
         holdout_ratio: share of the real data held out for early stopping and elites.
     """
 
@@ -128,6 +134,7 @@ class MBPOConfig(SACConfig):
     model_improvement: str = "member"
     model_max_holdout: int | None = 5000
     holdout_ratio: float = 0.2
+    reward: str = "task"
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> MBPOConfig:
@@ -136,11 +143,18 @@ class MBPOConfig(SACConfig):
         Args:
             env: a task, or the id (or ``module:attr``) of one.
         """
-        task = make_task(env)
-        values = {**task.mbpo_defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        task = find_task(env)
+        if task is None and overrides.get("reward") != "learned":
+            try:
+                make_task(env)  # the unknown id's error, naming the known ones
+            except ValueError as err:
+                raise ValueError(f"{err}; or learn its reward and termination: --reward learned") from None
+        env_id = task.env_id if task is not None else str(env)
+        defaults = task.mbpo_defaults if task is not None else {}
+        values = {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
         if "rollout_schedule" in values:
             values["rollout_schedule"] = tuple(int(v) for v in values["rollout_schedule"])
-        return cls(env=task.env_id, **values)
+        return cls(env=env_id, **values)
 
 
 def rollout_length(schedule: tuple[int, int, int, int], epoch: float) -> int:
@@ -174,6 +188,7 @@ class MBPO(SAC):
         "model_min_improvement": 0.0,
         "model_improvement": "mean",
         "model_max_holdout": None,
+        "reward": "task",
     }
 
     def __init__(
@@ -189,6 +204,11 @@ class MBPO(SAC):
             raise ValueError(f"model_improvement must be 'mean' or 'member': {config.model_improvement!r}")
         if config.learning_starts < 1:
             raise ValueError("MBPO needs learning_starts >= 1 real steps before its first model")
+        if config.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {config.reward!r}")
+        if config.reward == "learned":
+            base = find_task(config.env) if task is None else task
+            task = LearnedTask(config.env, base=base, seed=config.seed, device=config.device)
         task = make_task(config.env) if task is None else task  # unknown ids fail here, before any work
         task.check(task.make_env())  # and a bad task (a cost of the wrong shape, ...)
         super().__init__(config, out, quiet, task=task)
@@ -237,6 +257,8 @@ class MBPO(SAC):
             seed=cfg.seed + self.model_fits,
         )
         self.model_fits += 1
+        if isinstance(self.task, LearnedTask):
+            self.task.fit_buffer(self.buffer)
         self.holdout_mse = float(np.mean(metrics.member_holdout_mse))  # the restored members'
 
     @property
@@ -350,6 +372,7 @@ class MBPO(SAC):
             model_fits=self.model_fits,
             holdout_mse=self.holdout_mse,
             model_s=self.model_s,
+            **({"learned_task": self.task.state_dict()} if isinstance(self.task, LearnedTask) else {}),
         )
 
     def _read_extra(self, folder: Path, state: dict[str, Any]) -> Any:
@@ -363,6 +386,8 @@ class MBPO(SAC):
         self.model_fits = int(state["model_fits"])
         self.holdout_mse = float(state["holdout_mse"])
         self.model_s = float(state["model_s"])
+        if isinstance(self.task, LearnedTask):
+            self.task.load_state_dict(state["learned_task"])
 
     def _progress_extra(self) -> dict[str, Any]:
         return dict(
@@ -371,4 +396,5 @@ class MBPO(SAC):
             model_fits=self.model_fits,
             model_holdout_mse=self.holdout_mse,
             model_s=self.model_s,
+            **(dict(self.task.metrics) if isinstance(self.task, LearnedTask) else {}),
         )

@@ -34,6 +34,7 @@ import torch
 from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.models.learned_task import LearnedTask
 from mbplan.mpc import MPC
 from mbplan.planners import make_planner
 from mbplan.rollout import TrajectorySampler
@@ -47,7 +48,10 @@ from mbplan.runs import (
     read_file,
     save_state,
 )
-from mbplan.tasks import Task, make_task
+from mbplan.tasks import Task, find_task, make_task
+
+#: Where the reward and termination come from (:attr:`PETSConfig.reward`, MBPO's too).
+REWARDS = ("task", "learned")
 
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
@@ -91,6 +95,9 @@ class PETSConfig:
         device: ``"cpu"`` or ``"cuda"``.
         bfloat16: run the ensemble's planning forward in bfloat16.
         tensorboard: also log each episode's row to TensorBoard (``out/tensorboard``).
+        reward: ``"task"`` (the task's torch cost and termination) or ``"learned"``
+            (both learned from the env's transitions, refitted with the dynamics:
+            :class:`~mbplan.models.learned_task.LearnedTask`).
     """
 
     env: str
@@ -114,6 +121,7 @@ class PETSConfig:
     device: str = "cpu"
     bfloat16: bool = False
     tensorboard: bool = False
+    reward: str = "task"
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> PETSConfig:
@@ -122,9 +130,16 @@ class PETSConfig:
         Args:
             env: a task, or the id (or ``module:attr``) of one.
         """
-        task = make_task(env)
-        values = {**task.pets_defaults, **{k: v for k, v in overrides.items() if v is not None}}
-        return cls(env=task.env_id, **values)
+        task = find_task(env)
+        if task is None and overrides.get("reward") != "learned":
+            try:
+                make_task(env)  # the unknown id's error, naming the known ones
+            except ValueError as err:
+                raise ValueError(f"{err}; or learn its reward and termination: --reward learned") from None
+        env_id = task.env_id if task is not None else str(env)
+        defaults = task.pets_defaults if task is not None else {}
+        values = {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(env=env_id, **values)
 
 
 class _Interrupted(Exception):
@@ -141,7 +156,7 @@ class PETS:
     """
 
     #: Settings added after checkpoints were written, with the value their code had.
-    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll"}
+    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll", "reward": "task"}
     #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
     command = "train pets"
 
@@ -152,7 +167,13 @@ class PETS:
             raise ValueError(f"need episodes >= 1 and seed_episodes >= 0, got {config}")
         self.config = config
         self.quiet = quiet
-        self.task = make_task(config.env) if task is None else task
+        if config.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {config.reward!r}")
+        if config.reward == "learned":
+            base = find_task(config.env) if task is None else task
+            self.task: Task = LearnedTask(config.env, base=base, seed=config.seed, device=config.device)
+        else:
+            self.task = make_task(config.env) if task is None else task
         if self.task.env_id != config.env:
             raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
         self._env_kwargs: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
@@ -222,6 +243,8 @@ class PETS:
             "wall_s": self.wall_s,
             "config": dataclasses.asdict(self.config),
         }
+        if isinstance(self.task, LearnedTask):
+            state["learned_task"] = self.task.state_dict()
 
         def write(folder: Path) -> None:
             self.buffer.save(folder / "buffer.npz")
@@ -257,6 +280,8 @@ class PETS:
         self.returns = list(state["returns"])
         self.plan_ms = list(state["plan_ms"])
         self.wall_s = float(state["wall_s"])
+        if isinstance(self.task, LearnedTask):
+            self.task.load_state_dict(state["learned_task"])
         self._trim_progress()
         return True
 
@@ -282,6 +307,8 @@ class PETS:
                 seed=cfg.seed + episode,
             )
             holdout_nll = metrics.holdout_nll[metrics.best_epoch]
+            if isinstance(self.task, LearnedTask):
+                self.task.fit_buffer(self.buffer)
         obs, _ = self.env.reset(seed=self.config.seed + episode)
         self.mpc.reset()
         total, done = 0.0, False
@@ -329,7 +356,6 @@ class PETS:
                 self.returns.append(ret)
                 self.plan_ms.extend(ms)
                 self.episodes_done += 1
-                self.save_checkpoint()
                 row = dict(
                     episode=ep,
                     episode_return=ret,
@@ -337,8 +363,12 @@ class PETS:
                     holdout_nll=nll if nll is not None else math.nan,
                     plan_ms_median=float(np.median(ms)) if ms else math.nan,
                     wall_s=self.wall_s,
+                    **self._learned_row(),
                 )
+                # the row before the checkpoint that holds its episode: a kill between the two
+                # replays the episode and rewrites the row (after, the row would be lost)
                 self.run.append_progress(row, step=self.env_steps)
+                self.save_checkpoint()
                 if not self.quiet:
                     kind = "random" if ep < self.config.seed_episodes else "PETS"
                     nll_s = f"{nll:.3f}" if nll is not None else "-"
@@ -356,6 +386,10 @@ class PETS:
                 signal.signal(s, h)
         return self._finish()
 
+    def _learned_row(self) -> dict[str, float]:
+        """The learned reward's and termination's last holdout figures (none for a task's own)."""
+        return dict(self.task.metrics) if isinstance(self.task, LearnedTask) else {}
+
     def _finish(self) -> dict[str, Any]:
         from mbplan.plotting import plot_learning_curve
 
@@ -371,6 +405,7 @@ class PETS:
             env_steps=self.env_steps,
             plan_ms_median=float(np.median(self.plan_ms)) if self.plan_ms else None,
             wall_s=self.wall_s,
+            **self._learned_row(),
         )
         self.run.write_summary(summary)
         return summary

@@ -1,0 +1,226 @@
+"""A task whose reward and termination are learned from the env's own transitions.
+
+For a Gymnasium env with no torch reward (or to test a known one against its data),
+PETS's and MBPO's code learn the reward beside the dynamics, and the episode's end from
+the done flags. Here the reward is a regression ``r(s, a, s')`` (one deterministic
+network on ``[s, a, s']``, so a reward that depends on the next state, as the
+locomotion rewards do through velocities, is learnable) and termination a classifier
+``p(done | s')`` trained with the terminal class up-weighted (falls are rare); both are
+refitted on all real transitions whenever the dynamics are. The planners and MBPO's
+rollouts use them as they use a task's torch functions: ``cost = -r`` and
+``terminated = p > 0.5``.
+
+Until the first fit the reward is an untrained network and nothing terminates; once the
+data hold no termination the classifier is not trained and nothing terminates either.
+Each fit reports the reward's R² and the termination's accuracy and recall on a
+held-out tenth of the transitions (``progress.csv`` and ``summary.json``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from mbplan.models.ensemble import MLPModel
+from mbplan.tasks.base import Task
+
+
+class LearnedTask(Task):
+    """A task for ``env_id`` whose cost and termination are learned.
+
+    Args:
+        env_id: the Gymnasium id (or the id of ``base``).
+        base: a task whose env (and preprocessing, defaults) to use; its reward is not
+            used. ``None``: ``gymnasium.make(env_id)``.
+        hidden: width of both networks' hidden layers.
+        depth: hidden layers of the reward network.
+        seed: seeds both networks and their fits.
+        device: where the networks live.
+        **env_kwargs: the env's settings.
+    """
+
+    learned = True
+
+    def __init__(
+        self,
+        env_id: str,
+        base: Task | None = None,
+        hidden: int = 200,
+        depth: int = 3,
+        seed: int = 0,
+        device: str = "cpu",
+        **env_kwargs: Any,
+    ) -> None:
+        super().__init__(**env_kwargs)
+        self.env_id = env_id  # type: ignore[misc]
+        self.base = base
+        if base is not None:
+            self.defaults, self.pets_defaults, self.mbpo_defaults = (  # type: ignore[misc]
+                base.defaults,
+                base.pets_defaults,
+                base.mbpo_defaults,
+            )
+            self.obs_labels = base.obs_labels  # type: ignore[misc]
+        self.hidden, self.depth, self.seed, self.device = int(hidden), int(depth), int(seed), device
+        try:
+            env = self.make_env()
+        except gym.error.Error as err:
+            raise ValueError(
+                f"unknown env id {env_id!r}: mbplan has no task for it and Gymnasium cannot make it ({err})"
+            ) from None
+        space, act = env.observation_space, env.action_space
+        if not isinstance(space, gym.spaces.Box) or not isinstance(act, gym.spaces.Box):
+            raise ValueError(f"task {env_id!r}: learning a reward needs Box observations and actions")
+        self.obs_dim, self.act_dim = int(np.prod(space.shape)), int(np.prod(act.shape))
+        self.reward_model = MLPModel(
+            2 * self.obs_dim + self.act_dim, 1, hidden, depth, seed=seed, device=device
+        )
+        g = torch.Generator().manual_seed(seed + 1)
+        self.done_model = _classifier(self.obs_dim, hidden, g).to(device)
+        self.done_mean = torch.zeros(self.obs_dim, device=device)
+        self.done_std = torch.ones(self.obs_dim, device=device)
+        self.done_trained = False
+        self.fits = 0
+        self.metrics: dict[str, float] = dict(
+            reward_r2=math.nan, done_accuracy=math.nan, done_recall=math.nan
+        )
+
+    # ------------------------------------------------------------------ task
+    def make_env(self, **kwargs: Any) -> gym.Env:
+        if self.base is not None:
+            return self.base.make_env(**{**self.env_kwargs, **kwargs})
+        return gym.make(self.env_id, **{**self.env_kwargs, **kwargs})
+
+    def preprocess(self, state: Tensor) -> Tensor:
+        return state if self.base is None else self.base.preprocess(state)
+
+    def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
+        """``-r(s, a, s')`` ``(B,)`` from the learned reward."""
+        x = torch.cat([state, action.to(state.dtype), next_state.to(state.dtype)], dim=-1)
+        mean, _ = self.reward_model.predict(x.to(self.reward_model.x_mean.device))
+        return -mean[0, :, 0].to(state.device, state.dtype)
+
+    def terminated(self, next_state: Tensor) -> Tensor:
+        """``p(done | s') > 0.5`` ``(B,)``; all False before a termination was seen."""
+        if not self.done_trained:
+            return torch.zeros(next_state.shape[0], dtype=torch.bool, device=next_state.device)
+        with torch.no_grad():
+            z = (next_state.to(self.done_mean.device, torch.float32) - self.done_mean) / self.done_std
+            return (self.done_model(z)[:, 0] > 0).to(next_state.device)
+
+    @property
+    def can_terminate(self) -> bool:
+        return True  # known only from data; :meth:`terminated` says False until it is
+
+    # ------------------------------------------------------------------- fit
+    def fit(self, obs: Any, action: Any, next_obs: Any, reward: Any, terminated: Any) -> dict[str, float]:
+        """Refit both networks on real transitions ``(n, .)``; returns their holdout figures.
+
+        A tenth of the rows (seeded, new each fit) is held out for ``reward_r2``,
+        ``done_accuracy`` and ``done_recall`` (the share of held-out terminations caught).
+
+        Raises:
+            ValueError: NaN or inf in the transitions.
+        """
+        s, a, n = (torch.as_tensor(np.asarray(v), dtype=torch.float32) for v in (obs, action, next_obs))
+        r = torch.as_tensor(np.asarray(reward), dtype=torch.float32).reshape(-1, 1)
+        d = torch.as_tensor(np.asarray(terminated), dtype=torch.bool).reshape(-1)
+        a = a.reshape(len(s), -1)
+        if not all(bool(torch.isfinite(t).all()) for t in (s, a, n, r)):
+            raise ValueError(f"task {self.env_id!r}: NaN or inf in the transitions to learn the reward from")
+        g = torch.Generator().manual_seed(self.seed + 7 * self.fits)
+        self.fits += 1
+        rows = len(s)
+        perm = torch.randperm(rows, generator=g)
+        n_hold = max(1, rows // 10) if rows >= 20 else 0
+        hold, train = perm[:n_hold], perm[n_hold:]
+        x = torch.cat([s, a, n], dim=1)
+        self.reward_model.fit(
+            x[train], r[train], epochs=200, patience=10, stop_on="mse", seed=self.seed + self.fits
+        )
+        metrics = _no_metrics()
+        if n_hold:
+            pred, _ = self.reward_model.predict(x[hold])
+            resid = ((pred[0] - r[hold]) ** 2).sum()
+            total = ((r[hold] - r[hold].mean()) ** 2).sum()
+            metrics["reward_r2"] = float(1 - resid / total) if float(total) > 0 else math.nan
+        if bool(d[train].any()):
+            self._fit_done(n[train], d[train], g)
+            if n_hold:
+                with torch.no_grad():
+                    guess = self.terminated(n[hold]).cpu()
+                metrics["done_accuracy"] = float((guess == d[hold]).float().mean())
+                if bool(d[hold].any()):
+                    metrics["done_recall"] = float(guess[d[hold]].float().mean())
+        self.metrics = metrics
+        return metrics
+
+    def fit_buffer(self, buffer: Any) -> dict[str, float]:
+        """:meth:`fit` on every transition of a :class:`~mbplan.buffer.ReplayBuffer`."""
+        data = buffer.get()
+        return self.fit(data.obs, data.action, data.next_obs, data.reward, data.terminated)
+
+    def _fit_done(self, states: Tensor, done: Tensor, g: torch.Generator, epochs: int = 30) -> None:
+        dev = self.done_mean.device
+        self.done_mean = states.mean(dim=0).to(dev)
+        self.done_std = states.std(dim=0).clamp_min(1e-6).to(dev)
+        z = ((states.to(dev) - self.done_mean) / self.done_std).float()
+        y = done.float().to(dev).unsqueeze(1)
+        pos = float(y.sum())
+        weight = torch.tensor([(len(y) - pos) / max(pos, 1.0)], device=dev)  # the rare class weighs as much
+        loss_fn = nn.BCEWithLogitsLoss(pos_weight=weight)
+        opt = torch.optim.Adam(self.done_model.parameters(), lr=1e-3, weight_decay=1e-5)
+        batches = math.ceil(len(z) / 256)
+        for _ in range(max(epochs, math.ceil(3000 / batches))):  # at least 3 000 steps on small data
+            order = torch.randperm(len(z), generator=g).to(dev)
+            for lo in range(0, len(z), 256):
+                idx = order[lo : lo + 256]
+                opt.zero_grad(set_to_none=True)
+                loss_fn(self.done_model(z[idx]), y[idx]).backward()
+                opt.step()
+        self.done_trained = True
+
+    # ----------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Both networks, the classifier's normaliser and the fit counter (plain data)."""
+        return dict(
+            reward=self.reward_model.checkpoint(),
+            done=copy.deepcopy(self.done_model.state_dict()),
+            done_mean=self.done_mean.clone(),
+            done_std=self.done_std.clone(),
+            done_trained=self.done_trained,
+            fits=self.fits,
+            metrics=dict(self.metrics),
+        )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        self.reward_model.restore(state["reward"])
+        self.done_model.load_state_dict(state["done"])
+        self.done_mean, self.done_std = state["done_mean"], state["done_std"]
+        self.done_trained, self.fits = bool(state["done_trained"]), int(state["fits"])
+        self.metrics = dict(state["metrics"])
+
+
+def _no_metrics() -> dict[str, float]:
+    return dict(reward_r2=math.nan, done_accuracy=math.nan, done_recall=math.nan)
+
+
+def _classifier(obs_dim: int, hidden: int, g: torch.Generator) -> nn.Module:
+    """A 2-layer SiLU MLP giving the logit of ``done`` ``(B, 1)``, initialised from ``g``."""
+    net = nn.Sequential(
+        nn.Linear(obs_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 1)
+    )
+    with torch.no_grad():
+        for layer in net:
+            if isinstance(layer, nn.Linear):
+                bound = 1.0 / math.sqrt(layer.in_features)
+                layer.weight.copy_(torch.rand(layer.weight.shape, generator=g) * 2 * bound - bound)
+                layer.bias.zero_()
+    return net

@@ -1,0 +1,113 @@
+"""Learned reward and termination: accurate on held-out data, used by PETS and MBPO, resumable."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mbplan.agents import MBPO, PETS, MBPOConfig, PETSConfig
+from mbplan.cli import main
+from mbplan.models.learned_task import LearnedTask
+from mbplan.tasks import make_task
+
+
+def _random_transitions(task, n, seed=0):
+    env = task.make_env()
+    rng = np.random.default_rng(seed)
+    rows = {k: [] for k in ("obs", "act", "next", "rew", "term")}
+    obs, _ = env.reset(seed=seed)
+    for _ in range(n):
+        a = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+        nxt, r, term, trunc, _ = env.step(a)
+        for k, v in zip(rows, (obs, a, nxt, r, term), strict=True):
+            rows[k].append(v)
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset()
+    return [np.asarray(v) for v in rows.values()]
+
+
+def test_the_learned_reward_matches_a_known_one_on_held_out_transitions():
+    task = LearnedTask("Pendulum-v1", base=make_task("Pendulum-v1"), hidden=64, depth=2, seed=0)
+    s, a, n, r, d = _random_transitions(task, 1500)
+    assert not bool(task.terminated(torch.as_tensor(n[:5])).any())  # nothing ends before a fit
+    metrics = task.fit(s[:1200], a[:1200], n[:1200], r[:1200], d[:1200])
+    assert metrics["reward_r2"] > 0.98
+    # and on transitions it never saw, against Pendulum's own torch reward
+    known = make_task("Pendulum-v1")
+    x, u, nx = (torch.as_tensor(v[1200:]) for v in (s, a, n))
+    err = (task.cost(x, u, nx) - known.cost(x, u, nx)).abs().mean()
+    spread = known.cost(x, u, nx).std()
+    assert float(err) < 0.1 * float(spread)
+    with pytest.raises(ValueError, match="NaN or inf in the transitions"):
+        task.fit(s[:50] * np.nan, a[:50], n[:50], r[:50], d[:50])
+
+
+def test_the_learned_termination_catches_the_falls_it_has_not_seen():
+    task = LearnedTask("InvertedPendulum-v5", base=make_task("InvertedPendulum-v5"), hidden=64, depth=2)
+    s, a, n, r, d = _random_transitions(task, 2000)
+    assert 50 < d.sum() < 1000
+    task.fit(s[:1600], a[:1600], n[:1600], r[:1600], d[:1600])
+    guess = task.terminated(torch.as_tensor(n[1600:])).numpy()
+    assert (guess == d[1600:]).mean() > 0.97
+    assert guess[d[1600:]].mean() > 0.9  # the falls are the rare class: most are caught
+    # a fresh copy restored from the state predicts the same
+    twin = LearnedTask(
+        "InvertedPendulum-v5", base=make_task("InvertedPendulum-v5"), hidden=64, depth=2, seed=5
+    )
+    twin.load_state_dict(task.state_dict())
+    x, u, nx = (torch.as_tensor(v[:100]) for v in (s, a, n))
+    assert torch.equal(twin.cost(x, u, nx), task.cost(x, u, nx))
+    assert torch.equal(twin.terminated(nx), task.terminated(nx))
+
+
+TINY = dict(population=40, iterations=2, particles=4, horizon=5, ensemble_size=2, hidden=16, depth=1,
+            epochs=5, max_steps=20, reward="learned")  # fmt: skip
+
+
+def test_pets_with_a_learned_reward_reports_it_and_resumes_exactly(tmp_path):
+    straight = PETS(PETSConfig.for_env("Pendulum-v1", episodes=3, **TINY), tmp_path / "a", quiet=True).train()
+    assert "reward_r2" in straight and np.isfinite(straight["reward_r2"])
+    rows = (tmp_path / "a" / "progress.csv").read_text().splitlines()
+    assert rows[0].endswith("reward_r2,done_accuracy,done_recall") and len(rows) == 4
+    PETS(PETSConfig.for_env("Pendulum-v1", episodes=2, **TINY), tmp_path / "b", quiet=True).train()
+    resumed = PETS(PETSConfig.for_env("Pendulum-v1", episodes=3, **TINY), tmp_path / "b", quiet=True)
+    out = resumed.train(resume=True)
+    assert out["episode_returns"] == straight["episode_returns"]  # the reward network came back too
+    with pytest.raises(ValueError, match=r"differ from the checkpoint's: \['reward'\]"):
+        PETS(PETSConfig.for_env("Pendulum-v1", episodes=4, **{**TINY, "reward": "task"}), tmp_path / "b",
+             quiet=True).train(resume=True)  # fmt: skip
+
+
+def test_mbpo_rolls_out_with_the_learned_reward_and_termination(tmp_path):
+    cfg = MBPOConfig.for_env("InvertedPendulum-v5", total_steps=300, learning_starts=200, eval_every=300,
+                             eval_episodes=1, batch_size=32, hidden=(32, 32), model_train_freq=100,
+                             epoch_length=100, rollout_batch_size=300, gradient_steps=2, ensemble_size=3,
+                             num_elites=2, model_hidden=32, model_depth=2, model_epochs=10,
+                             rollout_schedule=(1, 15, 2, 2), reward="learned")  # fmt: skip
+    agent = MBPO(cfg, tmp_path / "run", quiet=True)
+    assert isinstance(agent.task, LearnedTask)
+    summary = agent.train()
+    assert np.isfinite(summary["reward_r2"]) and summary["done_accuracy"] > 0.9
+    added = agent._rollout()  # one more rollout with the final models; its rows are the newest
+    data = agent.model_buffer.get(np.arange(len(agent.model_buffer) - added, len(agent.model_buffer)))
+    x, u, nx = (torch.as_tensor(v) for v in (data.obs, data.action, data.next_obs))
+    np.testing.assert_allclose(
+        data.reward, -agent.task.cost(x, agent.scale_t(u), nx).numpy(), rtol=1e-4, atol=1e-5
+    )
+    np.testing.assert_array_equal(data.terminated, agent.task.terminated(nx).numpy())
+    assert data.terminated.any()  # the learned classifier ends branches inside the model
+
+
+def test_the_cli_learns_the_reward_of_an_env_mbplan_has_no_task_for(tmp_path):
+    args = ["train", "pets", "--env", "MountainCarContinuous-v0", "--episodes", "2", "--population", "20",
+            "--iterations", "1", "--horizon", "3", "--particles", "2", "--ensemble-size", "2",
+            "--hidden", "16", "--depth", "1", "--epochs", "3", "--max-steps", "20", "--quiet"]  # fmt: skip
+    main([*args, "--out", str(tmp_path / "auto")])
+    assert json.loads((tmp_path / "auto" / "config.json").read_text())["reward"] == "learned"
+    assert "reward_r2" in json.loads((tmp_path / "auto" / "summary.json").read_text())
+    with pytest.raises(SystemExit, match="unknown env id 'MountainCarContinuous-v0'.*--reward learned"):
+        main([*args, "--out", str(tmp_path / "task"), "--reward", "task"])

@@ -45,7 +45,7 @@ from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.models.learned_task import LearnedTask
 from mbplan.runs import read_file
-from mbplan.tasks import Task, find_task, make_task
+from mbplan.tasks import Task, agent_settings, find_task, make_task
 from mbplan.training import IMPROVEMENT
 
 #: The per-env defaults live on each task (``Task.mbpo_defaults``); why they are what
@@ -143,15 +143,7 @@ class MBPOConfig(SACConfig):
         Args:
             env: a task, or the id (or ``module:attr``) of one.
         """
-        task = find_task(env)
-        if task is None and overrides.get("reward") != "learned":
-            try:
-                make_task(env)  # the unknown id's error, naming the known ones
-            except ValueError as err:
-                raise ValueError(f"{err}; or learn its reward and termination: --reward learned") from None
-        env_id = task.env_id if task is not None else str(env)
-        defaults = task.mbpo_defaults if task is not None else {}
-        values = {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        env_id, values = agent_settings(env, "mbpo_defaults", overrides)
         if "rollout_schedule" in values:
             values["rollout_schedule"] = tuple(int(v) for v in values["rollout_schedule"])
         return cls(env=env_id, **values)

@@ -48,7 +48,7 @@ from mbplan.runs import (
     read_file,
     save_state,
 )
-from mbplan.tasks import Task, find_task, make_task
+from mbplan.tasks import Task, agent_settings, find_task, make_task
 
 #: Where the reward and termination come from (:attr:`PETSConfig.reward`, MBPO's too).
 REWARDS = ("task", "learned")
@@ -130,15 +130,7 @@ class PETSConfig:
         Args:
             env: a task, or the id (or ``module:attr``) of one.
         """
-        task = find_task(env)
-        if task is None and overrides.get("reward") != "learned":
-            try:
-                make_task(env)  # the unknown id's error, naming the known ones
-            except ValueError as err:
-                raise ValueError(f"{err}; or learn its reward and termination: --reward learned") from None
-        env_id = task.env_id if task is not None else str(env)
-        defaults = task.pets_defaults if task is not None else {}
-        values = {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        env_id, values = agent_settings(env, "pets_defaults", overrides)
         return cls(env=env_id, **values)
 
 

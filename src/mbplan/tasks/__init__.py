@@ -148,6 +148,27 @@ def find_task(env: str | Task) -> Task | None:
     return None
 
 
+def agent_settings(env: str | Task, profile: str, overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """The task id of ``env`` and an agent's settings: the task's ``profile`` (e.g.
+    ``"pets_defaults"``), then the ``overrides`` that are not ``None``.
+
+    An env mbplan has no task for has no defaults, and is allowed only with
+    ``reward="learned"`` among the overrides.
+
+    Raises:
+        ValueError: an unknown id without a learned reward (the message says both ways out).
+    """
+    task = find_task(env)
+    if task is None and overrides.get("reward") != "learned":
+        try:
+            make_task(env)  # the unknown id's error, naming the known ones
+        except ValueError as err:
+            raise ValueError(f"{err}; or learn its reward and termination: --reward learned") from None
+    env_id = task.env_id if task is not None else str(env)
+    defaults = getattr(task, profile) if task is not None else {}
+    return env_id, {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
+
+
 def make_task(env: str | Task, **env_kwargs: Any) -> Task:
     """The task for a Gymnasium id (or a ``module:attr`` reference, or a task itself),
     with env settings shared by env and cost.
@@ -193,6 +214,7 @@ __all__ = [
     "Task",
     "TorchTaskEnv",
     "ENTRY_POINT_GROUP",
+    "agent_settings",
     "find_task",
     "FunctionTask",
     "load_reference",

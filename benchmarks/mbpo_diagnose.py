@@ -1,5 +1,8 @@
 """What an MBPO checkpoint's parts are doing: the value, the model, the policy, the data.
 
+A model-free SAC run's checkpoint gives the value and the policy figures alone, as a
+control at the same env steps.
+
 For issue 27 (why a Hopper curve falls back after reaching ~1 000), measured, not
 guessed, on fresh evaluation episodes that no part was trained on:
 
@@ -30,22 +33,25 @@ from typing import Any
 import numpy as np
 import torch
 
-from mbplan.agents import MBPO, MBPOConfig
+from mbplan.agents import MBPO, SAC, MBPOConfig, SACConfig
 from mbplan.runs import load_state
 
 
-def _agent(checkpoint: Path) -> MBPO:
+def _agent(checkpoint: Path) -> SAC:
+    """The MBPO (or, for a model-free run's checkpoint, SAC) agent the checkpoint holds."""
     state = load_state(checkpoint / "state.pt")
     cfg = dict(state["config"])
     for key, value in cfg.items():
         if isinstance(value, list):
             cfg[key] = tuple(value)
-    agent = MBPO(MBPOConfig(**cfg), Path(tempfile.mkdtemp()) / "diag", quiet=True)
+    out = Path(tempfile.mkdtemp()) / "diag"
+    mbpo = "rollout_schedule" in cfg
+    agent = MBPO(MBPOConfig(**cfg), out, quiet=True) if mbpo else SAC(SACConfig(**cfg), out, quiet=True)
     agent._load_from(checkpoint)
     return agent
 
 
-def _episodes(agent: MBPO, n: int, seed: int) -> list[dict[str, np.ndarray]]:
+def _episodes(agent: SAC, n: int, seed: int) -> list[dict[str, np.ndarray]]:
     out = []
     for i in range(n):
         obs, _ = agent.eval_env.reset(seed=seed + i)
@@ -91,11 +97,35 @@ def diagnose(checkpoint: Path, episodes: int = 5, seed: int = 20_000) -> dict[st
             q_rel.append((q[use] - g[use]) / np.maximum(1.0, np.abs(g[use])))
             g_all.append(g[use])
         ent_all.append(-logp.numpy())
+    returns = [float(ep["rew"].sum()) for ep in eps]
+    gap = np.concatenate(q_gap) if q_gap else np.array([np.nan])
+    gap_soft = np.concatenate(q_gap_soft) if q_gap_soft else np.array([np.nan])
+    q_start = []
+    for ep in eps:
+        q1, q2 = learner.critic(torch.as_tensor(ep["obs"][:1]), torch.as_tensor(ep["act"][:1]))
+        q_start.append(float(torch.minimum(q1, q2)[0]))
+    value = dict(
+        env_steps=agent.steps,
+        eval_returns=returns,
+        eval_lengths=[len(ep["rew"]) for ep in eps],
+        alpha=alpha,
+        policy_entropy=float(np.concatenate(ent_all).mean()),
+        target_entropy=learner.target_entropy,
+        q_minus_mc_mean=float(gap.mean()),
+        q_minus_mc_soft_mean=float(gap_soft.mean()),
+        q_minus_mc_relative_median=float(np.median(np.concatenate(q_rel))) if q_rel else float("nan"),
+        mc_return_mean=float(np.concatenate(g_all).mean()) if g_all else float("nan"),
+        q_at_start=q_start,
+        mc_at_start=[float(sum(gamma**t * float(x) for t, x in enumerate(ep["rew"]))) for ep in eps],
+    )
+    if not isinstance(agent, MBPO):  # a model-free run: the value and the policy only
+        return value
     model = agent.model
     elites = agent.ensemble.elites
     y_std = agent.ensemble.y_std
     k_err: dict[int, list[float]] = {1: [], 5: [], 10: [], 15: []}
-    rew_err, rew_task_real = [], []
+    rew_err: list[np.ndarray] = []
+    rew_task_real: list[np.ndarray] = []
     for ep in eps:
         s, a, nxt, r = (torch.as_tensor(ep[k]) for k in ("obs", "act", "next", "rew"))
         mean, _ = model.predict(s, agent.scale_t(a))
@@ -112,35 +142,8 @@ def diagnose(checkpoint: Path, episodes: int = 5, seed: int = 20_000) -> dict[st
             err = (((x - nxt[k - 1 : k - 1 + len(x)]) / y_std) ** 2).mean(dim=1)
             k_err[k].append(float(err.mean()))
     data = agent.model_buffer.get() if len(agent.model_buffer) else None
-    returns = [float(ep["rew"].sum()) for ep in eps]
-    lengths = [len(ep["rew"]) for ep in eps]
-    gap = np.concatenate(q_gap) if q_gap else np.array([np.nan])
-    gap_soft = np.concatenate(q_gap_soft) if q_gap_soft else np.array([np.nan])
     return dict(
-        env_steps=agent.steps,
-        eval_returns=returns,
-        eval_lengths=lengths,
-        alpha=alpha,
-        policy_entropy=float(np.concatenate(ent_all).mean()),
-        target_entropy=learner.target_entropy,
-        q_minus_mc_mean=float(gap.mean()),
-        q_minus_mc_soft_mean=float(gap_soft.mean()),
-        q_minus_mc_relative_median=float(np.median(np.concatenate(q_rel))) if q_rel else float("nan"),
-        mc_return_mean=float(np.concatenate(g_all).mean()) if g_all else float("nan"),
-        q_at_start=[
-            float(
-                np.minimum(
-                    *[
-                        t.numpy()
-                        for t in learner.critic(
-                            torch.as_tensor(ep["obs"][:1]), torch.as_tensor(ep["act"][:1])
-                        )
-                    ]
-                )[0]
-            )
-            for ep in eps
-        ],  # fmt: skip
-        mc_at_start=[float(sum(gamma**t * float(x) for t, x in enumerate(ep["rew"]))) for ep in eps],
+        **value,
         model_open_loop_mse={str(k): float(np.mean(v)) if v else float("nan") for k, v in k_err.items()},
         reward_abs_error_predicted=float(np.concatenate(rew_err).mean()),
         reward_abs_error_task_on_real=float(np.concatenate(rew_task_real).mean()),

@@ -39,13 +39,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mbplan.agents.pets import REWARDS
 from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
-from mbplan.models.learned_task import LearnedTask
+from mbplan.models.learned_task import LearnedTask, task_for
 from mbplan.runs import read_file
-from mbplan.tasks import Task, agent_settings, find_task, make_task
+from mbplan.tasks import Task, agent_settings
 from mbplan.training import IMPROVEMENT
 
 #: The per-env defaults live on each task (``Task.mbpo_defaults``); why they are what
@@ -196,12 +195,8 @@ class MBPO(SAC):
             raise ValueError(f"model_improvement must be 'mean' or 'member': {config.model_improvement!r}")
         if config.learning_starts < 1:
             raise ValueError("MBPO needs learning_starts >= 1 real steps before its first model")
-        if config.reward not in REWARDS:
-            raise ValueError(f"reward must be one of {REWARDS}, got {config.reward!r}")
-        if config.reward == "learned":
-            base = find_task(config.env) if task is None else task
-            task = LearnedTask(config.env, base=base, seed=config.seed, device=config.device)
-        task = make_task(config.env) if task is None else task  # unknown ids fail here, before any work
+        # unknown ids fail here, before any work
+        task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
         task.check(task.make_env())  # and a bad task (a cost of the wrong shape, ...)
         super().__init__(config, out, quiet, task=task)
         self.task: Task = task

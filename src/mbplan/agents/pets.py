@@ -34,7 +34,7 @@ import torch
 from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
-from mbplan.models.learned_task import LearnedTask
+from mbplan.models.learned_task import LearnedTask, task_for
 from mbplan.mpc import MPC
 from mbplan.planners import make_planner
 from mbplan.rollout import TrajectorySampler
@@ -48,7 +48,7 @@ from mbplan.runs import (
     read_file,
     save_state,
 )
-from mbplan.tasks import Task, agent_settings, find_task, make_task
+from mbplan.tasks import Task, agent_settings
 
 #: Where the reward and termination come from (:attr:`PETSConfig.reward`, MBPO's too).
 REWARDS = ("task", "learned")
@@ -159,15 +159,7 @@ class PETS:
             raise ValueError(f"need episodes >= 1 and seed_episodes >= 0, got {config}")
         self.config = config
         self.quiet = quiet
-        if config.reward not in REWARDS:
-            raise ValueError(f"reward must be one of {REWARDS}, got {config.reward!r}")
-        if config.reward == "learned":
-            base = find_task(config.env) if task is None else task
-            self.task: Task = LearnedTask(config.env, base=base, seed=config.seed, device=config.device)
-        else:
-            self.task = make_task(config.env) if task is None else task
-        if self.task.env_id != config.env:
-            raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
+        self.task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
         self._env_kwargs: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
         self.env = self.task.make_env(**self._env_kwargs)
         self.task.check(self.task.make_env(**self._env_kwargs))  # a bad task fails here, before any data

@@ -28,7 +28,30 @@ import torch
 from torch import Tensor, nn
 
 from mbplan.models.ensemble import MLPModel
+from mbplan.tasks import find_task, make_task
 from mbplan.tasks.base import Task
+
+#: Where an agent's reward and termination come from (``PETSConfig.reward``, MBPO's too).
+REWARDS = ("task", "learned")
+
+
+def task_for(
+    env_id: str, reward: str, task: Task | None = None, *, seed: int = 0, device: str = "cpu"
+) -> Task:
+    """The task an agent runs on: ``task``, or the one registered for ``env_id``; with
+    ``reward="learned"`` a :class:`LearnedTask` over it (or over the bare Gymnasium env).
+
+    Raises:
+        ValueError: an unknown ``reward``, an id mbplan has no task for (with the task's
+            reward), or a ``task`` whose id is not ``env_id``.
+    """
+    if reward not in REWARDS:
+        raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
+    if task is not None and task.env_id != env_id:
+        raise ValueError(f"config.env is {env_id!r} but the task is {task.env_id!r}")
+    if reward == "learned":
+        return LearnedTask(env_id, base=find_task(env_id) if task is None else task, seed=seed, device=device)
+    return make_task(env_id) if task is None else task
 
 
 class LearnedTask(Task):

@@ -103,7 +103,7 @@ def plan_step_speed(reps: int = 5) -> None:
             5 + 1, 4, 5, 200, 3, seed=0, inference_dtype=torch.bfloat16 if bf16 else None
         )
         model = DynamicsModel(ens, 4, 1, preprocess=task.preprocess)
-        mpc = mbplan.MPC(model, task.cost, planner, 15, num_particles=20)
+        mpc = mbplan.MPC.for_model(model, task.cost, planner, 15, num_particles=20)
         mpc.act(x)
         times = []
         for _ in range(reps):

@@ -67,7 +67,7 @@ def make_ours(kind: str, n: int, h: int, device: str, compiled: bool, seed: int 
         )
     else:
         planner = CEM([-2.0], [2.0], n, iterations=1, seed=seed, device=device)
-    return MPC(TASK.dynamics, TASK.cost, planner, h, compile=compiled)
+    return MPC.for_model(TASK.dynamics, TASK.cost, planner, h, compile=compiled)
 
 
 def contenders(n: int, h: int, device: str, with_cem: bool = True) -> dict[str, Callable[[], Any]]:

@@ -83,7 +83,7 @@ def mpc_episode(env_id: str, budget: dict[str, int], steps: int, seed: int) -> d
         seed=seed,
         keep_nominal=True,
     )
-    mpc = MPC(
+    mpc = MPC.for_model(
         sim,
         task.physics_cost,
         planner,

@@ -52,7 +52,7 @@ def test_open_loop_and_terminal_cost_flags(tmp_path):
     [
         (["plan", "--env", "Nope-v0"], "unknown env id 'Nope-v0'"),
         (["plan", "--env", "Pendulum-v1", "--terminal-cost"], "no cost-to-go"),
-        (["plan", "--env", "Pendulum-v1", "--device", "tpu"], "unknown --device"),
+        (["plan", "--env", "Pendulum-v1", "--device", "tpu"], "device must be cpu, cuda or cuda:N"),
     ],
 )
 def test_bad_input_gets_a_clear_error(argv, message, tmp_path):

@@ -35,7 +35,7 @@ PETS_TINY = ["--population", "40", "--iterations", "2", "--particles", "4", "--h
 def test_mpc_from_python_reaches_the_users_target():
     env = TASK.make_env()
     planner = mbplan.CEM.from_space(env.action_space, num_samples=200, iterations=3, seed=0)
-    mpc = mbplan.MPC(TASK.dynamics, TASK.cost, planner, horizon=15)
+    mpc = mbplan.MPC.for_model(TASK.dynamics, TASK.cost, planner, horizon=15)
     obs, _ = env.reset(seed=0)
     done, steps = False, 0
     while not done:

@@ -35,7 +35,7 @@ def test_rollout_cost_sums_steps_terminal_and_honours_termination():
 
 def test_act_returns_first_action_and_shifts_the_plan():
     planner = CEM([-1.0], [1.0], num_samples=100, iterations=3, seed=0)
-    mpc = MPC(integrator, distance_cost, planner, horizon=5)
+    mpc = MPC.for_model(integrator, distance_cost, planner, horizon=5)
     a = mpc.act(np.array([3.0], dtype=np.float32))
     assert isinstance(a, np.ndarray) and a.shape == (1,)
     first_plan = mpc.last_result.actions
@@ -56,7 +56,7 @@ def test_warm_start_is_the_shifted_plan():
             seen.append(None if warm_start is None else warm_start.clone())
             return super().plan(objective, warm_start, **kw)
 
-    mpc = MPC(integrator, distance_cost, Spy([-1.0], [1.0], 50, seed=0), horizon=4, pad="center")
+    mpc = MPC.for_model(integrator, distance_cost, Spy([-1.0], [1.0], 50, seed=0), horizon=4, pad="center")
     mpc.act(np.array([2.0]))
     plan0 = mpc.last_result.actions
     mpc.act(np.array([1.0]))
@@ -72,12 +72,12 @@ def test_replan_every_and_open_loop():
     planner = MPPI([-1.0], [1.0], num_samples=64, seed=0)
     original = planner.plan
     planner.plan = lambda *a, **k: calls.append(1) or original(*a, **k)
-    mpc = MPC(integrator, distance_cost, planner, horizon=6, replan_every=3)
+    mpc = MPC.for_model(integrator, distance_cost, planner, horizon=6, replan_every=3)
     for _ in range(7):
         mpc.act(np.array([1.0]))
     assert len(calls) == 3  # steps 0, 3, 6
     calls.clear()
-    mpc = MPC(integrator, distance_cost, planner, horizon=3, open_loop=True)
+    mpc = MPC.for_model(integrator, distance_cost, planner, horizon=3, open_loop=True)
     actions = [mpc.act(np.array([1.0]))[0] for _ in range(5)]
     assert len(calls) == 1
     plan = mpc.last_result.actions[:, 0].numpy()
@@ -88,11 +88,11 @@ def test_replan_every_and_open_loop():
 def test_bad_arguments_are_named():
     p = CEM([-1.0], [1.0])
     with pytest.raises(ValueError, match="horizon"):
-        MPC(integrator, distance_cost, p, horizon=0)
+        MPC.for_model(integrator, distance_cost, p, horizon=0)
     with pytest.raises(ValueError, match="replan_every"):
-        MPC(integrator, distance_cost, p, horizon=3, replan_every=0)
+        MPC.for_model(integrator, distance_cost, p, horizon=3, replan_every=0)
     with pytest.raises(ValueError, match="state holds NaN"):
-        MPC(integrator, distance_cost, p, horizon=3).act(np.array([np.nan]))
+        MPC.for_model(integrator, distance_cost, p, horizon=3).act(np.array([np.nan]))
 
 
 def test_compiled_rollout_matches_eager():
@@ -102,3 +102,36 @@ def test_compiled_rollout_matches_eager():
     eager = RolloutCost(task.dynamics, task.cost)(state, actions)
     compiled = RolloutCost(task.dynamics, task.cost, compile=True)(state, actions)
     assert torch.allclose(eager, compiled, rtol=1e-4, atol=1e-4)
+
+
+def test_mpc_takes_a_rollout_and_for_model_picks_the_one_a_model_calls_for():
+    from mbplan.models import DynamicsModel, MLPModel
+    from mbplan.mpc import rollout_for
+    from mbplan.rollout import Rollout, TrajectorySampler
+
+    planner = CEM([-1.0], [1.0], num_samples=50, iterations=2, seed=0)
+    rollout = RolloutCost(integrator, distance_cost)
+    mpc = MPC(rollout, planner, horizon=4)
+    assert mpc.rollout is rollout
+    a = mpc.act(np.array([2.0], dtype=np.float32))
+    assert float(a[0]) < 0  # towards the origin
+    with pytest.raises(TypeError, match=r"MPC takes a Rollout .* MPC\.for_model"):
+        MPC(integrator, planner, horizon=4)
+    assert isinstance(rollout_for(integrator, distance_cost, compile=False), RolloutCost)
+    learned = DynamicsModel(MLPModel(2, 1, hidden=8, depth=1, seed=0), 1, 1)  # a learned model
+    sampler = rollout_for(learned, distance_cost, num_particles=4, seed=1)
+    assert isinstance(sampler, TrajectorySampler) and sampler.num_particles == 4
+    with pytest.raises(TypeError, match="num_particles"):  # each rollout owns its options
+        MPC.for_model(integrator, distance_cost, planner, 4, num_particles=5)
+
+    class Discounted(Rollout):
+        """A new way of scoring is a subclass; MPC does not change."""
+
+        def __call__(self, state, actions):
+            x, total = state.reshape(1, -1).expand(actions.shape[0], -1), 0.0
+            for t in range(actions.shape[1]):
+                x = integrator(x, actions[:, t])
+                total = total + 0.5**t * distance_cost(x, actions[:, t], x)
+            return total
+
+    assert MPC(Discounted(), planner, horizon=3).act(np.array([1.0]))[0] < 0

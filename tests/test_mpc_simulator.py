@@ -18,7 +18,7 @@ def simulator_mpc(env_id, planner_cls, seed=0, horizon=15, **planner_kwargs):
     env = task.make_env()
     sim = MujocoSimulator(env, nthread=2)
     planner = planner_cls.from_space(env.action_space, seed=seed, **planner_kwargs)
-    mpc = MPC(
+    mpc = MPC.for_model(
         sim,
         task.physics_cost,
         planner,
@@ -87,7 +87,7 @@ def test_simulator_mpc_keeps_the_inverted_pendulum_up_far_longer_than_chance():
     env = task.make_env()
     sim = MujocoSimulator(env, nthread=2)
     planner = ICEM.from_space(env.action_space, num_samples=64, iterations=2, seed=0)
-    mpc = MPC(
+    mpc = MPC.for_model(
         sim, task.physics_cost, planner, 15,
         terminal_cost=task.physics_cost_to_go, terminated=task.physics_terminated,
     )  # fmt: skip

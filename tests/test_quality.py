@@ -17,7 +17,7 @@ def episode(env_id, make_planner, horizon, seed, *, open_loop=False, terminal=Fa
     task = mbplan.make_task(env_id, **env_kwargs)
     env = task.make_env()
     planner = make_planner(env.action_space, seed)
-    mpc = MPC(
+    mpc = MPC.for_model(
         task.dynamics,
         task.cost,
         planner,

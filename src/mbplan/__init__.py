@@ -7,7 +7,7 @@ from mbplan import models, tasks
 from mbplan.buffer import ReplayBuffer
 from mbplan.mpc import MPC
 from mbplan.planners import CEM, ICEM, MPPI, Planner, RandomShooting, cem_refit, mppi_weights
-from mbplan.rollout import RolloutCost, TrajectorySampler, rollout_states
+from mbplan.rollout import Rollout, RolloutCost, SequenceRolloutCost, TrajectorySampler, rollout_states
 from mbplan.tasks import Task, make_task, register
 from mbplan.types import IterationStats, PlanningError, PlanResult
 
@@ -24,7 +24,9 @@ __all__ = [
     "PlanningError",
     "RandomShooting",
     "ReplayBuffer",
+    "Rollout",
     "RolloutCost",
+    "SequenceRolloutCost",
     "Task",
     "TrajectorySampler",
     "cem_refit",

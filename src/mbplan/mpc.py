@@ -16,43 +16,101 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mbplan.models.base import DynamicsModel, SequenceModel
 from mbplan.planners.base import Planner
-from mbplan.rollout import RolloutCost, SequenceRolloutCost, TrajectorySampler
+from mbplan.rollout import Rollout, RolloutCost, SequenceRolloutCost, TrajectorySampler
 from mbplan.types import Dynamics, PlanResult, StepCost, TerminalCost, Termination, as_tensor
 
 
-class MPC:
-    """Receding-horizon controller around any planner and batched model.
+def rollout_for(
+    model: Dynamics | DynamicsModel | SequenceModel,
+    cost: StepCost,
+    *,
+    terminal_cost: TerminalCost | None = None,
+    terminated: Termination | None = None,
+    **options: Any,
+) -> Rollout:
+    """The rollout a model calls for: trajectory sampling for a learned
+    :class:`~mbplan.models.base.DynamicsModel`, whole-sequence rollouts for a
+    :class:`~mbplan.models.base.SequenceModel`, step-by-step for any other callable.
 
     Args:
-        model: known dynamics ``f(state (B, nx), action (B, nu)) -> (B, nx)``; a
-            learned :class:`~mbplan.models.base.DynamicsModel`, which is planned
-            through by trajectory sampling (:class:`~mbplan.rollout.TrajectorySampler`);
-            or a sequence model with ``rollout_sequences`` such as
-            :class:`~mbplan.models.simulator.MujocoSimulator`
-            (:class:`~mbplan.rollout.SequenceRolloutCost`), whose states are kept in
-            float64.
+        model: the model.
         cost: step cost ``c(state, action, next_state) -> (B,)``.
+        terminal_cost: optional ``V(x_H) -> (B,)``.
+        terminated: optional ``done(next_state) -> (B,) bool``.
+        **options: the rollout's own keyword arguments.
+
+    Raises:
+        TypeError: an option the rollout does not take, or a model that is not callable.
+    """
+    ends: dict[str, Any] = dict(terminal_cost=terminal_cost, terminated=terminated)
+    if isinstance(model, DynamicsModel):
+        return TrajectorySampler(model, cost, **ends, **options)
+    if isinstance(model, SequenceModel):
+        return SequenceRolloutCost(model, cost, **ends, **options)
+    if not callable(model):
+        raise TypeError(
+            f"a model is a callable f(state, action), a DynamicsModel or a SequenceModel; got {model!r}"
+        )
+    return RolloutCost(model, cost, **ends, **options)
+
+
+class MPC:
+    """Receding-horizon controller around any planner and any rollout.
+
+    Args:
+        rollout: how a candidate sequence is scored from the measured state (a
+            :class:`~mbplan.rollout.Rollout`: :class:`~mbplan.rollout.RolloutCost` for
+            known dynamics, :class:`~mbplan.rollout.TrajectorySampler` for a learned
+            ensemble, :class:`~mbplan.rollout.SequenceRolloutCost` for a simulator).
+            :meth:`for_model` picks one from a model.
         planner: any :class:`~mbplan.planners.base.Planner`; it owns the action bounds.
         horizon: H, steps planned ahead.
-        terminal_cost: optional ``V(x_H) -> (B,)``, the cost-to-go past the window.
-        terminated: optional termination ``done(next_state) -> (B,) bool``.
         replan_every: replan once every this many steps, executing the stored plan
             in between.
         open_loop: plan once after :meth:`reset` and play the plan out without
             replanning; past the horizon the pad action is returned.
         pad: how the shifted plan's tail is filled: repeat the ``"last"`` action or
             use the ``"center"`` of the bounds.
-        compile: ``torch.compile`` the rollout (known dynamics only).
-        num_particles: P, particles per sequence for a learned model.
-        propagation: trajectory-sampling propagation for a learned model.
-        risk: weight of the particles' cost std for a learned model.
-        seed: seed of the trajectory sampler.
     """
 
     def __init__(
         self,
-        model: Dynamics,
+        rollout: Rollout,
+        planner: Planner,
+        horizon: int,
+        *,
+        replan_every: int = 1,
+        open_loop: bool = False,
+        pad: Literal["last", "center"] = "last",
+    ) -> None:
+        if not isinstance(rollout, Rollout):
+            raise TypeError(
+                f"MPC takes a Rollout (RolloutCost, TrajectorySampler, SequenceRolloutCost), got "
+                f"{type(rollout).__name__}; through a model: MPC.for_model(model, cost, planner, horizon)"
+            )
+        if int(horizon) < 1:
+            raise ValueError(f"horizon must be at least 1, got {horizon}")
+        if int(replan_every) < 1:
+            raise ValueError(f"replan_every must be at least 1, got {replan_every}")
+        if pad not in ("last", "center"):
+            raise ValueError(f"pad must be 'last' or 'center', got {pad!r}")
+        self.rollout = rollout
+        self.planner = planner
+        self.horizon = int(horizon)
+        self.replan_every = int(replan_every)
+        self.open_loop = open_loop
+        self.pad = pad
+        self.last_result: PlanResult | None = None
+        self.plan_ms: list[float] = []
+        self._plan: Tensor | None = None
+        self._since_plan = 0
+
+    @classmethod
+    def for_model(
+        cls,
+        model: Dynamics | DynamicsModel | SequenceModel,
         cost: StepCost,
         planner: Planner,
         horizon: int,
@@ -62,47 +120,26 @@ class MPC:
         replan_every: int = 1,
         open_loop: bool = False,
         pad: Literal["last", "center"] = "last",
-        compile: bool = False,
-        num_particles: int = 20,
-        propagation: str = "tsinf",
-        risk: float = 0.0,
-        seed: int | None = 0,
-    ) -> None:
-        if int(horizon) < 1:
-            raise ValueError(f"horizon must be at least 1, got {horizon}")
-        if int(replan_every) < 1:
-            raise ValueError(f"replan_every must be at least 1, got {replan_every}")
-        if pad not in ("last", "center"):
-            raise ValueError(f"pad must be 'last' or 'center', got {pad!r}")
-        self.planner = planner
-        self.horizon = int(horizon)
-        self.replan_every = int(replan_every)
-        self.open_loop = open_loop
-        self.pad = pad
-        self.rollout: RolloutCost | TrajectorySampler | SequenceRolloutCost
-        if hasattr(model, "rollout_sequences"):
-            self.rollout = SequenceRolloutCost(
-                model, cost, terminal_cost=terminal_cost, terminated=terminated
-            )
-        elif hasattr(model, "predict") and hasattr(model, "elites"):
-            self.rollout = TrajectorySampler(
-                model,
-                cost,
-                num_particles=num_particles,
-                propagation=propagation,
-                risk=risk,
-                terminal_cost=terminal_cost,
-                terminated=terminated,
-                seed=seed,
-            )
-        else:
-            self.rollout = RolloutCost(
-                model, cost, terminal_cost=terminal_cost, terminated=terminated, compile=compile
-            )
-        self.last_result: PlanResult | None = None
-        self.plan_ms: list[float] = []
-        self._plan: Tensor | None = None
-        self._since_plan = 0
+        **options: Any,
+    ) -> MPC:
+        """MPC through a model, with the rollout that model calls for (:func:`rollout_for`).
+
+        Args:
+            model: known dynamics ``f(state (B, nx), action (B, nu)) -> (B, nx)``, a
+                learned :class:`~mbplan.models.base.DynamicsModel`, or a
+                :class:`~mbplan.models.base.SequenceModel` such as the MuJoCo simulator.
+            cost: step cost ``c(state, action, next_state) -> (B,)``.
+            planner, horizon, replan_every, open_loop, pad: as for :class:`MPC`.
+            terminal_cost: optional ``V(x_H) -> (B,)``.
+            terminated: optional ``done(next_state) -> (B,) bool``.
+            **options: the chosen rollout's own options (``compile`` for known dynamics;
+                ``num_particles``, ``propagation``, ``risk``, ``seed`` for a learned model).
+
+        Raises:
+            TypeError: an option the chosen rollout does not take.
+        """
+        rollout = rollout_for(model, cost, terminal_cost=terminal_cost, terminated=terminated, **options)
+        return cls(rollout, planner, horizon, replan_every=replan_every, open_loop=open_loop, pad=pad)
 
     def reset(self) -> None:
         """Start a new episode: forget the plan, the warm start and the planner's memory."""
@@ -132,7 +169,7 @@ class MPC:
             ``(nu,)`` action, a numpy array when ``state`` was one, else a tensor.
         """
         planner = self.planner
-        dtype = getattr(self.rollout, "state_dtype", planner.dtype)
+        dtype = self.rollout.state_dtype or planner.dtype
         x = as_tensor(state, device=planner.device, dtype=dtype, name="state").reshape(-1)
         if self._needs_plan():
             t0 = time.perf_counter()

@@ -7,15 +7,39 @@ the planner.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from mbplan.models.ensemble import member_groups
 from mbplan.types import Dynamics, Objective, StepCost, TerminalCost, Termination
 
 
-class RolloutCost:
+class Rollout(ABC):
+    """How one candidate action sequence is scored from the measured state.
+
+    What :class:`~mbplan.mpc.MPC` is given: each rollout owns its options (particles,
+    propagation, compilation) and its generator. A new way of scoring (discounted,
+    value-bootstrapped) is a new subclass; MPC does not change.
+
+    Attributes:
+        state_dtype: the dtype states are measured in (None: the planner's dtype).
+    """
+
+    state_dtype: torch.dtype | None = None
+
+    @abstractmethod
+    def __call__(self, state: Tensor, actions: Tensor) -> Tensor:
+        """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``."""
+
+    def objective(self, state: Tensor) -> Objective:
+        """The objective ``actions (N, H, nu) -> (N,)`` from a fixed start state."""
+        return lambda actions: self(state, actions)
+
+
+class RolloutCost(Rollout):
     """Total cost of action sequences under a deterministic batched model.
 
     ``J(u) = sum_{t<H} c(x_t, u_t, x_{t+1}) [not terminated before t] + V(x_H)``, with
@@ -75,12 +99,8 @@ class RolloutCost:
             raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
         return self._fn(state.reshape(1, -1).to(actions.dtype), actions)
 
-    def objective(self, state: Tensor) -> Objective:
-        """The objective ``actions (N, H, nu) -> (N,)`` from a fixed start state."""
-        return lambda actions: self(state, actions)
 
-
-class SequenceRolloutCost:
+class SequenceRolloutCost(Rollout):
     """Total cost of action sequences under a model that rolls whole sequences at once.
 
     For models such as :class:`~mbplan.models.simulator.MujocoSimulator`, whose
@@ -136,10 +156,6 @@ class SequenceRolloutCost:
             total = total + (v if alive is None else torch.where(alive, v, torch.zeros_like(v)))
         return total.to(actions.dtype)
 
-    def objective(self, state: Tensor) -> Objective:
-        """The objective ``actions (N, H, nu) -> (N,)`` from a fixed start state."""
-        return lambda actions: self(state, actions)
-
 
 def rollout_states(dynamics: Dynamics, state: Tensor, actions: Tensor) -> Tensor:
     """States visited by action sequences.
@@ -166,7 +182,7 @@ def rollout_states(dynamics: Dynamics, state: Tensor, actions: Tensor) -> Tensor
 PROPAGATIONS = ("mean", "ts1", "tsinf", "expectation")
 
 
-class TrajectorySampler:
+class TrajectorySampler(Rollout):
     """Cost of action sequences under a learned ensemble, by propagating particles.
 
     PETS's trajectory sampling (Chua et al. 2018, section 5): each action sequence is
@@ -246,26 +262,8 @@ class TrajectorySampler:
         perms = torch.argsort(torch.rand(n, p, generator=self.generator), dim=1)
         return (perms % e).flatten()
 
-    @staticmethod
-    def _groups(members: Tensor, e: int) -> tuple[Tensor, Tensor]:
-        """Row indices ``(E, per)`` of each member's particles, and which are real.
-
-        Groups shorter than the longest are padded with row 0, marked invalid.
-        """
-        order = torch.argsort(members, stable=True)
-        counts = torch.bincount(members, minlength=e)
-        per = int(counts.max())
-        starts = torch.cumsum(counts, 0) - counts
-        sorted_members = members[order]
-        pos = torch.arange(members.numel()) - starts[sorted_members]
-        idx = torch.zeros(e, per, dtype=torch.long)
-        valid = torch.zeros(e, per, dtype=torch.bool)
-        idx[sorted_members, pos] = order
-        valid[sorted_members, pos] = True
-        return idx, valid
-
     def _device_groups(self, members: Tensor, like: Tensor) -> tuple[Tensor, Tensor]:
-        idx, valid = self._groups(members, len(self.model.elites))
+        idx, valid = member_groups(members, len(self.model.elites))
         return idx.to(like.device), valid.to(like.device)
 
     def _step(self, x: Tensor, u: Tensor, groups: tuple[Tensor, Tensor] | None) -> Tensor:
@@ -330,7 +328,3 @@ class TrajectorySampler:
         if self.risk != 0.0 and pc.shape[1] > 1:
             cost = cost + self.risk * pc.std(dim=1, unbiased=False)
         return cost
-
-    def objective(self, state: Tensor) -> Objective:
-        """The objective ``actions (N, H, nu) -> (N,)`` from a fixed start state."""
-        return lambda actions: self(state, actions)

@@ -182,7 +182,7 @@ def test_seeded_run_writes_its_files_and_resume_equals_an_uninterrupted_run(tmp_
 def test_bad_settings_are_named(tmp_path):
     with pytest.raises(ValueError, match="real_ratio"):
         MBPO(MBPOConfig.for_env("Pendulum-v1", real_ratio=1.5), tmp_path / "a")
-    with pytest.raises(ValueError, match="rollout lengths"):
+    with pytest.raises(ValueError, match="rollout_schedule"):
         MBPO(MBPOConfig.for_env("Pendulum-v1", rollout_schedule=(1, 2, 0, 1)), tmp_path / "b")
     with pytest.raises(ValueError, match="unknown env id"):
         MBPO(MBPOConfig(env="NoSuchEnv-v0"), tmp_path / "c")

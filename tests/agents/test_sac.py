@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from mbplan.agents import SAC, SACConfig, SACLearner
-from mbplan.agents.sac import AutogradSACLearner, SquashedGaussianActor
+from mbplan.agents.sac import LEARNERS, AutogradSACLearner, SquashedGaussianActor, make_learner
 from mbplan.buffer import ReplayBuffer
 from mbplan.cli import main
 
@@ -289,3 +289,49 @@ def test_resuming_on_an_env_whose_state_cannot_be_restored_never_makes_up_a_tran
     # every stored transition is one the env made: t advances by one step within an episode
     np.testing.assert_allclose(data.next_obs[:, 0], data.obs[:, 0] + 0.1, atol=1e-6)
     assert data.obs[40, 0] == 0.0  # the resumed run started a new episode
+
+
+def test_the_public_api_fallbacks_step_as_the_private_kernels(monkeypatch):
+    # where a torch build lacks torch._fused_adam_ or aten.threshold_backward, the same
+    # update runs on public tensor operations, to float rounding
+    import mbplan.agents.sac.fused_adam as fused_adam
+    import mbplan.agents.sac.gradients as gradients
+
+    cfg = SACConfig(hidden=(32, 32), learning_rate=1e-2)
+    fast, slow = SACLearner(5, 2, cfg, seed=1), SACLearner(5, 2, cfg, seed=1)
+    called = []
+    monkeypatch.setattr(fused_adam, "_FUSED_ADAM", None)
+    monkeypatch.setattr(gradients, "_threshold_backward", None)
+    monkeypatch.setattr(torch, "where", lambda *a, **k: called.append(1) or _where(*a, **k))
+    _update_both(slow, _Idle(), steps=10)
+    monkeypatch.undo()
+    assert called  # the fallback ran
+    _update_both(fast, _Idle(), steps=10)
+    _assert_same_parameters(fast, slow, atol=1e-5)
+    fresh = SACLearner(5, 2, cfg, seed=1)
+    assert not torch.allclose(fast.actor.mu.weight, fresh.actor.mu.weight, atol=1e-3)
+
+
+_where = torch.where
+
+
+class _Idle:
+    def update(self, batch):
+        pass
+
+
+def test_the_autograd_learner_is_selectable_and_the_global_rng_untouched(tmp_path):
+    before = torch.get_rng_state()
+    learner = make_learner(5, 2, SACConfig(hidden=(16,), gradients="autograd"), seed=0)
+    assert type(learner) is AutogradSACLearner
+    assert type(make_learner(5, 2, SACConfig(hidden=(16,)), seed=0)) is SACLearner
+    assert torch.equal(torch.get_rng_state(), before)  # initialisation draws from its own generator
+    cfg = SACConfig(env="Pendulum-v1", total_steps=60, learning_starts=20, batch_size=16, hidden=(16,),
+                    eval_every=60, eval_episodes=1, max_steps=30)  # fmt: skip
+    runs = {}
+    for gradients in ("manual", "autograd"):
+        agent = SAC(dataclasses.replace(cfg, gradients=gradients), tmp_path / gradients, quiet=True)
+        assert isinstance(agent.learner, LEARNERS[gradients])
+        runs[gradients] = agent.train()
+    # the same run to float rounding: the same actions, the same returns
+    assert runs["manual"]["final_return"] == pytest.approx(runs["autograd"]["final_return"], rel=1e-4)

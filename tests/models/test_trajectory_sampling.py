@@ -133,9 +133,24 @@ def test_mpc_plans_through_a_learned_model():
     model = DynamicsModel(lin, 2, 1)
     model.fit(np.array(obs_l), np.array(act_l), np.array(next_l))
     planner = mbplan.CEM(env.action_space.low, env.action_space.high, 100, iterations=4, seed=0)
-    mpc = mbplan.MPC(model, task.cost, planner, 30, num_particles=5, propagation="ts1")
+    mpc = mbplan.MPC.for_model(model, task.cost, planner, 30, num_particles=5, propagation="ts1")
     assert isinstance(mpc.rollout, TrajectorySampler)
     obs, _ = env.reset(seed=0)
     for _ in range(50):
         obs, *_ = env.step(mpc.act(obs))
     assert abs(obs[0] - 1.0) < 0.1
+
+
+def test_member_groups_gather_each_members_rows_and_put_them_back():
+    from mbplan.models.ensemble import member_groups
+
+    member = torch.tensor([2, 0, 2, 2, 1, 0, 2])
+    idx, valid = member_groups(member, 4)
+    assert idx.shape == valid.shape == (4, 4)  # E members, the largest group's rows
+    assert valid.sum(1).tolist() == [2, 1, 4, 0]  # member 3 has no rows: all padding
+    assert idx[0, :2].tolist() == [1, 5] and idx[2].tolist() == [0, 2, 3, 6]  # in row order
+    rows = torch.arange(7.0).unsqueeze(1) * 10
+    out = torch.empty_like(rows)
+    out[idx[valid]] = (rows[idx] + member.unsqueeze(1)[idx] * 0)[valid]  # a member-wise map, then back
+    assert torch.equal(out, rows)
+    assert bool((member[idx[valid]] == torch.arange(4).unsqueeze(1).expand(4, 4)[valid]).all())

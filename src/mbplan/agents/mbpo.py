@@ -42,10 +42,12 @@ from torch import Tensor
 from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
-from mbplan.models.learned_task import LearnedTask, task_for
+from mbplan.models.ensemble import member_groups
+from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
 from mbplan.runs import read_file
-from mbplan.tasks import Task, agent_settings
-from mbplan.training import IMPROVEMENT
+from mbplan.settings import SettingError, setting
+from mbplan.tasks import Task, agent_settings, resolve_reward
+from mbplan.training import IMPROVEMENT, STOP_ON
 
 #: The per-env defaults live on each task (``Task.mbpo_defaults``); why they are what
 #: they are. From the MBPO paper's configurations where it has the env
@@ -111,29 +113,44 @@ class MBPOConfig(SACConfig):
         reward: ``"task"`` (the task's torch reward and termination inside the model)
             or ``"learned"`` (both learned from the real transitions at every refit, as
             the paper's code learns the reward:
-            :class:`~mbplan.models.learned_task.LearnedTask`).
+            :class:`~mbplan.models.learned_task.LearnedTask`), or ``"auto"`` (task
+            where mbplan has a task for env, else learned; the command line's default).
         holdout_ratio: share of the real data held out for early stopping and elites.
     """
 
-    gradient_steps: int = 20
-    model_train_freq: int = 250
-    epoch_length: int = 1000
-    rollout_batch_size: int = 100_000
-    rollout_schedule: tuple[int, int, int, int] = (20, 100, 1, 1)
-    retain_epochs: int = 1
-    real_ratio: float = 0.05
-    ensemble_size: int = 7
-    num_elites: int = 5
-    model_hidden: int = 200
-    model_depth: int = 4
-    model_epochs: int = 200
-    model_patience: int = 6
-    model_stop_on: str = "mse"
-    model_min_improvement: float = 0.01
-    model_improvement: str = "member"
-    model_max_holdout: int | None = 5000
-    holdout_ratio: float = 0.2
-    reward: str = "task"
+    gradient_steps: int = setting(20, low=1)
+    model_train_freq: int = setting(250, low=1)
+    epoch_length: int = setting(1000, low=1)
+    rollout_batch_size: int = setting(100_000, low=1)
+    rollout_schedule: tuple[int, int, int, int] = setting(
+        (20, 100, 1, 1), low=0, metavar=("EPOCH_A", "EPOCH_B", "K_A", "K_B")
+    )
+    retain_epochs: int = setting(1, low=1)
+    real_ratio: float = setting(0.05, low=0.0, high=1.0)
+    ensemble_size: int = setting(7, low=1)
+    num_elites: int = setting(5, low=1)
+    model_hidden: int = setting(200, low=1)
+    model_depth: int = setting(4, low=1)
+    model_epochs: int = setting(200, low=1)
+    model_patience: int = setting(6, low=1)
+    model_stop_on: str = setting("mse", choices=STOP_ON)
+    model_min_improvement: float = setting(0.01, low=0.0)
+    model_improvement: str = setting("member", choices=IMPROVEMENT)
+    model_max_holdout: int | None = setting(5000, low=1)
+    holdout_ratio: float = setting(0.2, low=0.0, low_open=True, high=0.9)
+    reward: str = setting("task", choices=("auto", *REWARDS))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.reward = str(resolve_reward(self.env, self.reward))
+        if min(self.rollout_schedule[2:]) < 1:
+            raise SettingError(f"rollout_schedule's K_A, K_B must be >= 1, got {self.rollout_schedule}")
+        if self.num_elites > self.ensemble_size:
+            raise SettingError(
+                f"num_elites must be <= ensemble_size ({self.ensemble_size}), got {self.num_elites}"
+            )
+        if self.learning_starts < 1:
+            raise SettingError("learning_starts must be >= 1 for MBPO (real steps before its first model)")
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> MBPOConfig:
@@ -185,16 +202,6 @@ class MBPO(SAC):
     def __init__(
         self, config: MBPOConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
-        if not 0.0 <= config.real_ratio <= 1.0:
-            raise ValueError(f"real_ratio must be in [0, 1], got {config.real_ratio}")
-        if config.model_train_freq < 1 or config.epoch_length < 1 or config.rollout_batch_size < 1:
-            raise ValueError("model_train_freq, epoch_length and rollout_batch_size must be >= 1")
-        if min(config.rollout_schedule[2:]) < 1:
-            raise ValueError(f"rollout lengths must be >= 1, got schedule {config.rollout_schedule}")
-        if config.model_improvement not in IMPROVEMENT:
-            raise ValueError(f"model_improvement must be 'mean' or 'member': {config.model_improvement!r}")
-        if config.learning_starts < 1:
-            raise ValueError("MBPO needs learning_starts >= 1 real steps before its first model")
         # unknown ids fail here, before any work
         task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
         task.check(task.make_env())  # and a bad task (a cost of the wrong shape, ...)
@@ -282,24 +289,16 @@ class MBPO(SAC):
         """
         act, _ = self.learner.actor(obs, generator=self.learner.generator)
         elites = torch.as_tensor(self.ensemble.elites, device=obs.device)
-        n, e = obs.shape[0], self.ensemble.num_members
-        member = elites[torch.randint(len(elites), (n,), generator=self.model_rng, device=obs.device)]
-        # rows sorted by member into equal (E, m) blocks; padding rows are computed and dropped
-        order = torch.argsort(member, stable=True)
-        sorted_member = member[order]
-        counts = torch.bincount(member, minlength=e)
-        m = int(counts.max())
-        starts = torch.cumsum(counts, 0) - counts
-        slot = torch.arange(n, device=obs.device) - starts[sorted_member]
-        blocks_x = obs.new_zeros(e, m, obs.shape[1])
-        blocks_u = act.new_zeros(e, m, act.shape[1])
-        blocks_x[sorted_member, slot] = obs[order]
-        blocks_u[sorted_member, slot] = act[order]
-        mean, var = self.model.predict(blocks_x, blocks_u)
+        e = self.ensemble.num_members
+        member = elites[
+            torch.randint(len(elites), (obs.shape[0],), generator=self.model_rng, device=obs.device)
+        ]
+        # rows grouped by member into equal (E, m) blocks; padding rows are computed and dropped
+        idx, valid = member_groups(member, e)
+        mean, var = self.model.predict(obs[idx], act[idx])
         noise = torch.randn(mean.shape, generator=self.model_rng, device=mean.device, dtype=mean.dtype)
-        sample = (mean + var.sqrt() * noise)[sorted_member, slot]
         nxt = torch.empty_like(obs)
-        nxt[order] = sample.to(obs.dtype)
+        nxt[idx[valid]] = (mean + var.sqrt() * noise)[valid].to(obs.dtype)
         reward = -self.task.cost(obs, self.scale_t(act), nxt)
         return act, nxt, reward, self.task.terminated(nxt)  # all False for tasks that never end
 

@@ -34,10 +34,10 @@ import torch
 from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
-from mbplan.models.learned_task import LearnedTask, task_for
+from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
 from mbplan.mpc import MPC
-from mbplan.planners import make_planner
-from mbplan.rollout import TrajectorySampler
+from mbplan.planners import PLANNERS, make_planner
+from mbplan.rollout import PROPAGATIONS, TrajectorySampler
 from mbplan.runs import (
     RunDir,
     RunError,
@@ -48,10 +48,9 @@ from mbplan.runs import (
     read_file,
     save_state,
 )
-from mbplan.tasks import Task, agent_settings
-
-#: Where the reward and termination come from (:attr:`PETSConfig.reward`, MBPO's too).
-REWARDS = ("task", "learned")
+from mbplan.settings import check_settings, device_setting, setting
+from mbplan.tasks import Task, agent_settings, resolve_reward
+from mbplan.training import STOP_ON
 
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
@@ -74,7 +73,8 @@ class PETSConfig:
     """Every setting of a PETS run (written to ``config.json``).
 
     Attributes:
-        env: Gymnasium id of a task with a torch cost.
+        env: a task id (mbplan's or registered) or module:attr; with reward learned, any
+            Gymnasium id with a Box observation and action space.
         episodes: total episodes, the random seed episodes included.
         seed: seeds the env resets, the planner, the sampler, the model and the buffer.
         seed_episodes: episodes of random actions before the first model.
@@ -95,33 +95,38 @@ class PETSConfig:
         device: ``"cpu"`` or ``"cuda"``.
         bfloat16: run the ensemble's planning forward in bfloat16.
         tensorboard: also log each episode's row to TensorBoard (``out/tensorboard``).
-        reward: ``"task"`` (the task's torch cost and termination) or ``"learned"``
+        reward: ``"task"`` (the task's torch cost and termination), ``"learned"``
             (both learned from the env's transitions, refitted with the dynamics:
-            :class:`~mbplan.models.learned_task.LearnedTask`).
+            :class:`~mbplan.models.learned_task.LearnedTask`), or ``"auto"`` (task where
+            mbplan has a task for env, else learned; the command line's default).
     """
 
     env: str
-    episodes: int = 10
+    episodes: int = setting(10, low=1)
     seed: int = 0
-    seed_episodes: int = 1
-    horizon: int = 25
-    population: int = 500
-    iterations: int = 5
-    elite_fraction: float = 0.1
-    particles: int = 20
-    ensemble_size: int = 5
-    hidden: int = 200
-    depth: int = 3
-    planner: str = "cem"
-    propagation: str = "tsinf"
-    epochs: int = 300
-    patience: int = 25
-    stop_on: str = "nll"
-    max_steps: int | None = None
-    device: str = "cpu"
+    seed_episodes: int = setting(1, low=0)
+    horizon: int = setting(25, low=1)
+    population: int = setting(500, low=2)
+    iterations: int = setting(5, low=1)
+    elite_fraction: float = setting(0.1, low=0.0, low_open=True, high=1.0)
+    particles: int = setting(20, low=1)
+    ensemble_size: int = setting(5, low=1)
+    hidden: int = setting(200, low=1)
+    depth: int = setting(3, low=1)
+    planner: str = setting("cem", choices=lambda: sorted(PLANNERS))
+    propagation: str = setting("tsinf", choices=PROPAGATIONS)
+    epochs: int = setting(300, low=1)
+    patience: int = setting(25, low=1)
+    stop_on: str = setting("nll", choices=STOP_ON)
+    max_steps: int | None = setting(None, low=1)
+    device: str = device_setting()
     bfloat16: bool = False
     tensorboard: bool = False
-    reward: str = "task"
+    reward: str = setting("task", choices=("auto", *REWARDS))
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        self.reward = str(resolve_reward(self.env, self.reward))
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> PETSConfig:
@@ -155,8 +160,6 @@ class PETS:
     def __init__(
         self, config: PETSConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
-        if config.episodes < 1 or config.seed_episodes < 0:
-            raise ValueError(f"need episodes >= 1 and seed_episodes >= 0, got {config}")
         self.config = config
         self.quiet = quiet
         self.task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
@@ -190,18 +193,15 @@ class PETS:
             seed=config.seed,
             device=config.device,
         )
-        mpc = MPC(
+        self.sampler = TrajectorySampler(
             self.model,
             self.task.cost,
-            self.planner,
-            config.horizon,
-            terminated=self.task.terminated if self.task.can_terminate else None,
             num_particles=config.particles,
             propagation=config.propagation,
+            terminated=self.task.terminated if self.task.can_terminate else None,
             seed=config.seed,
         )
-        assert isinstance(mpc.rollout, TrajectorySampler)
-        self.mpc, self.sampler = mpc, mpc.rollout
+        self.mpc = MPC(self.sampler, self.planner, config.horizon)
         self.action_rng = np.random.default_rng(config.seed + 7919)
         self.episodes_done = 0
         self.env_steps = 0

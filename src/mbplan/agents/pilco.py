@@ -42,6 +42,7 @@ from mbplan.agents.pilco_math import (
 )
 from mbplan.models.gp import GaussianProcess
 from mbplan.runs import RunDir, RunError, check_command, load_state, mbplan_version, save_state
+from mbplan.settings import check_settings, setting
 from mbplan.tasks import Task, make_task
 
 
@@ -192,7 +193,8 @@ class PILCOConfig:
     """Every setting of a PILCO run (written to ``config.json``).
 
     Attributes:
-        env: the id of a task with a ``pilco_spec`` (:func:`pilco_tasks`).
+        env: the id of a task with a ``pilco_spec`` (:func:`pilco_tasks`: the
+            cart-pole swing-up, the pendulum) or module:attr.
         trials: real trials after the random one.
         seed: seeds the env, the initial policy and the GP's subsets.
         horizon: steps per trial (the spec's by default).
@@ -207,17 +209,20 @@ class PILCOConfig:
     """
 
     env: str = "mbplan/CartPoleSwingUp-v0"
-    trials: int = 10
+    trials: int = setting(10, low=1)
     seed: int = 0
-    horizon: int | None = None
-    policy: str = "rbf"
-    basis_functions: int = 50
-    opt_iterations: int = 100
-    restarts: int = 0
-    gp_iterations: int = 100
-    sparse_threshold: int = 240
-    num_inducing: int = 120
+    horizon: int | None = setting(None, low=1)
+    policy: str = setting("rbf", choices=("rbf", "linear"))
+    basis_functions: int = setting(50, low=1)
+    opt_iterations: int = setting(100, low=1)
+    restarts: int = setting(0, low=0)
+    gp_iterations: int = setting(100, low=1)
+    sparse_threshold: int = setting(240, low=1)
+    num_inducing: int = setting(120, low=1)
     stop_when_solved: bool = False
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 @dataclass
@@ -259,10 +264,6 @@ class PILCO:
         if self.task.env_id != config.env:
             raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
         base = spec_for(self.task)
-        if config.policy not in ("rbf", "linear"):
-            raise ValueError(f"policy must be 'rbf' or 'linear', got {config.policy!r}")
-        if config.trials < 1:
-            raise ValueError(f"trials must be at least 1, got {config.trials}")
         self.config = config
         self.spec = PILCOSpec(**{**asdict(base), "horizon": config.horizon or base.horizon})
         self.run = RunDir(out)

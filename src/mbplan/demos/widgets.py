@@ -146,7 +146,7 @@ def mpc_vs_open_loop(out: Path, seed: int = 0, push: float = 0.5) -> Demo:
             for s in seeds:
                 env = task.make_env()
                 planner = CEM.from_space(env.action_space, num_samples=300, iterations=5, seed=s)
-                mpc = MPC(task.dynamics, task.cost, planner, 50, open_loop=mode == "open loop")
+                mpc = MPC.for_model(task.dynamics, task.cost, planner, 50, open_loop=mode == "open loop")
                 obs, _ = env.reset(seed=s)
                 xs, done = [obs[0]], False
                 while not done:

@@ -83,6 +83,15 @@ def check_xy(x: Tensor, y: Tensor, in_dim: int, out_dim: int) -> None:
 Preprocess = Callable[[Tensor], Tensor]
 
 
+class SequenceModel(ABC):
+    """A model that rolls whole action sequences at once (e.g. the MuJoCo simulator);
+    MPC scores through it with :class:`~mbplan.rollout.SequenceRolloutCost`."""
+
+    @abstractmethod
+    def rollout_sequences(self, state: Tensor, actions: Tensor) -> Tensor:
+        """Every visited state ``(N, H, nx)`` of actions ``(N, H, nu)`` from ``state (nx,)``."""
+
+
 class DynamicsModel:
     """A learned ``f(state, action) -> next_state`` around a :class:`Regressor`.
 

@@ -264,3 +264,33 @@ class MLPModel(ProbabilisticEnsemble):
 
     def __init__(self, in_dim: int, out_dim: int, hidden: int = 200, depth: int = 3, **kwargs: Any) -> None:
         super().__init__(in_dim, out_dim, 1, hidden, depth, probabilistic=False, **kwargs)
+
+
+def member_groups(member: Tensor, num_members: int) -> tuple[Tensor, Tensor]:
+    """Rows grouped by ensemble member, so one batched forward serves all of them.
+
+    Row ``i`` is to go through member ``member[i]``. Each member's rows are gathered,
+    in their order, into row ``m`` of an ``(E, per)`` index, ``per`` the largest
+    group; shorter groups are padded with row 0, marked invalid. Then
+    ``x[idx]`` is the ensemble's ``(E, per, nx)`` input and ``out[idx[valid]] =
+    y[valid]`` puts its outputs back in row order. Used by PETS's trajectory sampling
+    and MBPO's branched rollouts.
+
+    Args:
+        member: ``(B,)`` long, the member of each row, in ``[0, num_members)``.
+        num_members: E.
+
+    Returns:
+        ``idx (E, per)`` long and ``valid (E, per)`` bool, on ``member``'s device.
+    """
+    order = torch.argsort(member, stable=True)
+    counts = torch.bincount(member, minlength=num_members)
+    per = int(counts.max())
+    starts = torch.cumsum(counts, 0) - counts
+    sorted_member = member[order]
+    pos = torch.arange(member.numel(), device=member.device) - starts[sorted_member]
+    idx = torch.zeros(num_members, per, dtype=torch.long, device=member.device)
+    valid = torch.zeros(num_members, per, dtype=torch.bool, device=member.device)
+    idx[sorted_member, pos] = order
+    valid[sorted_member, pos] = True
+    return idx, valid

@@ -18,10 +18,12 @@ import torch
 from mujoco import rollout as mj_rollout
 from torch import Tensor
 
+from mbplan.models.base import SequenceModel
+
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
-class MujocoSimulator:
+class MujocoSimulator(SequenceModel):
     """Batched open-loop rollouts of a MuJoCo model, behind the planners' interface.
 
     States are MuJoCo's ``mjSTATE_FULLPHYSICS`` vectors ``(time, qpos, qvel, act, ...)``

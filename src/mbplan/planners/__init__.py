@@ -5,6 +5,7 @@ from mbplan.planners.cem import CEM, ICEM, cem_refit, colored_noise
 from mbplan.planners.mppi import MPPI, mppi_weights
 from mbplan.planners.random_shooting import RandomShooting
 
+#: The planners by name; each builds itself with ``from_settings`` (see :func:`make_planner`).
 PLANNERS: dict[str, type[Planner]] = {
     "random": RandomShooting,
     "cem": CEM,
@@ -40,10 +41,12 @@ def make_planner(
     device: str = "cpu",
     keep_nominal: bool = False,
 ) -> Planner:
-    """Build a planner by name with the settings the CLI and benchmarks share.
+    """Build a planner by name from the registry :data:`PLANNERS`
+    (``PLANNERS[name].from_settings``), with the settings the CLI, the agents and the
+    benchmarks share. A planner added to :data:`PLANNERS` is buildable by name here.
 
     Args:
-        name: ``"random"``, ``"cem"``, ``"icem"`` or ``"mppi"``.
+        name: a key of :data:`PLANNERS` (``"random"``, ``"cem"``, ``"icem"``, ``"mppi"``).
         action_space: the env's Gymnasium action space (gives the bounds).
         samples: N per iteration (the first iteration for iCEM).
         iterations: refits per plan; CEM defaults to 5, iCEM to 4, MPPI to 1.
@@ -58,27 +61,16 @@ def make_planner(
     Raises:
         ValueError: for an unknown planner name.
     """
-    common: dict = dict(seed=seed, device=device, keep_nominal=keep_nominal)
-    if name == "random":
-        return RandomShooting.from_space(action_space, num_samples=samples, **common)
-    if name in ("cem", "icem"):
-        cls = CEM if name == "cem" else ICEM
-        extra = {} if iterations is None else {"iterations": iterations}
-        return cls.from_space(
-            action_space,
-            num_samples=samples,
-            init_std=noise_std,
-            elite_fraction=elite_fraction,
-            **extra,
-            **common,
-        )
-    if name == "mppi":
-        return MPPI.from_space(
-            action_space,
-            num_samples=samples,
-            noise_std=noise_std,
-            temperature=temperature,
-            iterations=iterations or 1,
-            **common,
-        )
-    raise ValueError(f"unknown planner {name!r}; choose one of {sorted(PLANNERS)}")
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; choose one of {sorted(PLANNERS)}")
+    return PLANNERS[name].from_settings(
+        action_space,
+        samples=samples,
+        iterations=iterations,
+        noise_std=noise_std,
+        temperature=temperature,
+        elite_fraction=elite_fraction,
+        seed=seed,
+        device=device,
+        keep_nominal=keep_nominal,
+    )

@@ -120,6 +120,36 @@ class Planner(ABC):
             return cls([start], [start + int(space.n) - 1], discrete=True, **kwargs)
         raise TypeError(f"unsupported action space {space!r}: expected Box or Discrete")
 
+    @classmethod
+    def from_settings(
+        cls,
+        space: Any,
+        *,
+        samples: int,
+        iterations: int | None = None,
+        noise_std: float | None = None,
+        temperature: float = 1.0,
+        elite_fraction: float = 0.1,
+        seed: int | None = None,
+        device: str = "cpu",
+        keep_nominal: bool = False,
+    ) -> Planner:
+        """Build from the settings every planner is named by on the command line and in the
+        agents' configs; each planner takes the ones it has and ignores the rest.
+
+        Args:
+            space: the env's Gymnasium action space (gives the bounds).
+            samples: N per iteration (the first iteration for iCEM).
+            iterations: refits per plan (None: the planner's own default).
+            noise_std: CEM's initial std or MPPI's noise std (None: a quarter of the range).
+            temperature: MPPI's lambda.
+            elite_fraction: CEM's and iCEM's K / N.
+            seed: the planner's generator seed.
+            device: ``"cpu"`` or ``"cuda"``.
+            keep_nominal: keep the warm start when it beats the new plan.
+        """
+        return cls.from_space(space, num_samples=samples, seed=seed, device=device, keep_nominal=keep_nominal)
+
     @property
     def nu(self) -> int:
         """Action dimension."""

@@ -148,6 +148,13 @@ def find_task(env: str | Task) -> Task | None:
     return None
 
 
+def resolve_reward(env: str | Task, reward: str | None) -> str | None:
+    """``reward="auto"``: the task's reward where mbplan has a task for ``env``, else learned."""
+    if reward != "auto":
+        return reward
+    return "task" if find_task(env) is not None else "learned"
+
+
 def agent_settings(env: str | Task, profile: str, overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """The task id of ``env`` and an agent's settings: the task's ``profile`` (e.g.
     ``"pets_defaults"``), then the ``overrides`` that are not ``None``.
@@ -158,6 +165,7 @@ def agent_settings(env: str | Task, profile: str, overrides: dict[str, Any]) -> 
     Raises:
         ValueError: an unknown id without a learned reward (the message says both ways out).
     """
+    overrides = {**overrides, "reward": resolve_reward(env, overrides.get("reward"))}
     task = find_task(env)
     if task is None and overrides.get("reward") != "learned":
         try:
@@ -215,6 +223,7 @@ __all__ = [
     "TorchTaskEnv",
     "ENTRY_POINT_GROUP",
     "agent_settings",
+    "resolve_reward",
     "find_task",
     "FunctionTask",
     "load_reference",

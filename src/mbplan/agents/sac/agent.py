@@ -1,0 +1,325 @@
+"""The SAC agent: collect, update, evaluate, checkpoint.
+
+Uniform random actions for ``learning_starts`` steps, then ``gradient_steps`` updates
+per env step (:mod:`~mbplan.agents.sac.learners`); a deterministic evaluation every
+``eval_every`` steps; a checkpoint (networks, optimisers, temperature, replay buffer,
+generators, counters, the env's own state mid-episode) at each evaluation and on
+SIGINT/SIGTERM; ``resume`` continues from it. Actions are scaled from ``[-1, 1]`` to
+the env's bounds only when they reach it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import sys
+import time
+from functools import partial
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+from mbplan.agents.evaluation import episode_returns
+from mbplan.agents.sac.config import SACConfig
+from mbplan.agents.sac.learners import make_learner
+from mbplan.buffer import ReplayBuffer
+from mbplan.runs import (
+    RunDir,
+    RunError,
+    changed_settings,
+    check_command,
+    load_state,
+    mbplan_version,
+    read_file,
+    save_state,
+)
+from mbplan.tasks import Task, find_task
+
+
+def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> float:
+    """Mean return of ``episodes`` deterministic episodes (seeds ``seed, seed + 1, ...``)."""
+    return sum(episode_returns(env, lambda obs: scale(act(obs)), episodes, seed)) / episodes
+
+
+class SAC:
+    """The SAC agent writing to a run directory (see the module docstring).
+
+    Args:
+        config: the run's settings.
+        out: run directory.
+        quiet: no per-evaluation lines.
+    """
+
+    name = "SAC"
+    #: Settings added after checkpoints were written, with the value their code had.
+    LEGACY_SETTINGS: dict[str, Any] = {"bfloat16": False, "gradients": "manual"}  # before they existed
+
+    def __init__(
+        self, config: SACConfig, out: str | Path, quiet: bool = False, task: Task | None = None
+    ) -> None:
+        self.config = config
+        self.quiet = quiet
+        # SAC needs no torch cost: a plain Gymnasium id without a task is built by gym.make
+        self.task = find_task(config.env) if task is None else task
+        if self.task is not None and self.task.env_id != config.env:
+            raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
+        kw: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
+        make = self.task.make_env if self.task is not None else partial(gym.make, config.env)
+        self.env = make(**kw)
+        self.eval_env = make(**kw)
+        space = self.env.action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise ValueError(f"SAC needs a continuous (Box) action space, got {space}")
+        assert self.env.observation_space.shape is not None
+        self.obs_dim, self.act_dim = int(self.env.observation_space.shape[0]), int(space.shape[0])
+        self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
+        self.learner = make_learner(self.obs_dim, self.act_dim, config, config.seed)
+        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, capacity=config.buffer_size, seed=config.seed)
+        self.rng = np.random.default_rng(config.seed + 17)
+        self.run = RunDir(out)
+        self.ckpt_dir = self.run.checkpoint_dir
+        self.steps = 0
+        self.episodes = 0
+        self.evals: list[tuple[int, float]] = []
+        self.wall_s = 0.0
+        self._obs: np.ndarray | None = None
+        self._stop: int | None = None
+
+    def scale(self, a: np.ndarray) -> np.ndarray:
+        """``[-1, 1]`` to the env's bounds."""
+        return (self.low + (np.asarray(a, dtype=np.float64) + 1.0) * 0.5 * (self.high - self.low)).astype(
+            np.float32
+        )
+
+    @property
+    def command(self) -> str:
+        """The command whose runs this agent writes and resumes (``run.json``, checkpoints)."""
+        return f"train {self.name.lower()}"
+
+    def save_checkpoint(self) -> None:
+        """Everything needed to continue, atomically (temp folder, then rename)."""
+
+        def write(folder: Path) -> None:
+            self.buffer.save(folder / "buffer.npz")
+            state = dict(
+                command=self.command,
+                mbplan_version=mbplan_version(),
+                config=dataclasses.asdict(self.config),
+                learner=self.learner.state_dict(),
+                rng=self.rng.bit_generator.state,
+                steps=self.steps,
+                episodes=self.episodes,
+                evals=self.evals,
+                wall_s=self.wall_s,
+                obs=self._obs,
+                env_rng=self.env.unwrapped.np_random.bit_generator.state,
+                env_state=_env_state(self.env),
+                **self._extra_state(folder),
+            )
+            save_state(state, folder / "state.pt")
+
+        self.run.write_checkpoint(write)
+
+    def _extra_state(self, folder: Path) -> dict[str, Any]:
+        """What a subclass adds to the checkpoint (it may also write files into ``folder``)."""
+        return {}
+
+    def _read_extra(self, folder: Path, state: dict[str, Any]) -> Any:
+        """Read the files :meth:`_extra_state` wrote (raising :class:`CheckpointError` when
+        one is damaged), before anything is restored."""
+        return None
+
+    def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
+        """Restore what :meth:`_extra_state` saved (``extra``: what :meth:`_read_extra` read)."""
+
+    def load_checkpoint(self) -> bool:
+        """Restore the newest usable checkpoint; False if none.
+
+        Raises:
+            RunError: the checkpoint was written with other settings or by another
+                command, or none is usable (each damaged file named).
+        """
+        return self.run.load_checkpoint(self._load_from) is not None
+
+    def _load_from(self, path: Path) -> bool:
+        state = load_state(path / "state.pt")
+        check_command(state, self.command, path)
+        mine = dataclasses.asdict(self.config)
+        diff = changed_settings(
+            state["config"], mine, free=("total_steps", "device", "compile"), legacy=self.LEGACY_SETTINGS
+        )
+        if diff:
+            raise RunError(f"--resume with changed settings: {diff}")
+        buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
+        extra = self._read_extra(path, state)
+        self.buffer = buffer
+        self.learner.load_state_dict(state["learner"])
+        self.rng.bit_generator.state = state["rng"]
+        self.steps, self.episodes = state["steps"], state["episodes"]
+        self.evals, self.wall_s = list(state["evals"]), state["wall_s"]
+        self.run.resume_progress(len(self.evals))  # one row per evaluation
+        self._restore_extra(path, state, extra)
+        if state["obs"] is not None:
+            self.env.reset(seed=self.config.seed)  # then put the episode back where it was
+            self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+            if state["env_state"] is not None:
+                _set_env_state(self.env, state["env_state"])
+                self._obs = state["obs"]
+            else:  # the env's state cannot be put back: never pair the saved obs with another state
+                self._obs, _ = self.env.reset()
+                self.episodes += 1
+                print(
+                    f"{self.config.env}: the env's state cannot be restored, so the episode interrupted at "
+                    f"step {self.steps} ends at the checkpoint and a new one starts",
+                    file=sys.stderr,
+                )
+        return True
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self._stop = signum
+
+    def train(self, resume: bool = False) -> dict[str, Any]:
+        """Run (or continue) to ``total_steps``; returns the summary."""
+        cfg = self.config
+        self.run.claim(self.command, resume)
+        if resume and not self.load_checkpoint():
+            self.run.start_over(self.quiet)
+        self.run.write_config(dataclasses.asdict(cfg))
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        t0 = time.perf_counter() - self.wall_s
+        bar = tqdm(total=cfg.total_steps, initial=self.steps, unit="step", disable=self.quiet, leave=False)
+        try:
+            if self._obs is None:
+                self._obs, _ = self.env.reset(seed=cfg.seed)
+            while self.steps < cfg.total_steps:
+                if self._stop is not None:
+                    self.wall_s = time.perf_counter() - t0
+                    self.save_checkpoint()
+                    raise KeyboardInterrupt(f"signal {self._stop}")
+                self._step()
+                bar.update(1)
+                if self.steps % cfg.eval_every == 0:
+                    self.wall_s = time.perf_counter() - t0
+                    self._evaluate()
+                    self.save_checkpoint()
+        finally:
+            bar.close()
+            for s, h in handlers.items():
+                signal.signal(s, h)
+        self.wall_s = time.perf_counter() - t0
+        return self._finish()
+
+    def _step(self) -> None:
+        cfg = self.config
+        assert self._obs is not None
+        if self.steps < cfg.learning_starts:
+            a = self.rng.uniform(-1.0, 1.0, self.act_dim)
+        else:
+            a = self.learner.act(self._obs)
+        nxt, reward, terminated, truncated, _ = self.env.step(self.scale(a))
+        self.buffer.add(self._obs, a, nxt, float(reward), bool(terminated), bool(truncated))
+        self.steps += 1
+        if terminated or truncated:
+            self.episodes += 1
+            self._obs, _ = self.env.reset()
+        else:
+            self._obs = nxt
+        if self.steps >= cfg.learning_starts:
+            self._learn()
+
+    def _learn(self) -> None:
+        """The updates after one env step: ``gradient_steps`` on replay batches."""
+        for _ in range(self.config.gradient_steps):
+            self.learner.update(self.buffer.sample(self.config.batch_size))
+
+    def _evaluate(self) -> None:
+        cfg = self.config
+        ret = evaluate(
+            self.eval_env,
+            lambda o: self.learner.act(o, deterministic=True),
+            cfg.eval_episodes,
+            10_000 + cfg.seed * 100,
+            self.scale,
+        )
+        self.evals.append((self.steps, ret))
+        elapsed = self.wall_s
+        row = dict(
+            env_steps=self.steps,
+            eval_return=ret,
+            episodes=self.episodes,
+            alpha=self.learner.alpha,
+            wall_s=elapsed,
+            **self._progress_extra(),
+        )
+        self.run.append_progress(row, step=self.steps)
+        if not self.quiet:
+            tqdm.write(
+                f"step {self.steps}: eval return {ret:.1f}, alpha {self.learner.alpha:.3f}, {elapsed:.0f} s"
+            )
+
+    def _progress_extra(self) -> dict[str, Any]:
+        """Columns a subclass adds to each ``progress.csv`` row."""
+        return {}
+
+    def _finish(self) -> dict[str, Any]:
+        from mbplan.plotting import plot_eval_curve
+
+        steps = [s for s, _ in self.evals]
+        rets = [r for _, r in self.evals]
+        if self.evals:
+            plot_eval_curve(
+                {self.name: (steps, rets)},
+                self.run.path / "learning_curve.png",
+                title=f"{self.name} on {self.config.env}",
+            )
+        summary = dict(
+            final_return=rets[-1] if rets else math.nan,
+            best_return=max(rets) if rets else math.nan,
+            eval_steps=steps,
+            eval_returns=rets,
+            env_steps=self.steps,
+            episodes=self.episodes,
+            wall_s=self.wall_s,
+            s_per_env_step=self.wall_s / max(1, self.steps),
+            **self._progress_extra(),
+        )
+        self.run.write_summary(summary)
+        return summary
+
+
+def _env_state(env: gym.Env) -> Any:
+    """The physical state of a Gymnasium env mid-episode, where it can be read."""
+    raw: Any = env.unwrapped
+    if hasattr(raw, "data") and hasattr(raw, "model"):  # MuJoCo
+        return ("mujoco", raw.data.qpos.copy(), raw.data.qvel.copy(), _elapsed(env))
+    if hasattr(raw, "state"):
+        return ("state", np.array(raw.state, dtype=np.float64), _elapsed(env))
+    return None
+
+
+def _elapsed(env: gym.Env) -> int | None:
+    """Steps the ``TimeLimit`` wrapper has counted this episode (None without one)."""
+    try:
+        return int(env.get_wrapper_attr("_elapsed_steps") or 0)
+    except AttributeError:
+        return None
+
+
+def _set_env_state(env: gym.Env, state: Any) -> None:
+    if state is None:
+        return
+    raw: Any = env.unwrapped
+    elapsed = state[-1]
+    if state[0] == "mujoco":
+        raw.set_state(state[1], state[2])
+    elif callable(getattr(raw, "set_state", None)):  # mbplan's own envs
+        raw.set_state(state[1])
+    else:  # Gymnasium's classic-control envs keep a plain attribute
+        raw.state = state[1].copy()
+    if elapsed is not None:
+        env.set_wrapper_attr("_elapsed_steps", elapsed)

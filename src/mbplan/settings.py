@@ -1,0 +1,207 @@
+"""Settings declared once: a config dataclass's fields carry their bounds and choices.
+
+Every run's settings are a dataclass (``PETSConfig``, ``SACConfig``, ``MBPOConfig``,
+``PILCOConfig``, ``PlanConfig``). A field declared with :func:`setting` states its
+allowed values beside its default; :func:`check_settings`, called from each config's
+``__post_init__``, refuses a bad value with one message that names the field, so the
+Python API and the command line (whose options ``cli.py`` generates from the same
+fields, their docs from the class's ``Attributes:`` section) refuse the same values in
+the same words. A field declared without :func:`setting` is still type-checked
+(an ``int`` field refuses ``2.5`` and ``True``, a ``float`` field refuses NaN).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+import re
+import types
+import typing
+from collections.abc import Callable, Sequence
+from dataclasses import MISSING, dataclass, field
+from typing import Any
+
+__all__ = ["SettingError", "Spec", "check_settings", "device_setting", "field_docs", "setting", "spec_of"]
+
+
+class SettingError(ValueError):
+    """A setting's value is refused; the message names the setting and the rule."""
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What a setting allows, and how the command line shows it.
+
+    Attributes:
+        low: the smallest allowed value (or element, for tuples).
+        high: the largest allowed value.
+        low_open: ``low`` itself is refused (``> low``, not ``>= low``).
+        choices: the allowed strings; a callable is asked at check time (a registry).
+        flag: the command-line option's name when it is not ``--field-name``.
+        cli: offered on the command line.
+        metavar: names of a tuple's elements in the help.
+        pattern: a regular expression a string must match whole, and ``pattern_doc``
+            says it in words for the error message.
+    """
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    choices: Sequence[str] | Callable[[], Sequence[str]] | None = None
+    flag: str | None = None
+    cli: bool = True
+    metavar: tuple[str, ...] | None = None
+    pattern: str | None = None
+    pattern_doc: str = ""
+
+    def allowed(self) -> Sequence[str] | None:
+        """The allowed strings now (a registry's current names), or None for any."""
+        return self.choices() if callable(self.choices) else self.choices
+
+
+_KEY = "mbplan"
+
+
+def setting(
+    default: Any = MISSING,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    choices: Sequence[str] | Callable[[], Sequence[str]] | None = None,
+    flag: str | None = None,
+    cli: bool = True,
+    metavar: tuple[str, ...] | None = None,
+    pattern: str | None = None,
+    pattern_doc: str = "",
+) -> Any:
+    """A dataclass field with its rules (see :class:`Spec`); ``default`` as in ``field``."""
+    spec = Spec(low, high, low_open, choices, flag, cli, metavar, pattern, pattern_doc)
+    if default is MISSING:
+        return field(metadata={_KEY: spec})
+    return field(default=default, metadata={_KEY: spec})
+
+
+def spec_of(f: dataclasses.Field) -> Spec:
+    """The :class:`Spec` of a field (an empty one for a plain field)."""
+    spec = f.metadata.get(_KEY)
+    return spec if isinstance(spec, Spec) else Spec()
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The ``Attributes:`` entries of a class's (and its bases') Google-style docstrings."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        text = inspect.cleandoc(klass.__dict__.get("__doc__") or "")
+        match = re.search(r"^Attributes:\n((?:[ \t]+.*\n?|\n)+)", text, re.M)
+        if not match:
+            continue
+        name, lines = None, []
+        for line in match.group(1).splitlines():
+            entry = re.match(r"^ {4}(\w+):\s*(.*)$", line)
+            if entry:
+                if name:
+                    docs[name] = " ".join(lines)
+                name, lines = entry.group(1), [entry.group(2)]
+            elif name and line.strip():
+                lines.append(line.strip())
+        if name:
+            docs[name] = " ".join(lines)
+    return {k: re.sub(r"``([^`]*)``", r"\1", v) for k, v in docs.items()}
+
+
+def _resolved_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def field_type(cls: type, name: str) -> tuple[type, bool, bool]:
+    """``(element type, optional, is_tuple)`` of a config field's annotation."""
+    hint = _resolved_types(cls)[name]
+    optional = False
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        optional = len(args) < len(typing.get_args(hint))
+        hint = args[0]
+        origin = typing.get_origin(hint)
+    if origin is tuple:
+        return typing.get_args(hint)[0], optional, True
+    return hint, optional, False
+
+
+def _describe(spec: Spec, kind: type) -> str:
+    noun = "an integer" if kind is int else "a number"
+    parts = []
+    if spec.low is not None:
+        parts.append(f"{'>' if spec.low_open else '>='} {spec.low:g}")
+    if spec.high is not None:
+        parts.append(f"<= {spec.high:g}")
+    return f"{noun} {' and '.join(parts)}" if parts else noun
+
+
+def _check_scalar(name: str, value: Any, kind: type, spec: Spec) -> None:
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise SettingError(f"{name} must be true or false, got {value!r}")
+        return
+    if kind is str:
+        if not isinstance(value, str):
+            raise SettingError(f"{name} must be a string, got {value!r}")
+        if spec.pattern is not None and not re.fullmatch(spec.pattern, value):
+            raise SettingError(f"{name} must be {spec.pattern_doc or spec.pattern}, got {value!r}")
+        allowed = spec.allowed()
+        if allowed is not None and value not in allowed:
+            raise SettingError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
+        return
+    if kind not in (int, float):
+        return
+    number_ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if kind is int and not (number_ok and float(value).is_integer()):
+        raise SettingError(f"{name} must be {_describe(spec, int)}, got {value!r}")
+    if not number_ok or not math.isfinite(value):
+        raise SettingError(f"{name} must be {_describe(spec, kind)}, got {value!r}")
+    too_low = spec.low is not None and (value <= spec.low if spec.low_open else value < spec.low)
+    too_high = spec.high is not None and value > spec.high
+    if too_low or too_high:
+        raise SettingError(f"{name} must be {_describe(spec, kind)}, got {value!r}")
+
+
+def check_settings(config: Any) -> None:
+    """Refuse the first field of a config dataclass whose value breaks its rules.
+
+    ``int`` fields given an integral float (``5.0``, from JSON) are stored as ``int``;
+    tuple fields given a list are stored as a tuple.
+
+    Raises:
+        SettingError: naming the field, the rule and the value.
+    """
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        kind, optional, is_tuple = field_type(type(config), f.name)
+        if value is None:
+            if optional:
+                continue
+            raise SettingError(f"{f.name} must be set, got None")
+        spec = spec_of(f)
+        if is_tuple:
+            if isinstance(value, str) or not isinstance(value, Sequence):
+                raise SettingError(f"{f.name} must be a sequence of {kind.__name__}, got {value!r}")
+            for v in value:
+                _check_scalar(f.name, v, kind, spec)
+            want = len(spec.metavar) if spec.metavar else None
+            if want is not None and len(value) != want:
+                names = ", ".join(spec.metavar or ())
+                raise SettingError(f"{f.name} needs {want} values ({names}), got {value!r}")
+            if not value:
+                raise SettingError(f"{f.name} needs at least one value, got {value!r}")
+            object.__setattr__(config, f.name, tuple(int(v) if kind is int else v for v in value))
+            continue
+        _check_scalar(f.name, value, kind, spec)
+        if kind is int and not isinstance(value, int):
+            object.__setattr__(config, f.name, int(value))
+
+
+def device_setting(default: str = "cpu") -> Any:
+    """A torch device field: ``cpu``, ``cuda`` or ``cuda:N`` (that it exists is the run's check)."""
+    return setting(default, pattern=r"cpu|cuda(:\d+)?", pattern_doc="cpu, cuda or cuda:N")

@@ -7,6 +7,7 @@ MuJoCo simulator itself as the model.
 ``mbplan train pilco``: PILCO, a GP model and an analytically optimised policy.
 ``mbplan train sac``: soft actor-critic, model-free, with Stable-Baselines3's defaults.
 ``mbplan train mbpo``: MBPO, SAC trained on short branched rollouts of an ensemble.
+``mbplan sweep``: any of the above over seeds x settings, each run its own run folder.
 
 Each command's settings are written once, in its config dataclass
 (:class:`~mbplan.plan.PlanConfig`, ``PETSConfig``, ``PILCOConfig``, ``SACConfig``,
@@ -224,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = Parser(prog="mbplan", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("sweep", help="one command over seeds x settings (mbplan sweep --help)", add_help=False)
     plan = sub.add_parser("plan", help="MPC with the true model (or the simulator) in the real env")
     add_settings(plan, PlanConfig, profile="defaults")
     plan.add_argument(
@@ -341,7 +343,81 @@ def run_plan_command(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit(130) from None
 
 
+def sweep_parser() -> Parser:
+    """The parser of ``mbplan sweep`` (its own options; the run's command follows ``--``)."""
+    p = Parser(
+        prog="mbplan sweep",
+        description="one mbplan command over seeds x settings, each run its own run folder: "
+        "mbplan sweep --out DIR --seeds 0 1 2 --set horizon=15,25 -- train pets --env ENV --episodes 10",
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, help="the sweep's folder (runs/, sweep.csv, sweep.md, curves.png)"
+    )
+    p.add_argument("--seeds", type=_number(int), nargs="+", default=[0], help="seeds of every setting (0)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=V1,V2",
+                   help="a setting of the command and its values (repeatable; env=A,B: envs)")  # fmt: skip
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local: worker processes on this machine; ray: Ray tasks (pip install 'mbplan[ray]')",
+    )
+    p.add_argument(
+        "--address", help="ray: the cluster to join (e.g. auto, ray://HOST:10001); none: a local instance"
+    )
+    p.add_argument("--gpus", type=_number(float), default=0.0, help="ray: GPUs each run declares (0)")
+    p.add_argument("--workers", type=_number(int), help="local: runs at a time (cores / threads)")
+    p.add_argument(
+        "--threads", type=_number(int), help="torch threads per run (1; workers x threads <= cores)"
+    )
+    p.add_argument(
+        "--report", action="store_true", help="only redraw sweep.csv, sweep.md, curves.png from --out"
+    )
+    p.add_argument("--quiet", action="store_true", help="no line per run and no bar")
+    return p
+
+
+def run_sweep_command(argv: Sequence[str]) -> list[Any]:
+    """Run ``mbplan sweep [options] -- COMMAND``; returns the outcomes (or report rows)."""
+    from mbplan.sweep import Sweep, SweepError, report
+
+    argv = list(argv)
+    cut = argv.index("--") if "--" in argv else len(argv)
+    args = sweep_parser().parse_args(argv[:cut])
+    if args.report:
+        return report(args.out)
+    command = argv[cut + 1 :]
+    sweep = Sweep(
+        command,
+        args.out,
+        list(args.seeds),
+        list(args.set),
+        args.workers,
+        args.threads,
+        args.quiet,
+        backend=args.backend,
+        address=args.address,
+        gpus=args.gpus,
+    )
+    try:
+        outcomes = sweep.run()
+    except SweepError as err:
+        raise UsageError(str(err)) from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    failed = [o for o in outcomes if o.status == "failed"]
+    if not args.quiet:
+        print(
+            f"{len(outcomes) - len(failed)} of {len(outcomes)} runs finished; report in {args.out}/sweep.md"
+        )
+    return outcomes
+
+
 def _main(argv: Sequence[str] | None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["sweep"]:
+        outcomes = run_sweep_command(argv[1:])
+        return 1 if any(getattr(o, "status", "") == "failed" for o in outcomes) else 0
     args = build_parser().parse_args(argv)
     if args.command == "plan":
         run_plan_command(args)

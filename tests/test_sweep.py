@@ -34,6 +34,8 @@ def test_the_grid_is_every_setting_with_every_seed(tmp_path):
         str(runs[0].path),
         "--quiet",
     ]
+    switches = grid(tmp_path, [0], parse_sets(["compile=true,false"]))
+    assert [r.argv(["plan"])[1] for r in switches] == ["--compile", "--no-compile"]  # a switch takes no value
     for bad, message in [
         ("horizon", "needs NAME=V1"),
         ("horizon=", "needs NAME=V1"),

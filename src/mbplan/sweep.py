@@ -71,8 +71,15 @@ class Run:
         return ",".join(f"{k}={v}" for k, v in self.settings) or "default"
 
     def argv(self, command: Sequence[str]) -> list[str]:
-        """The command line of this run (later options win over the command's own)."""
-        extra = [a for k, v in self.settings for a in (f"--{k.replace('_', '-')}", v)]
+        """The command line of this run (later options win over the command's own); a
+        value ``true`` or ``false`` is a switch, ``--name`` or ``--no-name``."""
+        extra: list[str] = []
+        for k, v in self.settings:
+            flag = k.replace("_", "-")
+            if v.lower() in ("true", "false"):
+                extra.append(f"--{flag}" if v.lower() == "true" else f"--no-{flag}")
+            else:
+                extra += [f"--{flag}", v]
         return [*command, *extra, "--seed", str(self.seed), "--out", str(self.path), "--quiet"]
 
 
@@ -327,8 +334,8 @@ def _ray(
                 yield Outcome(run, "failed", f"{type(err).__name__}: {str(err).strip().splitlines()[-1]}")
 
 
-def _read_curve(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(x, y)`` of a run's ``progress.csv`` (None when it has no such columns)."""
+def _read_curve(path: Path) -> tuple[np.ndarray, np.ndarray, str, str] | None:
+    """``(x, y, x name, y name)`` of a run's ``progress.csv`` (None without such columns)."""
     try:
         rows = list(csv.DictReader((path / "progress.csv").open()))
     except OSError:
@@ -339,7 +346,7 @@ def _read_curve(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
     ys = next((c for c in Y_COLUMNS if c in rows[0]), None)
     if xs is None or ys is None:
         return None
-    return np.array([float(r[xs]) for r in rows]), np.array([float(r[ys]) for r in rows])
+    return np.array([float(r[xs]) for r in rows]), np.array([float(r[ys]) for r in rows]), xs, ys
 
 
 def bootstrap_ci(values: np.ndarray, seed: int = 0, reps: int = 2000) -> tuple[float, float]:
@@ -431,14 +438,15 @@ def _plot_curves(out: Path, settings: list[str]) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    drawn = False
+    drawn, names = False, ("", "")
     for setting in settings:
         folders = sorted(d for d in (out / "runs" / setting).glob("seed=*") if d.is_dir())
         curves = [c for d in folders if (c := _read_curve(d))]
         if not curves:
             continue
-        n = min(len(y) for _, y in curves)  # the steps every seed reached
-        x, ys = curves[0][0][:n], np.stack([y[:n] for _, y in curves])
+        n = min(len(c[1]) for c in curves)  # the steps every seed reached
+        x, ys = curves[0][0][:n], np.stack([c[1][:n] for c in curves])
+        names = curves[0][2], curves[0][3]
         mean = ys.mean(axis=0)
         band = np.array([bootstrap_ci(ys[:, i]) for i in range(n)])
         (line,) = ax.plot(x, mean, label=f"{setting} (n={len(curves)})")
@@ -447,8 +455,8 @@ def _plot_curves(out: Path, settings: list[str]) -> None:
             ax.plot(x, [iqm(ys[:, i]) for i in range(n)], "--", color=line.get_color(), lw=1)
         drawn = True
     if drawn:
-        ax.set_xlabel("env steps / episode")
-        ax.set_ylabel("return")
+        ax.set_xlabel(names[0].replace("_", " "))
+        ax.set_ylabel(names[1].replace("_", " "))
         ax.set_title("mean over seeds, 95% bootstrap band (dashed: IQM, n >= 5)")
         ax.legend(fontsize=8)
         fig.tight_layout()

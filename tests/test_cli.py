@@ -38,6 +38,32 @@ def test_plan_is_deterministic_for_a_seed(tmp_path):
     assert returns("a") == returns("b")
 
 
+def test_the_seed_reaches_the_env_and_the_planner(tmp_path):
+    # a command line that ignored --seed would give one return for every seed
+    def ret(seed):
+        out = tmp_path / f"s{seed}"
+        main(["plan", "--env", "Pendulum-v1", "--planner", "mppi", "--samples", "50", "--horizon", "8",
+              "--max-steps", "10", "--seed", str(seed), "--out", str(out), "--quiet"])  # fmt: skip
+        return json.loads((tmp_path / f"s{seed}" / "summary.json").read_text())["episode_returns"]
+
+    assert len({tuple(ret(s)) for s in (0, 1, 2)}) == 3
+
+
+def test_the_terminal_cost_and_open_loop_flags_change_what_the_controller_does(tmp_path):
+    def mean_return(name, *flags, env="mbplan/PointObstacle-v0", extra=()):
+        main(["plan", "--env", env, "--planner", "cem", "--samples", "100", "--episodes", "2",
+              *extra, *flags, "--out", str(tmp_path / name), "--quiet"])  # fmt: skip
+        return json.loads((tmp_path / name / "summary.json").read_text())["mean_return"]
+
+    # a 6-step horizon sees no way round the wall; the cost-to-go V(x_H) does
+    short = ["--horizon", "6", "--max-steps", "40"]
+    assert mean_return("v", "--terminal-cost", extra=short) > mean_return("no_v", extra=short) + 5
+    # under pushes, the open-loop plan drifts off the target; MPC re-aims
+    pushed = ["--env-arg", "push=1.0", "--horizon", "20"]
+    closed = mean_return("closed", env="mbplan/Cart1D-v0", extra=pushed)
+    assert closed > mean_return("open", "--open-loop", env="mbplan/Cart1D-v0", extra=pushed) + 5
+
+
 def test_open_loop_and_terminal_cost_flags(tmp_path):
     main(["plan", "--env", "mbplan/PointObstacle-v0", "--planner", "icem", "--samples", "100", "--horizon",
           "8", "--terminal-cost", "--max-steps", "5", "--out", str(tmp_path / "t"), "--quiet"])  # fmt: skip

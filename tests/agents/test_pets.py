@@ -72,6 +72,23 @@ def test_halfcheetah_refits_stop_on_the_holdout_mse():
     assert PETSConfig.for_env("HalfCheetah-v5", stop_on="nll").stop_on == "nll"
 
 
+@pytest.mark.parametrize("stop_on", ["mse", "nll"])
+def test_the_refits_watch_the_score_the_config_names(tmp_path, monkeypatch, stop_on):
+    # a config default alone would pass a loop that ignored it: the refit must get it
+    import mbplan.training as training
+
+    seen = []
+    real = training.train_ensemble
+    monkeypatch.setattr(
+        training, "train_ensemble", lambda m, x, y, c: seen.append(c.stop_on) or real(m, x, y, c)
+    )
+    cfg = PETSConfig.for_env("HalfCheetah-v5", episodes=2, max_steps=5, population=20, iterations=1,
+                             particles=2, horizon=3, ensemble_size=2, hidden=8, depth=1, epochs=2,
+                             stop_on=stop_on)  # fmt: skip
+    PETS(cfg, tmp_path / "run", quiet=True).train()
+    assert seen == [stop_on]  # one refit, after the random episode
+
+
 def _launch(out: Path, episodes: int, max_steps: int = 40) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "mbplan.cli", "train", "pets", "--env", "Pendulum-v1",
            "--episodes", str(episodes), "--population", "40", "--iterations", "2", "--particles", "4",

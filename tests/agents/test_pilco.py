@@ -40,6 +40,12 @@ def test_resume_continues_with_every_transition(tmp_path):
     assert len(again.inputs) == 4
     for old, new in zip(data, again.inputs[:2], strict=True):
         assert (old == new).all()  # nothing collected before the stop was lost or changed
+    # and the resumed run is the uninterrupted one: the same data and the same trials
+    whole = PILCO(PILCOConfig(trials=3, seed=1, **SMALL), tmp_path / "whole", quiet=True)
+    assert whole.train()["trial_costs"] == summary["trial_costs"]
+    assert len(whole.inputs) == len(again.inputs)
+    for a, b in zip(whole.inputs, again.inputs, strict=True):
+        assert (a == b).all()
     with pytest.raises(ValueError, match="already holds a `mbplan train"):
         PILCO(PILCOConfig(trials=3, seed=1, **SMALL), out, quiet=True).train()
     with pytest.raises(ValueError, match="changed settings"):

@@ -259,3 +259,23 @@ def test_early_stopping_can_watch_the_holdout_mse_instead_of_the_nll():
     assert nll.best_epoch != mse.best_epoch
     with pytest.raises(ValueError, match="stop_on must be 'nll' or 'mse'"):
         ProbabilisticEnsemble(1, 1, 2).fit(x, y, stop_on="loss")
+
+
+@pytest.mark.parametrize("stop_on", ["nll", "mse"])
+def test_the_mean_rule_leaves_the_model_at_its_best_epoch_not_its_last(stop_on):
+    # the bookkeeping (holdout_*[best_epoch] == min) would pass a fit that forgot to
+    # restore the best weights; the restored model's own holdout scores would not
+    from mbplan.training import _holdout_scores
+
+    x, y = interval_data(n=120, noise=0.3)
+    ens = ProbabilisticEnsemble(1, 1, 3, hidden=64, depth=2, seed=1)
+    m = ens.fit(x, y, epochs=150, patience=40, batch_size=16, stop_on=stop_on, holdout_ratio=0.25, seed=2)
+    scores = m.holdout_nll if stop_on == "nll" else m.holdout_mse
+    assert (
+        m.best_epoch < m.epochs_run - 1 and scores[-1] > scores[m.best_epoch] * 1.01 + 1e-3
+    )  # the case arises
+    hold = torch.randperm(120, generator=torch.Generator().manual_seed(2))[:30]
+    xn, yn = (x - ens.x_mean) / ens.x_std, (y - ens.y_mean) / ens.y_std
+    mse, nll = _holdout_scores(ens, xn[hold], yn[hold])
+    now = float((nll if stop_on == "nll" else mse).mean())
+    assert now == pytest.approx(scores[m.best_epoch], rel=1e-5)

@@ -29,6 +29,26 @@ def test_nan_and_inf_costs_rank_last(cls):
 
 
 @pytest.mark.parametrize("cls", ALL)
+def test_invalid_candidates_never_win_even_where_the_valid_costs_are_worst(cls):
+    # The target lies where every cost is NaN or inf: a planner that ranked them as 0
+    # (or let them into its weights or elites) would plan towards it; one that ranks
+    # them last stays among the valid sequences, whose mean action is <= 0.
+    base = quadratic_objective(torch.full((3, 1), 0.8))
+
+    def objective(actions):
+        c = base(actions)
+        bad = actions.mean(dim=(1, 2)) > 0
+        c[bad] = float("nan")
+        c[bad & (actions[:, 0, 0] > 0.5)] = float("inf")
+        return c
+
+    res = cls([-1.0], [1.0], num_samples=64, seed=0).plan(objective, horizon=3)
+    assert res.iterations[0].num_invalid > 5
+    assert float(res.actions.mean()) <= 1e-6
+    assert np.isfinite(res.cost)
+
+
+@pytest.mark.parametrize("cls", ALL)
 def test_all_invalid_costs_raise(cls):
     with pytest.raises(PlanningError, match="NaN or inf"):
         cls([-1.0], [1.0], num_samples=16, seed=0).plan(
@@ -115,3 +135,26 @@ def test_from_box_space_and_unsupported_space():
     assert torch.equal(MPPI.from_space(space).high, torch.tensor([2.0]))
     with pytest.raises(TypeError, match="unsupported action space"):
         CEM.from_space(gym.spaces.MultiBinary(3))
+
+
+@pytest.mark.parametrize("cls", ALL)
+def test_planners_never_touch_the_global_rng(cls):
+    before = torch.get_rng_state()
+    planner = cls([-1.0, -2.0], [1.0, 2.0], num_samples=32, seed=0)
+    planner.plan(quadratic_objective(torch.zeros(4, 2)), horizon=4)
+    planner.plan(quadratic_objective(torch.zeros(4, 2)), warm_start=torch.zeros(4, 2), horizon=4)
+    assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_cem_smoothing_keeps_alpha_of_the_previous_mean():
+    # one iteration from the centre of the bounds: the same samples and elites for any
+    # alpha (same seed), so mu_alpha = alpha * centre + (1 - alpha) * mu_elite exactly
+    objective = quadratic_objective(torch.full((5, 1), 0.6))
+    plans = {
+        a: CEM([-1.0], [1.0], num_samples=50, iterations=1, alpha=a, seed=3)
+        .plan(objective, horizon=5)
+        .actions
+        for a in (0.0, 0.5)
+    }
+    assert float(plans[0.0].mean()) > 0.1  # the elites moved towards the target
+    assert torch.allclose(plans[0.5], 0.5 * plans[0.0], atol=1e-6)

@@ -84,6 +84,45 @@ def test_cartpole_constants_and_physics():
     assert np.all(np.abs(obs) < 0.5)
 
 
+def test_the_cartpole_env_follows_the_lagrangian_of_a_cart_and_a_uniform_rod():
+    # An independent reference, not the task's own equations: the Euler-Lagrange
+    # equations of a cart (M) with friction b and a uniform rod (m, length l, theta = 0
+    # hanging), solved as a 2x2 linear system at every evaluation and integrated by
+    # RK4 with 100 sub-steps per 0.1 s, in numpy; the env must follow it step by step.
+    m_cart, m, length, b, g = 0.5, 0.5, 0.5, 0.1, 9.82
+
+    def deriv(s, force):
+        x_dot, th, th_dot = s[1], s[2], s[3]
+        mass = np.array([[m_cart + m, m * length / 2 * np.cos(th)],
+                         [m * length / 2 * np.cos(th), m * length**2 / 3]])  # fmt: skip
+        rhs = np.array([force - b * x_dot + m * length / 2 * np.sin(th) * th_dot**2,
+                        -m * g * length / 2 * np.sin(th)])  # fmt: skip
+        x_dd, th_dd = np.linalg.solve(mass, rhs)
+        return np.array([x_dot, x_dd, th_dot, th_dd])
+
+    def step(s, force, n=100):
+        h = 0.1 / n
+        for _ in range(n):
+            k1 = deriv(s, force)
+            k2 = deriv(s + h / 2 * k1, force)
+            k3 = deriv(s + h / 2 * k2, force)
+            k4 = deriv(s + h * k3, force)
+            s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return s
+
+    env = gym.make("mbplan/CartPoleSwingUp-v0")
+    obs, _ = env.reset(seed=0)
+    ref = obs.astype(np.float64)
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        force = float(rng.uniform(-10, 10))
+        obs, *_ = env.step(np.array([force], dtype=np.float32))
+        ref = step(ref, float(np.float32(force)))
+        assert np.allclose(obs, ref, atol=1e-4, rtol=1e-4), (obs, ref)
+        ref = obs.astype(np.float64)  # the observation is float32: restart from it
+    assert abs(ref[2]) > 0.5  # the forces moved the pole: the test compared real motion
+
+
 def test_point_obstacle_wall_blocks_and_is_penalised():
     task = make_task("mbplan/PointObstacle-v0")
     at_wall = torch.tensor([[-0.15, 0.0, 1.0, 0.0]])

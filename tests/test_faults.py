@@ -11,6 +11,7 @@ import csv
 import errno
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -177,3 +178,38 @@ def test_a_checkpoint_whose_pickle_would_run_code_is_refused_and_the_code_does_n
     with pytest.raises(CheckpointError, match="refused, its pickle would run code"):
         _pets(out, 3).train(resume=True)
     assert not marker.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agent", ["pets", "sac", "mbpo", "pilco"])
+def test_sigint_stops_every_agent_with_a_checkpoint_and_resume_finishes_the_run(agent, tmp_path):
+    out = tmp_path / "run"
+    proc = _start(agent, out)
+    assert proc.stdout is not None
+    proc.stdout.readline()  # "ready"
+    t0 = time.time()
+    while not (out / "checkpoint" / "state.pt").exists():
+        assert proc.poll() is None and time.time() - t0 < 300, "ended before its first checkpoint"
+        time.sleep(0.01)
+    time.sleep(0.3)  # past the first checkpoint, into the run
+    t_signal = time.time()
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode != 0  # interrupted, not finished
+    assert not (out / "summary.json").exists() and not (out / "checkpoint.tmp").exists()
+    state = load_state(out / "checkpoint" / "state.pt")
+    if agent != "pilco":  # the checkpoint is the signal's (PILCO keeps its last trial's)
+        assert (out / "checkpoint" / "state.pt").stat().st_mtime >= t_signal - 0.05
+    if agent in ("sac", "mbpo"):  # with the episode in progress, to be continued exactly
+        assert state["steps"] > 40 and state["obs"] is not None
+    proc = _start(agent, out)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err.decode()
+    if agent == "pets":  # PETS keeps the interrupted episode's transitions and replays it
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["episodes"] == 4 and len(summary["episode_returns"]) == 4
+        return
+    ref = _start(agent, tmp_path / "ref")
+    _, err = ref.communicate(timeout=600)
+    assert ref.returncode == 0, err.decode()
+    _assert_same(_outcome(out), _outcome(tmp_path / "ref"))

@@ -221,3 +221,33 @@ def test_runs_on_the_locomotion_envs(tmp_path, env):
     if env == "Hopper-v5":  # a barely trained model topples hoppers: those branches end there
         assert data.terminated.any()
         assert np.array_equal(data.terminated, agent.task.terminated(torch.as_tensor(data.next_obs)).numpy())
+
+
+class _NoisyStub:
+    """Member e predicts mean ``state + e + 1`` with variance ``(e + 1)^2 / 100`` per dimension."""
+
+    def predict(self, state, action):
+        e = state.shape[0]
+        k = torch.arange(1, e + 1, dtype=torch.float32).view(e, 1, 1)
+        return state + k, (k / 10) ** 2 * torch.ones_like(state)
+
+
+def test_each_branch_samples_its_members_gaussian(tmp_path):
+    # the branches draw next states from N(mean, var) of their member, not the mean alone
+    agent = MBPO(MBPOConfig.for_env("Pendulum-v1", **SMALL), tmp_path / "run")
+    agent.ensemble._elites = [0, 2]
+    agent.model = _NoisyStub()
+    obs = torch.zeros(20_000, 3)
+    _, nxt, _, _ = agent._step_model(obs)
+    near_one = (nxt[:, 0] - 1).abs() < 0.6  # member 0: mean 1, std 0.1; member 2: mean 3, std 0.3
+    one, three = nxt[near_one], nxt[~near_one]
+    assert 0.45 < near_one.float().mean() < 0.55
+    assert float(one.mean()) == pytest.approx(1.0, abs=0.01) and float(one.std()) == pytest.approx(
+        0.1, rel=0.05
+    )
+    assert float(three.mean()) == pytest.approx(3.0, abs=0.02) and float(three.std()) == pytest.approx(
+        0.3, rel=0.05
+    )
+    # the dimensions draw independent noise
+    corr = torch.corrcoef(one.T - one.T.mean(dim=1, keepdim=True))
+    assert float((corr - torch.eye(3)).abs().max()) < 0.05

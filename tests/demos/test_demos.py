@@ -60,3 +60,17 @@ def test_demo_cli_and_errors(tmp_path, capsys):
     with pytest.raises(ValueError, match="unknown demo"):
         run_demo("nope", tmp_path)
     assert set(DEMOS) >= {"obstacle", "mpc-vs-open-loop", "cem", "mppi-temperature", "ensemble"}
+
+
+@pytest.mark.slow
+def test_demo_all_draws_every_widget_and_lab(tmp_path, capsys):
+    # the README's `mbplan demo all`: every demo, each picture a real drawing
+    assert main(["demo", "all", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(DEMOS)} demo(s) drawn" in out
+    for name in DEMOS:
+        assert f"== {name}: " in out
+    pictures = sorted(tmp_path.glob("*.png"))
+    assert len(pictures) >= len(DEMOS)
+    for path in pictures:
+        assert_drawn(path)

@@ -279,3 +279,37 @@ def test_the_mean_rule_leaves_the_model_at_its_best_epoch_not_its_last(stop_on):
     mse, nll = _holdout_scores(ens, xn[hold], yn[hold])
     now = float((nll if stop_on == "nll" else mse).mean())
     assert now == pytest.approx(scores[m.best_epoch], rel=1e-5)
+
+
+def test_bfloat16_inference_stays_close_to_float32():
+    # the README's promise for --bfloat16 planning: the same trained ensemble's
+    # predictions in bfloat16 within a few percent of float32's
+    x, y = interval_data(n=400)
+    f32 = ProbabilisticEnsemble(1, 1, 3, hidden=64, depth=2, seed=1)
+    f32.fit(x, y, epochs=60, seed=2)
+    bf16 = ProbabilisticEnsemble(1, 1, 3, hidden=64, depth=2, seed=1, inference_dtype=torch.bfloat16)
+    bf16.load_state_dict(f32.state_dict())  # weights, bounds and normalisers
+    q = torch.linspace(-1, 1, 200).unsqueeze(1)
+    (m32, v32), (m16, v16) = f32.predict(q), bf16.predict(q)
+    assert m16.dtype == torch.float32 and not torch.equal(m16, m32)  # bfloat16 did run
+    with torch.no_grad():  # and the float32 inference path is the trained forward itself
+        fwd, _ = f32(((q - f32.x_mean) / f32.x_std).unsqueeze(0).expand(3, -1, -1))
+    assert torch.allclose(m32, fwd * f32.y_std + f32.y_mean, atol=1e-5)
+    scale = float(m32.abs().max())
+    assert float((m16 - m32).abs().max()) < 0.03 * scale
+    assert float(((v16 - v32).abs() / v32).median()) < 0.05
+
+
+def test_the_learned_log_variance_bounds_hold_far_from_the_data_and_move_in_training():
+    x, y = interval_data(n=300, noise=0.1)
+    ens = ProbabilisticEnsemble(1, 1, 2, hidden=32, depth=2, seed=0)
+    before = (ens.max_logvar.detach().clone(), ens.min_logvar.detach().clone())
+    ens.fit(x, y, epochs=80, patience=80, seed=1)
+    assert not torch.equal(ens.max_logvar.detach(), before[0]) or not torch.equal(
+        ens.min_logvar.detach(), before[1]
+    )
+    far = torch.tensor([[-1e3], [-50.0], [0.0], [50.0], [1e3]])
+    xe = ((far - ens.x_mean) / ens.x_std).unsqueeze(0).expand(2, -1, -1)
+    _, logvar = ens(xe)
+    assert torch.isfinite(logvar).all()
+    assert bool((logvar <= ens.max_logvar + 1e-5).all() and (logvar >= ens.min_logvar - 1e-5).all())

@@ -77,6 +77,7 @@ def test_a_local_sweep_writes_each_run_and_the_report_and_skips_finished_runs(tm
     assert sorted((r["setting"], r["seed"]) for r in rows) == [
         ("planner=cem", "0"), ("planner=cem", "1"), ("planner=mppi", "0"), ("planner=mppi", "1")]  # fmt: skip
     assert all(r["status"] == "finished" and float(r["env_steps"]) == 6 for r in rows)
+    assert {r["planner"] for r in rows} == {"cem", "mppi"}  # a column per swept setting
     config = json.loads((out / "runs" / "planner=mppi" / "seed=1" / "config.json").read_text())
     assert config["planner"] == "mppi" and config["seed"] == 1 and config["samples"] == 30
     assert "| planner=cem | 2 |" in (out / "sweep.md").read_text()

@@ -385,6 +385,7 @@ def report(out: Path, outcomes: Sequence[Outcome] | None = None) -> list[dict[st
         rows.append(
             dict(
                 setting=run_dir.parent.name,
+                **_settings_of(run_dir.parent.name),
                 seed=int(run_dir.name.split("=", 1)[1]),
                 final_return=ret,
                 best_return=summary.get("best_return", ret),
@@ -394,17 +395,25 @@ def report(out: Path, outcomes: Sequence[Outcome] | None = None) -> list[dict[st
             )
         )
     for (label, seed), error in sorted(failed.items()):
-        rows.append(dict(setting=label, seed=seed, final_return=math.nan, best_return=math.nan,
-                         env_steps=math.nan, wall_s=math.nan, status=f"failed: {error}"))  # fmt: skip
+        rows.append(dict(setting=label, **_settings_of(label), seed=seed, final_return=math.nan,
+                         best_return=math.nan, env_steps=math.nan, wall_s=math.nan,
+                         status=f"failed: {error}"))  # fmt: skip
     if not rows:
         return rows
     with (out / "sweep.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]), restval="")
         writer.writeheader()
         writer.writerows(rows)
     _write_table(out, rows)
     _plot_curves(out, sorted({r["setting"] for r in rows if r["status"] == "finished"}))
     return rows
+
+
+def _settings_of(label: str) -> dict[str, str]:
+    """``{"horizon": "15", ...}`` of a run folder's label (none for ``default``)."""
+    if label == "default":
+        return {}
+    return dict(part.partition("=")[::2] for part in label.split(","))
 
 
 def _write_table(out: Path, rows: list[dict[str, Any]]) -> None:

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Mutation testing of one core module with cosmic-ray (the `dev` extra), in a scratch
+# copy of the tree so the working tree is never left mutated:
+#
+#   tools/mutation.sh MODULE TESTS [TIMEOUT_S]
+#   tools/mutation.sh src/mbplan/mpc.py "tests/test_mpc.py tests/test_mpc_simulator.py"
+#
+# Prints cosmic-ray's report (each surviving mutant's diff) and the kill count; the
+# session database is kept in runs/mutation/ so a stopped run continues where it was.
+# Long (a test run per mutant): not part of CI.
+set -euo pipefail
+module=$1; tests=$2; timeout=${3:-120}
+root=$(cd "$(dirname "$0")/.." && pwd)
+name=$(basename "$module" .py)
+work=/tmp/mbplan-mutation-$name
+out=$root/runs/mutation; mkdir -p "$out"
+rm -rf "$work" && mkdir -p "$work"
+(cd "$root" && git ls-files -co --exclude-standard | tar cf - -T - | tar xf - -C "$work")
+cat > "$work/cosmic-ray.toml" <<TOML
+[cosmic-ray]
+module-path = "$module"
+timeout = $timeout
+excluded-modules = []
+test-command = "env PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 -m pytest -x -q -p no:cacheprovider $tests"
+
+[cosmic-ray.distributor]
+name = "local"
+TOML
+cd "$work"
+db=$out/$name.sqlite
+[ -f "$db" ] || cosmic-ray init cosmic-ray.toml "$db"
+cosmic-ray baseline cosmic-ray.toml
+cosmic-ray exec cosmic-ray.toml "$db"
+cr-report "$db" --show-pending | tee "$out/$name.report.txt" | tail -5

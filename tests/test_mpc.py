@@ -135,3 +135,36 @@ def test_mpc_takes_a_rollout_and_for_model_picks_the_one_a_model_calls_for():
             return total
 
     assert MPC(Discounted(), planner, horizon=3).act(np.array([1.0]))[0] < 0
+
+
+def test_mpc_defaults_replan_every_step_and_time_each_plan():
+    import time as _time
+
+    calls = []
+
+    class Slow(CEM):
+        def plan(self, objective, warm_start=None, **kw):
+            calls.append(1)
+            _time.sleep(0.02)
+            return super().plan(objective, warm_start, **kw)
+
+    mpc = MPC(RolloutCost(integrator, distance_cost), Slow([-1.0], [1.0], num_samples=20, iterations=1), 3)
+    for _ in range(3):
+        mpc.act(np.array([1.0]))
+    assert len(calls) == 3  # closed loop by default: a plan per step
+    assert len(mpc.plan_ms) == 3 and all(20.0 <= ms < 500.0 for ms in mpc.plan_ms)  # milliseconds
+
+
+def test_mpc_flattens_a_multi_dimensional_state():
+    # a double integrator (x, v): the measured state may come as (2,) or (1, 2)
+    def dynamics(x, u):
+        return torch.stack([x[:, 0] + 0.1 * x[:, 1], x[:, 1] + 0.1 * u[:, 0]], dim=1)
+
+    def cost(x, u, nxt):
+        return nxt[:, 0] ** 2 + 0.1 * nxt[:, 1] ** 2
+
+    planner = CEM([-1.0], [1.0], num_samples=60, iterations=3, seed=0)
+    mpc = MPC(RolloutCost(dynamics, cost), planner, horizon=10)
+    a = mpc.act(np.array([[1.0, 0.0]], dtype=np.float32))
+    assert a.shape == (1,) and float(a[0]) < 0  # brake towards the origin
+    assert mpc.act(torch.tensor([1.0, 0.0])).shape == (1,)

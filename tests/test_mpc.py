@@ -3,7 +3,7 @@ import pytest
 import torch
 
 import mbplan
-from mbplan import CEM, MPC, MPPI, RandomShooting, RolloutCost, rollout_states
+from mbplan import CEM, MPC, MPPI, RandomShooting, Rollout, RolloutCost, rollout_states
 
 
 def integrator(x, u):
@@ -168,3 +168,44 @@ def test_mpc_flattens_a_multi_dimensional_state():
     a = mpc.act(np.array([[1.0, 0.0]], dtype=np.float32))
     assert a.shape == (1,) and float(a[0]) < 0  # brake towards the origin
     assert mpc.act(torch.tensor([1.0, 0.0])).shape == (1,)
+
+
+def test_mpc_edges_the_mutation_run_of_mpc_py_found_untested():
+    # each assertion below fails on a mutant of mpc.py that the earlier tests let live
+    class Spy(CEM):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.plans, self.advanced = 0, []
+
+        def plan(self, objective, warm_start=None, **kw):
+            self.plans += 1
+            return super().plan(objective, warm_start, **kw)
+
+        def advance(self, steps=1):
+            self.advanced.append(steps)
+            super().advance(steps)
+
+    rollout = RolloutCost(integrator, distance_cost)
+    one = MPC(rollout, Spy([-1.0], [1.0], num_samples=10, iterations=1), horizon=1)  # H = 1 is allowed
+    assert one.act(np.array([0.5])).shape == (1,)
+    spy = Spy([-1.0], [1.0], num_samples=10, iterations=1)
+    every2 = MPC(rollout, spy, horizon=4, replan_every=2)
+    for _ in range(5):
+        every2.act(np.array([1.0]))
+    assert spy.plans == 3 and spy.advanced == [1] * 5  # steps 0, 2, 4; the planner told of each step
+    # the tail padded with the bounds' centre, one row of nu = 2 actions
+    two = CEM([-1.0, 0.0], [1.0, 4.0], num_samples=20, iterations=1, seed=0)
+    mpc = MPC(RolloutCost(lambda x, u: x + u, lambda x, u, n: (n**2).sum(1)), two, horizon=3, pad="center")
+    mpc.act(np.zeros(2, dtype=np.float32))
+    assert mpc.plan.shape == (3, 2) and torch.equal(mpc.plan[-1], torch.tensor([0.0, 2.0]))
+
+    class Float64(Rollout):
+        state_dtype = torch.float64
+
+        def __call__(self, state, actions):
+            seen.append(state.dtype)
+            return (actions**2).sum(dim=(1, 2))
+
+    seen = []
+    MPC(Float64(), CEM([-1.0], [1.0], num_samples=10, iterations=1), horizon=2).act(np.array([1.0]))
+    assert seen and all(d == torch.float64 for d in seen)  # measured in the rollout's dtype

@@ -148,7 +148,20 @@ class Planner(ABC):
             device: ``"cpu"`` or ``"cuda"``.
             keep_nominal: keep the warm start when it beats the new plan.
         """
-        return cls.from_space(space, num_samples=samples, seed=seed, device=device, keep_nominal=keep_nominal)
+        own = cls.own_settings(
+            iterations=iterations, noise_std=noise_std, temperature=temperature, elite_fraction=elite_fraction
+        )
+        return cls.from_space(
+            space, num_samples=samples, seed=seed, device=device, keep_nominal=keep_nominal, **own
+        )
+
+    @classmethod
+    def own_settings(
+        cls, *, iterations: int | None, noise_std: float | None, temperature: float, elite_fraction: float
+    ) -> dict[str, Any]:
+        """The constructor arguments this planner takes of the shared settings of
+        :meth:`from_settings` (random shooting: none)."""
+        return {}
 
     @property
     def nu(self) -> int:

@@ -126,32 +126,12 @@ class CEM(Planner):
     """
 
     @classmethod
-    def from_settings(
-        cls,
-        space: Any,
-        *,
-        samples: int,
-        iterations: int | None = None,
-        noise_std: float | None = None,
-        temperature: float = 1.0,
-        elite_fraction: float = 0.1,
-        seed: int | None = None,
-        device: str = "cpu",
-        keep_nominal: bool = False,
-    ) -> Planner:
-        """See :meth:`Planner.from_settings`; uses the samples, iterations, the initial std
-        (``noise_std``) and the elite fraction."""
+    def own_settings(
+        cls, *, iterations: int | None, noise_std: float | None, temperature: float, elite_fraction: float
+    ) -> dict[str, Any]:
+        """The iterations (when given), the initial std (``noise_std``) and the elite fraction."""
         extra = {} if iterations is None else {"iterations": iterations}
-        return cls.from_space(
-            space,
-            num_samples=samples,
-            init_std=noise_std,
-            elite_fraction=elite_fraction,
-            seed=seed,
-            device=device,
-            keep_nominal=keep_nominal,
-            **extra,
-        )
+        return dict(init_std=noise_std, elite_fraction=elite_fraction, **extra)
 
     def __init__(
         self,

@@ -55,31 +55,11 @@ class MPPI(Planner):
     """
 
     @classmethod
-    def from_settings(
-        cls,
-        space: Any,
-        *,
-        samples: int,
-        iterations: int | None = None,
-        noise_std: float | None = None,
-        temperature: float = 1.0,
-        elite_fraction: float = 0.1,
-        seed: int | None = None,
-        device: str = "cpu",
-        keep_nominal: bool = False,
-    ) -> Planner:
-        """See :meth:`Planner.from_settings`; uses the samples, iterations (1 when None),
-        the noise std and the temperature."""
-        return cls.from_space(
-            space,
-            num_samples=samples,
-            noise_std=noise_std,
-            temperature=temperature,
-            iterations=iterations or 1,
-            seed=seed,
-            device=device,
-            keep_nominal=keep_nominal,
-        )
+    def own_settings(
+        cls, *, iterations: int | None, noise_std: float | None, temperature: float, elite_fraction: float
+    ) -> dict[str, Any]:
+        """The iterations (1 when None), the noise std and the temperature."""
+        return dict(noise_std=noise_std, temperature=temperature, iterations=iterations or 1)
 
     def __init__(
         self,

@@ -69,12 +69,30 @@ def _kill_in_commit(n: int) -> None:
     RunDir.commit_checkpoint = commit  # type: ignore[method-assign]
 
 
+def _slow_down(agent: Any) -> None:
+    """Sleep 20 ms in each env step (SAC, MBPO) or 0.5 s in each episode or trial (PETS, PILCO)."""
+    import time
+
+    name, pause = next((n, t) for n, t in (("_step", 0.02), ("_episode", 0.5), ("_one_trial", 0.5))
+                       if hasattr(agent, n))  # fmt: skip
+    original = getattr(agent, name)
+
+    def slowed(*args: Any, **kwargs: Any) -> Any:
+        time.sleep(pause)
+        return original(*args, **kwargs)
+
+    setattr(agent, name, slowed)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("agent", choices=("pets", "sac", "mbpo", "pilco"))
     p.add_argument("out", type=Path)
     p.add_argument("--kill-in-commit", type=int, default=0)
     p.add_argument("--long", action="store_true")
+    p.add_argument(
+        "--slow", action="store_true", help="sleep in every step or trial (the same results, later)"
+    )
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -83,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.kill_in_commit:
         _kill_in_commit(args.kill_in_commit)
     agent = make_agent(args.agent, args.out, args.long)
+    if args.slow:  # so that a signal sent after the first checkpoint lands inside the run
+        _slow_down(agent)
     print("ready", flush=True)  # imports done: a kill from now on lands inside the run
     agent.train(resume=(args.out / "run.json").exists())
     return 0

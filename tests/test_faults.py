@@ -184,14 +184,14 @@ def test_a_checkpoint_whose_pickle_would_run_code_is_refused_and_the_code_does_n
 @pytest.mark.parametrize("agent", ["pets", "sac", "mbpo", "pilco"])
 def test_sigint_stops_every_agent_with_a_checkpoint_and_resume_finishes_the_run(agent, tmp_path):
     out = tmp_path / "run"
-    proc = _start(agent, out)
+    proc = _start(agent, out, "--slow")  # sleeps in each step: the signal lands inside the run
     assert proc.stdout is not None
     proc.stdout.readline()  # "ready"
     t0 = time.time()
     while not (out / "checkpoint" / "state.pt").exists():
         assert proc.poll() is None and time.time() - t0 < 300, "ended before its first checkpoint"
         time.sleep(0.01)
-    time.sleep(0.3)  # past the first checkpoint, into the run
+    time.sleep(0.1)  # past the first checkpoint, into the run
     t_signal = time.time()
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=120)

@@ -456,7 +456,9 @@ class PILCO:
         if resume and not self.load_checkpoint():
             self.run.start_over(self.quiet)
         self.run.write_config(asdict(self.config))
-        old = signal.signal(signal.SIGTERM, self._on_signal)
+        # SIGINT too, explicitly: a process started in the background inherits SIGINT
+        # ignored, and Python then installs no KeyboardInterrupt of its own
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             t_start = time.perf_counter() - self.wall_s
             if self.trial == 0:
@@ -470,7 +472,8 @@ class PILCO:
                     break
                 self._one_trial(t_start)
         finally:
-            signal.signal(signal.SIGTERM, old)
+            for s, h in handlers.items():
+                signal.signal(s, h)
         return self._finish()
 
     def _one_trial(self, t_start: float) -> None:

@@ -54,6 +54,12 @@ def test_every_option_is_a_config_field_and_every_field_an_option(name):
             assert action.default in (None, "auto")  # unset: the task's profile, then the dataclass
 
 
+def test_the_env_option_names_the_known_tasks():
+    for parser in _commands().values():
+        env = next(a for a in parser._actions if a.dest == "env")
+        assert env.required and "mbplan/CartPoleSwingUp-v0" in env.help and "Hopper-v5" in env.help
+
+
 def test_the_help_shows_the_dataclass_default():
     helps = {a.dest: a.help for a in _commands()["pets"]._actions}
     assert helps["horizon"] == "H (default: 25; a task's profile may set its own)"

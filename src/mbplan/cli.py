@@ -122,6 +122,8 @@ def add_settings(
         kwargs: dict[str, Any] = dict(dest=f.name, default=defaults.get(f.name))
         if f.default is dataclasses.MISSING or f.name == "env":
             kwargs["required"] = True
+            if f.name == "env":
+                help_text += f"; mbplan's tasks: {', '.join(sorted(TASKS))}"
         else:
             shown = defaults.get(f.name, f.default)
             if shown is not None and kind is not bool:

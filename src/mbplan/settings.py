@@ -13,6 +13,7 @@ the same words. A field declared without :func:`setting` is still type-checked
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import math
 import re
@@ -111,7 +112,9 @@ def field_docs(cls: type) -> dict[str, str]:
     return {k: re.sub(r"``([^`]*)``", r"\1", v) for k, v in docs.items()}
 
 
+@functools.cache
 def _resolved_types(cls: type) -> dict[str, Any]:
+    """A class's evaluated annotations, once per class (every config built checks each field)."""
     return typing.get_type_hints(cls)
 
 

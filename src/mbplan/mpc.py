@@ -9,6 +9,7 @@ from a fresh measurement, MPC is feedback control even though each plan is open-
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, Literal
 
@@ -19,7 +20,7 @@ from torch import Tensor
 from mbplan.models.base import DynamicsModel, SequenceModel
 from mbplan.planners.base import Planner
 from mbplan.rollout import Rollout, RolloutCost, SequenceRolloutCost, TrajectorySampler
-from mbplan.types import Dynamics, PlanResult, StepCost, TerminalCost, Termination, as_tensor
+from mbplan.types import Dynamics, IterationStats, PlanResult, StepCost, TerminalCost, Termination, as_tensor
 
 
 def rollout_for(
@@ -104,6 +105,7 @@ class MPC:
         self.pad = pad
         self.last_result: PlanResult | None = None
         self.plan_ms: list[float] = []
+        self.step_stats: list[IterationStats | None] = []
         self._plan: Tensor | None = None
         self._since_plan = 0
 
@@ -141,12 +143,32 @@ class MPC:
         rollout = rollout_for(model, cost, terminal_cost=terminal_cost, terminated=terminated, **options)
         return cls(rollout, planner, horizon, replan_every=replan_every, open_loop=open_loop, pad=pad)
 
+    def trace(self) -> dict[str, np.ndarray]:
+        """This episode's per-step planner figures, ``(T,)`` each, NaN where no plan was made.
+
+        ``plan_best_cost`` and ``plan_mean_cost`` are the best and the mean sampled cost
+        of each plan's last iteration; ``plan_ess`` is MPPI's effective sample size
+        (NaN for the other planners).
+        """
+        nan = math.nan
+        stats = self.step_stats
+        out = {
+            "plan_best_cost": np.array([s.best_cost if s else nan for s in stats], dtype=np.float64),
+            "plan_mean_cost": np.array([s.mean_cost if s else nan for s in stats], dtype=np.float64),
+        }
+        if any(s is not None and s.ess is not None for s in stats):
+            out["plan_ess"] = np.array(
+                [s.ess if s and s.ess is not None else nan for s in stats], dtype=np.float64
+            )
+        return out
+
     def reset(self) -> None:
         """Start a new episode: forget the plan, the warm start and the planner's memory."""
         self._plan = None
         self._since_plan = 0
         self.last_result = None
         self.plan_ms = []
+        self.step_stats = []
         self.planner.reset()
 
     @property
@@ -180,6 +202,9 @@ class MPC:
             self.last_result = result
             self._plan = result.actions
             self._since_plan = 0
+            self.step_stats.append(result.iterations[-1] if result.iterations else None)
+        else:
+            self.step_stats.append(None)
         assert self._plan is not None
         action = self._plan[0].clone()
         tail = self._plan[-1:] if self.pad == "last" else planner.center.unsqueeze(0)

@@ -4,7 +4,9 @@ The model is the task's own torch equations (``model="true"``) or MuJoCo itself
 (``model="simulator"``, planned from the env's full physics state). The episodes are
 played by the loop the agents evaluate with (:func:`~mbplan.agents.evaluation.play_episode`),
 and the run folder gets ``config.json``, ``progress.csv`` (a row per episode),
-``summary.json`` and ``trajectory.png``.
+``summary.json``, ``trajectory.png`` (the task's few signals, the step cost and the
+planner's own figures per step), ``trajectory.csv`` (every observation, action, reward
+and planner figure per step) and, with ``video``, ``videos/``.
 """
 
 from __future__ import annotations
@@ -23,11 +25,13 @@ from mbplan.agents.evaluation import play_episode
 from mbplan.models.simulator import MujocoSimulator
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
-from mbplan.plotting import plot_episodes
+from mbplan.plotting import plot_episodes, write_trajectory
 from mbplan.rollout import RolloutCost, SequenceRolloutCost
 from mbplan.runs import RunDir
 from mbplan.settings import SettingError, check_settings, device_setting, setting
 from mbplan.tasks import MUJOCO_TASKS, MujocoTask, Task, make_task
+from mbplan.tasks.base import signals_for
+from mbplan.video import EpisodeVideos, env_fps
 
 MODELS = ("auto", "true", "simulator")
 
@@ -56,6 +60,8 @@ class PlanConfig:
         compile: torch.compile the rollout (known dynamics).
         threads: the simulator's rollout threads (torch's thread count when None).
         env_kwargs: env settings shared by env and cost, e.g. push=1.0.
+        video: record every episode to DIR/videos (MP4 and GIF, the step and return on
+            each frame).
     """
 
     env: str
@@ -76,6 +82,7 @@ class PlanConfig:
     compile: bool = False
     threads: int | None = setting(None, low=1)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    video: bool = False
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -141,7 +148,12 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
     task.check(task.make_env())
     config = config.resolved(task)
     check_plan(config, task)
-    env = task.make_env(**({"max_episode_steps": config.max_steps} if config.max_steps else {}))
+    env_kw = {"max_episode_steps": config.max_steps} if config.max_steps else {}
+    say = (lambda msg: None) if quiet else print
+    videos = EpisodeVideos(run.path, config.episodes, every=1, say=say) if config.video else None
+    env = (videos.env(task.make_env, **env_kw) if videos is not None else None) or task.make_env(**env_kw)
+    if videos is not None and not videos.enabled:
+        videos = None
     assert config.samples is not None and config.horizon is not None
     planner = make_planner(
         config.planner,
@@ -180,11 +192,14 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
     run.claim("plan")
     run.write_config(settings)
     returns, plan_ms, all_obs, all_costs = [], [], [], []
+    all_actions, all_rewards, traces = [], [], []
+    video_files: list[str] = []
     t_start = time.perf_counter()
     limit = env.spec.max_episode_steps if env.spec else None
     for ep in range(config.episodes):
         bar = tqdm(total=limit, desc=f"episode {ep}", leave=False, disable=quiet)
         t_ep = time.perf_counter()
+        frames: list[np.ndarray] | None = [] if videos is not None else None
         episode = play_episode(
             env,
             mpc.act,
@@ -192,14 +207,21 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
             on_reset=mpc.reset,
             state=sim.get_state if sim is not None else None,
             on_step=partial(bar.update, 1),
+            frames=frames,
         )
         bar.close()
+        if videos is not None and frames:
+            written = videos.save(f"episode-{ep:04d}", frames, episode.rewards, f"episode {ep}", env_fps(env))
+            video_files.extend(str(p.relative_to(run.path)) for p in written)
         costs = -episode.rewards
         ep_ms = float(np.median(mpc.plan_ms))
         returns.append(episode.total)
         plan_ms.extend(mpc.plan_ms)
         all_obs.append(episode.observations)
         all_costs.append(costs)
+        all_actions.append(episode.actions)
+        all_rewards.append(episode.rewards)
+        traces.append(mpc.trace())
         row = dict(
             episode=ep,
             episode_return=episode.total,
@@ -216,8 +238,11 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         all_costs,
         run.path / "trajectory.png",
         title=f"{config.env}: {config.planner}{' open-loop' if config.open_loop else ' MPC'}",
-        obs_labels=task.obs_labels,
+        signals=signals_for(task, all_obs[0].shape[1]),
+        planner=traces,
     )
+    write_trajectory(run.path / "trajectory.csv", all_obs, all_actions, all_rewards,
+                     obs_labels=task.obs_labels, planner=traces)  # fmt: skip
     summary: dict[str, Any] = dict(
         mean_return=float(np.mean(returns)),
         episode_returns=returns,
@@ -226,7 +251,10 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         env_steps=int(sum(len(c) for c in all_costs)),
         wall_s=time.perf_counter() - t_start,
         plot=plot.name,
+        trajectory="trajectory.csv",
     )
+    if video_files:
+        summary["videos"] = video_files
     if sim is not None:
         summary["physics_steps"] = sim.physics_steps
         summary["physics_steps_per_s"] = sim.physics_steps / max(1e-9, float(np.sum(plan_ms)) / 1e3)

@@ -11,6 +11,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mbplan.tasks.base import Signal, signals_for  # noqa: E402
+
+#: Per-step planner figures a trajectory plot draws, and their axis labels.
+PLANNER_PANELS = {
+    "plan_best_cost": "plan cost",
+    "plan_ess": "MPPI effective samples",
+    "plan_particle_std": "particles' cost std",
+}
+
 
 def plot_episodes(
     observations: Sequence[np.ndarray],
@@ -18,45 +27,132 @@ def plot_episodes(
     path: str | Path,
     *,
     title: str,
-    obs_labels: Sequence[str] | None = None,
+    signals: Sequence[Signal] | None = None,
+    planner: Sequence[dict[str, np.ndarray]] | None = None,
 ) -> Path:
-    """Plot each episode's observations and step costs over time.
+    """Each episode's chosen signals, step costs and planner figures over time, a panel each.
+
+    Episode 0 is drawn solid, later ones faint. Only the task's few signals are drawn
+    (with units); every observation entry is in ``trajectory.csv``
+    (:func:`write_trajectory`).
 
     Args:
         observations: per episode, ``(T + 1, nx)`` observations.
         costs: per episode, ``(T,)`` step costs.
         path: PNG to write.
         title: figure title.
-        obs_labels: names of the ``nx`` observation dimensions.
+        signals: what to draw (:func:`~mbplan.tasks.base.signals_for`); the first four
+            entries when None.
+        planner: per episode, per-step planner figures ``(T,)`` keyed as in
+            :data:`PLANNER_PANELS` (``plan_mean_cost`` is drawn with the best cost);
+            NaN where no plan was made.
 
     Returns:
         The written path.
     """
     nx = observations[0].shape[1]
-    labels = list(obs_labels) if obs_labels is not None else [f"obs[{i}]" for i in range(nx)]
-    fig, (ax_obs, ax_cost) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    sigs = list(signals) if signals is not None else signals_for(None, nx)
+    panels = [s.label for s in sigs] + ["step cost"]
+    keys = [
+        k for k in PLANNER_PANELS if planner and any(k in ep and np.isfinite(ep[k]).any() for ep in planner)
+    ]
+    panels += [PLANNER_PANELS[k] for k in keys]
+    fig, axes = plt.subplots(
+        len(panels), 1, figsize=(8, 1.55 * len(panels) + 0.9), sharex=True, squeeze=False
+    )
+    ax = axes[:, 0]
+    color = "#1c7ed6"
     for ep, (obs, cost) in enumerate(zip(observations, costs, strict=True)):
-        alpha = 1.0 if ep == 0 else 0.35
-        for d in range(nx):
-            ax_obs.plot(
-                obs[:, d],
-                color=colors[d % len(colors)],
-                alpha=alpha,
-                label=labels[d] if ep == 0 else None,
-            )
-        ax_cost.plot(np.arange(1, len(cost) + 1), cost, color="k", alpha=alpha, label=f"episode {ep}")
-    ax_obs.set_ylabel("observation")
-    ax_obs.legend(loc="best", fontsize="small")
-    ax_obs.set_title(title)
-    ax_cost.set_ylabel("step cost")
-    ax_cost.set_xlabel("step")
-    if len(costs) <= 6:
-        ax_cost.legend(loc="best", fontsize="small")
+        alpha, lw = (1.0, 1.4) if ep == 0 else (0.3, 1.0)
+        for i, sig in enumerate(sigs):
+            ax[i].plot(np.arange(len(obs)), sig.values(obs), color=color, alpha=alpha, lw=lw)
+        steps = np.arange(1, len(cost) + 1)
+        ax[len(sigs)].plot(steps, cost, color="k", alpha=alpha, lw=lw)
+        if planner is not None:
+            stats = planner[ep]
+            for j, key in enumerate(keys):
+                a = ax[len(sigs) + 1 + j]
+                if key in stats:
+                    a.plot(steps[: len(stats[key])], stats[key], color="#e8590c", alpha=alpha, lw=lw,
+                           label="best" if ep == 0 and key == "plan_best_cost" else None)  # fmt: skip
+                if key == "plan_best_cost" and "plan_mean_cost" in stats:
+                    mean = stats["plan_mean_cost"]
+                    a.plot(steps[: len(mean)], mean, color="#868e96", alpha=alpha, lw=lw,
+                           label="mean of samples" if ep == 0 else None)  # fmt: skip
+    for a, label in zip(ax, panels, strict=True):
+        a.set_ylabel(label, fontsize=8, rotation=0, ha="right", va="center")
+        a.grid(alpha=0.3)
+        a.tick_params(labelsize=8)
+    if keys and keys[0] == "plan_best_cost":
+        plan_ax = ax[len(sigs) + 1]
+        plan_ax.legend(loc="best", fontsize=7)
+        best = np.concatenate([ep.get("plan_best_cost", np.array([np.nan])) for ep in planner or []])
+        if np.nanmin(best) > 0:
+            plan_ax.set_yscale("log")
+    ax[-1].set_xlabel("step")
+    more = f"; all {nx} observation entries in trajectory.csv" if len(sigs) < nx else ""
+    episodes = len(observations)
+    note = f"{episodes} episode{'s' if episodes > 1 else ''} (the first solid){more}"
+    fig.suptitle(f"{title}\n{note}", fontsize=10)
     fig.tight_layout()
     out = Path(path)
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=100)
     plt.close(fig)
+    return out
+
+
+def write_trajectory(
+    path: str | Path,
+    observations: Sequence[np.ndarray],
+    actions: Sequence[np.ndarray],
+    rewards: Sequence[np.ndarray],
+    *,
+    obs_labels: Sequence[str] | None = None,
+    planner: Sequence[dict[str, np.ndarray]] | None = None,
+) -> Path:
+    """Every observation, action and reward of each episode as ``trajectory.csv``.
+
+    One row per step ``t = 0 .. T`` and episode: the observation at ``t``, the action
+    taken from it, the reward it earned and the planner's figures of the plan made at
+    ``t`` (empty where none was made); the last row of an episode holds its final
+    observation and no action.
+
+    Args:
+        path: the CSV to write.
+        observations: per episode ``(T + 1, nx)``.
+        actions: per episode ``(T, nu)``.
+        rewards: per episode ``(T,)``.
+        obs_labels: the ``nx`` column names (``obs[i]`` when None).
+        planner: per episode, per-step figures ``(T,)`` by name.
+
+    Returns:
+        The written path.
+    """
+    import csv
+
+    nx = observations[0].shape[1]
+    nu = actions[0].shape[1] if actions[0].ndim == 2 and actions[0].size else 0
+    names = (
+        list(obs_labels)
+        if obs_labels is not None and len(obs_labels) == nx
+        else [f"obs[{i}]" for i in range(nx)]
+    )
+    keys = sorted({k for ep in planner or [] for k in ep})
+    out = Path(path)
+    with out.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["episode", "step", *names, *[f"action[{i}]" for i in range(nu)], "reward", *keys])
+        for ep, (obs, act, rew) in enumerate(zip(observations, actions, rewards, strict=True)):
+            stats = planner[ep] if planner is not None else {}
+            for t in range(len(obs)):
+                row: list[object] = [ep, t, *(repr(float(v)) for v in obs[t])]
+                if t < len(rew):
+                    row += [repr(float(v)) for v in act[t]] + [repr(float(rew[t]))]
+                    row += ["" if k not in stats or not np.isfinite(stats[k][t]) else repr(float(stats[k][t]))
+                            for k in keys]  # fmt: skip
+                else:
+                    row += [""] * (nu + 1 + len(keys))
+                w.writerow(row)
     return out
 
 

@@ -7,6 +7,7 @@ the planner.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -242,6 +243,8 @@ class TrajectorySampler(Rollout):
             generator = torch.Generator()
             generator.manual_seed(0 if seed is None else int(seed))
         self.generator = generator
+        #: The particles' cost std of the cheapest sequence of the last call (NaN before one).
+        self.last_particle_std = math.nan
 
     def _randn_like(self, t: Tensor) -> Tensor:
         return torch.randn(t.shape, generator=self.generator, dtype=t.dtype).to(t.device)
@@ -327,4 +330,8 @@ class TrajectorySampler(Rollout):
         cost = pc.mean(dim=1)
         if self.risk != 0.0 and pc.shape[1] > 1:
             cost = cost + self.risk * pc.std(dim=1, unbiased=False)
+        # the spread of the cheapest sequence's particles: how much the members disagree
+        # about the plan the planner is about to prefer (read by PETS's trajectory plot)
+        cheapest = pc[torch.nan_to_num(cost, nan=math.inf).argmin()]
+        self.last_particle_std = float(cheapest.std(unbiased=False)) if pc.shape[1] > 1 else 0.0
         return cost

@@ -19,12 +19,14 @@ class Episode:
         rewards: ``(T,)`` the env's rewards.
         terminated: whether it ended by termination (not by the time limit).
         total: the return, summed in step order.
+        actions: ``(T, act_dim)`` the actions sent to the env.
     """
 
     observations: np.ndarray
     rewards: np.ndarray
     terminated: bool
     total: float
+    actions: np.ndarray
 
 
 def play_episode(
@@ -35,6 +37,7 @@ def play_episode(
     on_reset: Callable[[], None] | None = None,
     state: Callable[[gym.Env], Any] | None = None,
     on_step: Callable[[], None] | None = None,
+    frames: list[np.ndarray] | None = None,
 ) -> Episode:
     """Play one episode of ``act`` from ``env.reset(seed=seed)``.
 
@@ -46,21 +49,27 @@ def play_episode(
         state: what the controller measures, ``state(env)``; the observation when None
             (the simulator model plans from MuJoCo's full physics state instead).
         on_step: runs after every step (a progress bar).
+        frames: when given, ``env.render()``'s frame after every step is appended
+            (the env made with ``render_mode="rgb_array"``): ``T`` frames for ``T`` steps.
     """
     obs, _ = env.reset(seed=seed)
     if on_reset is not None:
         on_reset()
-    observations, rewards = [obs], []
+    observations, rewards, actions = [obs], [], []
     total, done, terminated = 0.0, False, False
     while not done:
-        obs, reward, terminated, truncated, _ = env.step(act(state(env) if state is not None else obs))
+        action = act(state(env) if state is not None else obs)
+        actions.append(np.asarray(action, dtype=np.float64).reshape(-1))
+        obs, reward, terminated, truncated, _ = env.step(action)
         observations.append(obs)
         rewards.append(float(reward))
         total += float(reward)
         done = terminated or truncated
+        if frames is not None:
+            frames.append(env.render())  # type: ignore[arg-type]
         if on_step is not None:
             on_step()
-    return Episode(np.array(observations), np.array(rewards), bool(terminated), total)
+    return Episode(np.array(observations), np.array(rewards), bool(terminated), total, np.array(actions))
 
 
 def episode_returns(

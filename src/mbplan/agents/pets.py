@@ -50,7 +50,9 @@ from mbplan.runs import (
 )
 from mbplan.settings import check_settings, device_setting, setting
 from mbplan.tasks import Task, agent_settings, resolve_reward
+from mbplan.tasks.base import signals_for
 from mbplan.training import STOP_ON
+from mbplan.video import EpisodeVideos, env_fps
 
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
@@ -99,6 +101,10 @@ class PETSConfig:
             (both learned from the env's transitions, refitted with the dynamics:
             :class:`~mbplan.models.learned_task.LearnedTask`), or ``"auto"`` (task where
             mbplan has a task for env, else learned; the command line's default).
+        video: record episodes as MP4 and GIF in DIR/videos, the step and return on
+            each frame, joined into videos/learning.mp4 at the end.
+        video_every: record every N-th episode (and the last); about five over the run
+            when None.
     """
 
     env: str
@@ -123,6 +129,8 @@ class PETSConfig:
     bfloat16: bool = False
     tensorboard: bool = False
     reward: str = setting("task", choices=("auto", *REWARDS))
+    video: bool = False
+    video_every: int | None = setting(None, low=1)
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -164,8 +172,13 @@ class PETS:
         self.quiet = quiet
         self.task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
         self._env_kwargs: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
-        self.env = self.task.make_env(**self._env_kwargs)
         self.task.check(self.task.make_env(**self._env_kwargs))  # a bad task fails here, before any data
+        self.videos = (
+            EpisodeVideos(out, config.episodes, config.video_every, say=self._say) if config.video else None
+        )
+        # with videos, the one env is made to render (frames are drawn only for the recorded episodes)
+        env = self.videos.env(self.task.make_env, **self._env_kwargs) if self.videos is not None else None
+        self.env = env if env is not None else self.task.make_env(**self._env_kwargs)
         obs_space, act_space = self.env.observation_space, self.env.action_space
         assert obs_space.shape is not None and act_space.shape is not None
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
@@ -248,8 +261,8 @@ class PETS:
     def _load_from(self, path: Path) -> bool:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
-        diff = changed_settings(state["config"], dataclasses.asdict(self.config),
-                                free=("episodes", "device", "tensorboard"),  # may change on resume
+        free = ("episodes", "device", "tensorboard", "video", "video_every")  # may change on resume
+        diff = changed_settings(state["config"], dataclasses.asdict(self.config), free=free,
                                 legacy=self.LEGACY_SETTINGS)  # fmt: skip
         if diff:
             raise RunError(f"--resume with settings that differ from the checkpoint's: {diff}")
@@ -296,6 +309,10 @@ class PETS:
         obs, _ = self.env.reset(seed=self.config.seed + episode)
         self.mpc.reset()
         total, done = 0.0, False
+        record = self.videos is not None and self.videos.wants(episode)
+        frames: list[np.ndarray] = []
+        observations, actions, rewards = [obs], [], []
+        spread: list[float] = []
         space = self.env.action_space
         while not done:
             if self._stop_signal is not None:
@@ -303,12 +320,26 @@ class PETS:
             if random_actions:
                 action = self.action_rng.uniform(space.low, space.high).astype(np.float32)  # type: ignore[attr-defined]
             else:
+                planned = len(self.mpc.plan_ms)
                 action = self.mpc.act(obs)
+                replanned = len(self.mpc.plan_ms) > planned
+                spread.append(self.sampler.last_particle_std if replanned else math.nan)
             nxt, reward, terminated, truncated, _ = self.env.step(action)
             self.buffer.add(obs, action, nxt, float(reward), bool(terminated), bool(truncated))
             self.env_steps += 1
             total += float(reward)
             obs, done = nxt, terminated or truncated
+            observations.append(obs)
+            actions.append(np.asarray(action, dtype=np.float64))
+            rewards.append(float(reward))
+            if record:
+                frames.append(self.env.render())  # type: ignore[arg-type]
+        trace = {} if random_actions else {**self.mpc.trace(), "plan_particle_std": np.array(spread)}
+        self._write_trajectory(episode, np.array(observations), np.array(actions), np.array(rewards), trace)
+        if record and self.videos is not None:
+            kind = " (random actions)" if random_actions else ""
+            label = f"PETS episode {episode}{kind}"
+            self.videos.save(f"episode-{episode:04d}", frames, rewards, label, env_fps(self.env))
         return total, holdout_nll, list(self.mpc.plan_ms)
 
     def evaluate(self, episodes: int, seed: int = 10_000) -> list[float]:
@@ -370,6 +401,28 @@ class PETS:
                 signal.signal(s, h)
         return self._finish()
 
+    def _write_trajectory(
+        self,
+        episode: int,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        trace: dict[str, np.ndarray],
+    ) -> None:
+        """The newest episode as ``trajectory.png`` and ``trajectory.csv`` (the planner's figures with it)."""
+        from mbplan.plotting import plot_episodes, write_trajectory
+
+        kind = "random actions" if not trace else f"{self.config.planner} through the ensemble"
+        plot_episodes([obs], [-rewards], self.run.path / "trajectory.png",
+                      title=f"PETS on {self.config.env}, episode {episode} ({kind})",
+                      signals=signals_for(self.task, self.obs_dim), planner=[trace])  # fmt: skip
+        write_trajectory(self.run.path / "trajectory.csv", [obs], [actions], [rewards],
+                         obs_labels=self.task.obs_labels, planner=[trace])  # fmt: skip
+
+    def _say(self, message: str) -> None:
+        if not self.quiet:
+            print(message)
+
     def _learned_row(self) -> dict[str, float]:
         """The learned reward's and termination's last holdout figures (none for a task's own)."""
         return dict(self.task.metrics) if isinstance(self.task, LearnedTask) else {}
@@ -391,5 +444,7 @@ class PETS:
             wall_s=self.wall_s,
             **self._learned_row(),
         )
+        if self.videos is not None and self.videos.enabled:
+            self.videos.join(env_fps(self.env))
         self.run.write_summary(summary)
         return summary

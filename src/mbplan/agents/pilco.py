@@ -41,9 +41,18 @@ from mbplan.agents.pilco_math import (
     squash_moments,
 )
 from mbplan.models.gp import GaussianProcess
-from mbplan.runs import RunDir, RunError, check_command, load_state, mbplan_version, save_state
+from mbplan.runs import (
+    RunDir,
+    RunError,
+    changed_settings,
+    check_command,
+    load_state,
+    mbplan_version,
+    save_state,
+)
 from mbplan.settings import check_settings, setting
 from mbplan.tasks import Task, make_task
+from mbplan.video import EpisodeVideos, env_fps
 
 
 @dataclass
@@ -206,6 +215,10 @@ class PILCOConfig:
         sparse_threshold: data size beyond which the GP is sparse (FITC).
         num_inducing: inducing inputs of the sparse GP.
         stop_when_solved: end the run at the first solved trial.
+        video: record episodes as MP4 and GIF in DIR/videos, the step and return on
+            each frame, joined into videos/learning.mp4 at the end.
+        video_every: record every N-th trial (and the last); about five over the run
+            when None.
     """
 
     env: str = "mbplan/CartPoleSwingUp-v0"
@@ -220,6 +233,8 @@ class PILCOConfig:
     sparse_threshold: int = setting(240, low=1)
     num_inducing: int = setting(120, low=1)
     stop_when_solved: bool = False
+    video: bool = False
+    video_every: int | None = setting(None, low=1)
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -268,7 +283,13 @@ class PILCO:
         self.spec = PILCOSpec(**{**asdict(base), "horizon": config.horizon or base.horizon})
         self.run = RunDir(out)
         self.quiet = quiet
-        self.env = self.task.make_env(max_episode_steps=self.spec.horizon)
+        self.videos = (
+            EpisodeVideos(out, config.trials + 1, config.video_every, say=self._say) if config.video else None
+        )
+        env = (
+            self.videos.env(self.task.make_env, max_episode_steps=self.spec.horizon) if self.videos else None
+        )
+        self.env = env if env is not None else self.task.make_env(max_episode_steps=self.spec.horizon)
         self.gp = GaussianProcess(
             sparse_threshold=config.sparse_threshold,
             num_inducing=config.num_inducing,
@@ -338,6 +359,9 @@ class PILCO:
         x = self._reset_env()
         states, actions, env_return = [x], [], 0.0
         u_max = np.asarray(spec.u_max)
+        record = self.videos is not None and self.videos.wants(self.trial)
+        frames: list[np.ndarray] = []
+        rewards: list[float] = []
         for _ in range(spec.horizon):
             u = self.rng.uniform(-u_max, u_max) if random else self._act(x)
             _, reward, terminated, truncated, _ = self.env.step(u.astype(np.float32))
@@ -345,8 +369,14 @@ class PILCO:
             states.append(x)
             actions.append(np.asarray(u, dtype=np.float64))
             env_return += float(reward)
+            if record:
+                frames.append(self.env.render())  # type: ignore[arg-type]
+                rewards.append(float(reward))
             if terminated:
                 break
+        if record and self.videos is not None:
+            label = f"PILCO trial {self.trial}" + (" (random actions)" if random else "")
+            self.videos.save(f"trial-{self.trial:03d}", frames, rewards, label, env_fps(self.env))
         xs, us = np.array(states), np.array(actions)
         feats = spec.features(torch.as_tensor(xs[:-1]))[:, spec.dyn_inputs].numpy()
         self.inputs.append(np.concatenate([feats, us], axis=1))
@@ -417,9 +447,9 @@ class PILCO:
         check_command(state, self.command, path)
         saved = state["config"]
         mine = asdict(self.config)
-        changed = {k for k in mine if k != "trials" and saved.get(k) != mine[k]}
+        changed = changed_settings(saved, mine, free=("trials", "video", "video_every"))
         if changed:
-            raise RunError(f"--resume with changed settings {sorted(changed)}; use the run's own")
+            raise RunError(f"--resume with changed settings {changed}; use the run's own")
         self.inputs, self.targets = list(state["inputs"]), list(state["targets"])
         self.records = [TrialRecord(**r) for r in state["records"]]
         self.run.resume_progress(len(self.records))  # one row per trial
@@ -532,7 +562,13 @@ class PILCO:
             )
         return rec
 
+    def _say(self, message: str) -> None:
+        if not self.quiet:
+            print(message)
+
     def _finish(self) -> dict[str, Any]:
+        if self.videos is not None and self.videos.enabled:
+            self.videos.join(env_fps(self.env))
         solved = [r.trial for r in self.records if r.solved]
         spec = self.spec
         summary = dict(

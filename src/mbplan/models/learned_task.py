@@ -90,6 +90,11 @@ class LearnedTask(Task):
                 base.mbpo_defaults,
             )
             self.obs_labels = base.obs_labels  # type: ignore[misc]
+            self.signals = base.signals  # type: ignore[misc]
+        else:
+            from mbplan.tasks.mujoco_tasks import SIGNALS
+
+            self.signals = SIGNALS.get(env_id, ())  # type: ignore[misc]
         self.hidden, self.depth, self.seed, self.device = int(hidden), int(depth), int(seed), device
         try:
             env = self.make_env()

@@ -10,7 +10,8 @@ from __future__ import annotations
 import copy
 import inspect
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -28,6 +29,51 @@ def stack_columns(columns: list[Tensor]) -> Tensor:
     of a rollout step of the small analytic models.
     """
     return torch.stack(columns, dim=0).T
+
+
+@dataclass(frozen=True)
+class Signal:
+    """One quantity worth plotting from an observation: its name, unit and how to read it.
+
+    Attributes:
+        name: e.g. ``"forward velocity"``.
+        unit: e.g. ``"m/s"`` (``""`` when it has none).
+        index: the observation entry it is, or None when ``of`` computes it.
+        of: ``of(observations (T, nx)) -> (T,)`` for a derived quantity (an angle from
+            its sine and cosine); used when ``index`` is None.
+    """
+
+    name: str
+    unit: str = ""
+    index: int | None = None
+    of: Callable[[np.ndarray], np.ndarray] | None = None
+
+    def values(self, observations: np.ndarray) -> np.ndarray:
+        """``(T,)`` this signal along ``observations (T, nx)``."""
+        if self.index is not None:
+            return observations[:, self.index]
+        if self.of is None:
+            raise ValueError(f"signal {self.name!r} has neither an index nor a function")
+        return np.asarray(self.of(observations))
+
+    @property
+    def label(self) -> str:
+        """The axis label, ``name (unit)``."""
+        return f"{self.name} ({self.unit})" if self.unit else self.name
+
+
+def signals_for(task: Task | None, obs_dim: int, most: int = 4) -> list[Signal]:
+    """What ``trajectory.png`` draws: the task's :attr:`Task.signals`, else its first entries.
+
+    Args:
+        task: the task (None: an env known only by its observations).
+        obs_dim: ``nx``.
+        most: how many observation entries to draw for a task that names no signals.
+    """
+    if task is not None and task.signals:
+        return list(task.signals)
+    labels = (task.obs_labels if task is not None else None) or [f"obs[{i}]" for i in range(obs_dim)]
+    return [Signal(labels[i], index=i) for i in range(min(most, obs_dim))]
 
 
 class Task(ABC):
@@ -55,8 +101,11 @@ class Task(ABC):
     mbpo_defaults: ClassVar[dict[str, Any]] = {}
     #: :class:`~mbplan.agents.pilco.PILCOSpec` fields, for tasks PILCO can learn.
     pilco_spec: ClassVar[dict[str, Any] | None] = None
-    #: Names of the observation's entries, for plots.
+    #: Names of the observation's entries, for plots and ``trajectory.csv``.
     obs_labels: ClassVar[list[str] | None] = None
+    #: The few quantities ``trajectory.png`` draws, with units (:class:`Signal`); every
+    #: observation entry goes to ``trajectory.csv`` whatever is drawn.
+    signals: ClassVar[Sequence[Signal]] = ()
 
     def __init__(self, **env_kwargs: Any) -> None:
         self.env_kwargs = env_kwargs
@@ -81,6 +130,7 @@ class Task(ABC):
         mbpo_defaults: dict[str, Any] | None = None,
         pilco_spec: dict[str, Any] | None = None,
         obs_labels: list[str] | None = None,
+        signals: Sequence[Signal] = (),
         **env_kwargs: Any,
     ) -> Task:
         """A task from plain functions, without writing a subclass.
@@ -97,8 +147,8 @@ class Task(ABC):
             dynamics: the true ``dynamics(state, action) -> next_state``, if known.
             preprocess: model input features of observations (identity by default).
             cost_to_go: a terminal cost ``V(x_H) (B,)``, if there is one.
-            defaults, pets_defaults, mbpo_defaults, pilco_spec, obs_labels: as the
-                class attributes of the same names.
+            defaults, pets_defaults, mbpo_defaults, pilco_spec, obs_labels, signals: as
+                the class attributes of the same names.
             **env_kwargs: settings of the env, passed to ``gymnasium.make`` or the factory.
 
         Raises:
@@ -113,7 +163,8 @@ class Task(ABC):
         return FunctionTask(
             env_id, env, cost, terminated=terminated, dynamics=dynamics, preprocess=preprocess,
             cost_to_go=cost_to_go, defaults=defaults or {}, pets_defaults=pets_defaults or {},
-            mbpo_defaults=mbpo_defaults or {}, pilco_spec=pilco_spec, obs_labels=obs_labels, **env_kwargs,
+            mbpo_defaults=mbpo_defaults or {}, pilco_spec=pilco_spec, obs_labels=obs_labels, signals=signals,
+            **env_kwargs,
         )  # fmt: skip
 
     def check(self, env: gym.Env) -> None:
@@ -222,6 +273,7 @@ class FunctionTask(Task):
         mbpo_defaults: dict[str, Any],
         pilco_spec: dict[str, Any] | None,
         obs_labels: list[str] | None,
+        signals: Sequence[Signal] = (),
         **env_kwargs: Any,
     ) -> None:
         super().__init__(**env_kwargs)
@@ -230,6 +282,7 @@ class FunctionTask(Task):
         self._dynamics, self._preprocess, self._cost_to_go = dynamics, preprocess, cost_to_go
         self.defaults, self.pets_defaults, self.mbpo_defaults = defaults, pets_defaults, mbpo_defaults  # type: ignore[misc]
         self.pilco_spec, self.obs_labels = pilco_spec, obs_labels  # type: ignore[misc]
+        self.signals = tuple(signals)  # type: ignore[misc]
 
     def make_env(self, **kwargs: Any) -> gym.Env:
         settings = {**self.env_kwargs, **kwargs}
@@ -291,14 +344,35 @@ class TorchTaskEnv(gym.Env[np.ndarray, np.ndarray]):
     env.
 
     Subclasses set ``observation_space``, ``action_space``, ``task`` and implement
-    :meth:`_initial_state`.
+    :meth:`_initial_state`; those that can be watched implement :meth:`_draw` and are
+    made with ``render_mode="rgb_array"`` (:mod:`mbplan.video` records them).
+
+    Args:
+        render_mode: ``"rgb_array"`` for :meth:`render` to return frames, else None.
     """
 
-    metadata = {"render_modes": []}  # noqa: RUF012 - Gymnasium declares it so
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 - Gymnasium declares it so
     task: Task
 
-    def __init__(self) -> None:
+    def __init__(self, render_mode: str | None = None) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
+            )
+        self.render_mode = render_mode
         self._state: np.ndarray | None = None
+
+    def _draw(self, state: np.ndarray) -> np.ndarray:
+        """The frame ``(H, W, 3)`` uint8 of ``state (nx,)``."""
+        raise NotImplementedError(f"{type(self).__name__} draws no frames")
+
+    def render(self) -> np.ndarray | None:
+        """The current frame ``(H, W, 3)`` uint8 with ``render_mode="rgb_array"``, else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._state is None:
+            raise RuntimeError("call reset() before render()")
+        return self._draw(self._state)
 
     def _initial_state(self) -> np.ndarray:
         raise NotImplementedError

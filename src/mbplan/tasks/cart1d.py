@@ -15,7 +15,7 @@ import numpy as np
 from gymnasium import spaces
 from torch import Tensor
 
-from mbplan.tasks.base import Task, TorchTaskEnv, stack_columns
+from mbplan.tasks.base import Signal, Task, TorchTaskEnv, stack_columns
 
 
 class Cart1DTask(Task):
@@ -28,6 +28,7 @@ class Cart1DTask(Task):
 
     env_id = "mbplan/Cart1D-v0"
     obs_labels: ClassVar[list[str] | None] = ["x", "v"]
+    signals = (Signal("position", "m", 0), Signal("velocity", "m/s", 1))
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=50, samples=500, noise_std=0.5, temperature=0.5, iterations=5, max_steps=50
     )
@@ -58,8 +59,10 @@ class Cart1DEnv(TorchTaskEnv):
 
     task: Cart1DTask
 
-    def __init__(self, target: float = 1.0, push: float = 0.5) -> None:
-        super().__init__()
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / Cart1DTask.DT)}  # noqa: RUF012
+
+    def __init__(self, target: float = 1.0, push: float = 0.5, render_mode: str | None = None) -> None:
+        super().__init__(render_mode)
         if push < 0:
             raise ValueError(f"push must be >= 0, got {push}")
         self.task = Cart1DTask(target=target, push=push)
@@ -73,3 +76,17 @@ class Cart1DEnv(TorchTaskEnv):
         push = float(self.np_random.normal(0.0, self.task.push)) if self.task.push > 0 else 0.0
         nxt = self.task.step_with_force(state, action[:, 0] + push)
         return nxt, {"push": push}
+
+    def _draw(self, state: np.ndarray) -> np.ndarray:
+        """The cart on its line and the target's flag."""
+        from mbplan.tasks.drawing import CART, GOAL, INK, Canvas
+
+        x, target = float(state[0]), self.task.target
+        lo, hi = min(-0.5, x - 0.5, target - 0.5), max(1.5, x + 0.5, target + 0.5)
+        half = (hi - lo) / 2
+        mid = (hi + lo) / 2
+        c = Canvas((mid - half, mid + half), (-half / 3, half / 3))
+        c.line([(mid - half, 0.0), (mid + half, 0.0)], INK, 0.01 * half)
+        c.line([(target, 0.0), (target, 0.25 * half / 1.0)], GOAL, 0.015 * half)
+        c.box(x, 0.05 * half, 0.08 * half, 0.05 * half, CART)
+        return c.array()

@@ -19,7 +19,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from mbplan.tasks.base import Task, TorchTaskEnv, stack_columns
+from mbplan.tasks.base import Signal, Task, TorchTaskEnv, stack_columns
 
 
 class CartPoleSwingUpTask(Task):
@@ -28,6 +28,7 @@ class CartPoleSwingUpTask(Task):
     env_id = "mbplan/CartPoleSwingUp-v0"
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3, patience=100, epochs=2000)
     obs_labels: ClassVar[list[str] | None] = ["x", "x_dot", "theta", "theta_dot"]
+    signals = (Signal("pole angle (0 down, pi up)", "rad", 2), Signal("cart position", "m", 0))
     #: PILCO's cart-pole: dt 0.1 s, 4 s, x_0 ~ N(0, 0.1^2 I) hanging down, |F| <= 10 N,
     #: cost width 0.25 on the tip's distance from upright.
     pilco_spec: ClassVar[dict[str, Any] | None] = dict(
@@ -90,8 +91,10 @@ class CartPoleSwingUpEnv(TorchTaskEnv):
 
     task: CartPoleSwingUpTask
 
-    def __init__(self, init_std: float = 0.1) -> None:
-        super().__init__()
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / CartPoleSwingUpTask.DT)}  # noqa: RUF012
+
+    def __init__(self, init_std: float = 0.1, render_mode: str | None = None) -> None:
+        super().__init__(render_mode)
         self.task = CartPoleSwingUpTask()
         self.init_std = float(init_std)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
@@ -99,3 +102,19 @@ class CartPoleSwingUpEnv(TorchTaskEnv):
 
     def _initial_state(self) -> np.ndarray:
         return self.np_random.normal(0.0, self.init_std, size=4)
+
+    def _draw(self, state: np.ndarray) -> np.ndarray:
+        """The cart on its track, the pole, and a ring where the tip should be (upright)."""
+        from mbplan.tasks.drawing import CART, GOAL, INK, POLE, Canvas
+
+        length = self.task.LENGTH
+        x, theta = float(state[0]), float(state[2])
+        view = max(1.5, abs(x) + 0.8)  # widen the view to keep a runaway cart in sight
+        c = Canvas((-view, view), (-view * 2 / 3, view * 2 / 3))
+        c.line([(-view, 0.0), (view, 0.0)], INK, 0.01)
+        c.ring(0.0, length, 0.06, GOAL)
+        c.box(x, 0.0, 0.15, 0.07, CART)
+        tip = (x + length * np.sin(theta), -length * np.cos(theta))
+        c.line([(x, 0.0), tip], POLE, 0.04)
+        c.disc(*tip, 0.03, POLE)
+        return c.array()

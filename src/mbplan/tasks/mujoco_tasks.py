@@ -26,10 +26,37 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from mbplan.tasks.base import Task
+from mbplan.tasks.base import Signal, Task
+
+
+def _angle(sin: int, cos: int) -> Any:
+    return lambda o: np.arctan2(o[:, sin], o[:, cos])
+
+
+#: The few quantities worth plotting of Gymnasium's envs, read from their documented
+#: observation layouts (v5, ``x`` excluded as by default); mbplan's MuJoCo tasks use
+#: them, and a learned task of one of these ids (no torch reward) gets them too.
+SIGNALS: dict[str, tuple[Signal, ...]] = {
+    "HalfCheetah-v5": (Signal("forward velocity", "m/s", 8), Signal("torso angle", "rad", 1),
+                       Signal("torso height from start", "m", 0)),
+    "Hopper-v5": (Signal("forward velocity", "m/s", 5), Signal("torso height", "m", 0),
+                  Signal("torso angle", "rad", 1)),
+    "Walker2d-v5": (Signal("forward velocity", "m/s", 8), Signal("torso height", "m", 0),
+                    Signal("torso angle", "rad", 1)),
+    "Ant-v5": (Signal("forward velocity", "m/s", 13), Signal("torso height", "m", 0)),
+    "Humanoid-v5": (Signal("forward velocity", "m/s", 22), Signal("torso height", "m", 0)),
+    "Swimmer-v5": (Signal("forward velocity", "m/s", 3), Signal("front tip angle", "rad", 0)),
+    "InvertedPendulum-v5": (Signal("pole angle", "rad", 1), Signal("cart position", "m", 0)),
+    "InvertedDoublePendulum-v5": (Signal("lower pole angle", "rad", of=_angle(1, 3)),
+                                  Signal("upper pole angle (to the lower)", "rad", of=_angle(2, 4)),
+                                  Signal("cart position", "m", 0)),
+    "Reacher-v5": (Signal("fingertip to target", "m", of=lambda o: np.hypot(o[:, 8], o[:, 9])),),
+    "MountainCarContinuous-v0": (Signal("position", "m", 0), Signal("velocity", "m/s", 1)),
+}  # fmt: skip
 
 
 class MujocoTask(Task):
@@ -81,6 +108,7 @@ class HalfCheetahTask(MujocoTask):
     """
 
     env_id = "HalfCheetah-v5"
+    signals = SIGNALS["HalfCheetah-v5"]
     nq, nv, dt = 9, 9, 0.05
     CTRL_WEIGHT = 0.1
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
@@ -123,6 +151,7 @@ class HopperTask(MujocoTask):
     """
 
     env_id = "Hopper-v5"
+    signals = SIGNALS["Hopper-v5"]
     nq, nv, dt = 6, 6, 0.008
     CTRL_WEIGHT = 1e-3
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
@@ -174,6 +203,7 @@ class InvertedPendulumTask(MujocoTask):
     """
 
     env_id = "InvertedPendulum-v5"
+    signals = SIGNALS["InvertedPendulum-v5"]
     nq, nv, dt = 2, 2, 0.04
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
     mbpo_defaults: ClassVar[dict[str, Any]] = dict(
@@ -238,6 +268,7 @@ class ReacherTask(MujocoTask):
     """
 
     env_id = "Reacher-v5"
+    signals = SIGNALS["Reacher-v5"]
     nq, nv, dt = 4, 4, 0.02
     CTRL_WEIGHT = 1.0
     LINK1, LINK2 = 0.1, 0.11

@@ -11,10 +11,11 @@ from __future__ import annotations
 import math
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from mbplan.tasks.base import Task, stack_columns
+from mbplan.tasks.base import Signal, Task, stack_columns
 
 
 class PendulumTask(Task):
@@ -23,6 +24,10 @@ class PendulumTask(Task):
     env_id = "Pendulum-v1"
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
     obs_labels: ClassVar[list[str] | None] = ["cos th", "sin th", "th_dot"]
+    signals = (
+        Signal("angle from upright", "rad", of=lambda o: np.arctan2(o[:, 1], o[:, 0])),
+        Signal("angular velocity", "rad/s", 2),
+    )
     mbpo_defaults: ClassVar[dict[str, Any]] = dict(
         total_steps=3000,
         epoch_length=250,

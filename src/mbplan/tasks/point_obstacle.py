@@ -18,7 +18,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from mbplan.tasks.base import Task, TorchTaskEnv
+from mbplan.tasks.base import Signal, Task, TorchTaskEnv
 
 
 class PointObstacleTask(Task):
@@ -26,6 +26,11 @@ class PointObstacleTask(Task):
 
     env_id = "mbplan/PointObstacle-v0"
     obs_labels: ClassVar[list[str] | None] = ["px", "py", "vx", "vy"]
+    signals = (
+        Signal("x", "m", 0),
+        Signal("y", "m", 1),
+        Signal("speed", "m/s", of=lambda o: np.hypot(o[:, 2], o[:, 3])),
+    )
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=30, samples=500, noise_std=1.0, temperature=1.0, iterations=5, max_steps=60
     )
@@ -107,8 +112,10 @@ class PointObstacleEnv(TorchTaskEnv):
 
     task: PointObstacleTask
 
-    def __init__(self, start_noise: float = 0.05) -> None:
-        super().__init__()
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / PointObstacleTask.DT)}  # noqa: RUF012
+
+    def __init__(self, start_noise: float = 0.05, render_mode: str | None = None) -> None:
+        super().__init__(render_mode)
         self.task = PointObstacleTask()
         self.start_noise = float(start_noise)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
@@ -124,3 +131,15 @@ class PointObstacleEnv(TorchTaskEnv):
             "collision": bool(self.task.in_collision(state, action)[0]),
             "goal_distance": float(self.task.goal_distance(nxt)[0]),
         }
+
+    def _draw(self, state: np.ndarray) -> np.ndarray:
+        """The wall, the start, the goal and the point."""
+        from mbplan.tasks.drawing import CART, GOAL, INK, WALL, Canvas
+
+        t = self.task
+        c = Canvas((-1.5, 1.5), (-1.0, 1.0))
+        c.box(0.0, 0.0, t.WALL_HALF_WIDTH, t.WALL_HALF_HEIGHT, WALL)
+        c.ring(*t.START, 0.05, INK)
+        c.ring(*t.GOAL, 0.07, GOAL)
+        c.disc(float(state[0]), float(state[1]), 0.05, CART)
+        return c.array()

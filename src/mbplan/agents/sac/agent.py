@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from mbplan.agents.evaluation import episode_returns
+from mbplan.agents.evaluation import episode_returns, play_episode
 from mbplan.agents.sac.config import SACConfig
 from mbplan.agents.sac.learners import make_learner
 from mbplan.buffer import ReplayBuffer
@@ -39,6 +39,7 @@ from mbplan.runs import (
     save_state,
 )
 from mbplan.tasks import Task, find_task
+from mbplan.video import EpisodeVideos, env_fps
 
 
 def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> float:
@@ -71,7 +72,13 @@ class SAC:
         kw: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
         make = self.task.make_env if self.task is not None else partial(gym.make, config.env)
         self.env = make(**kw)
-        self.eval_env = make(**kw)
+        self.videos: EpisodeVideos | None = None
+        if config.video:
+            n_evals = max(1, config.total_steps // config.eval_every)
+            self.videos = EpisodeVideos(out, n_evals, config.video_every, say=self._say)
+        # with videos, the evaluation env renders: the first episode of a recorded evaluation is filmed
+        env = self.videos.env(make, **kw) if self.videos is not None else None
+        self.eval_env = env if env is not None else make(**kw)
         space = self.env.action_space
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"SAC needs a continuous (Box) action space, got {space}")
@@ -151,7 +158,10 @@ class SAC:
         check_command(state, self.command, path)
         mine = dataclasses.asdict(self.config)
         diff = changed_settings(
-            state["config"], mine, free=("total_steps", "device", "compile"), legacy=self.LEGACY_SETTINGS
+            state["config"],
+            mine,
+            free=("total_steps", "device", "compile", "video", "video_every"),
+            legacy=self.LEGACY_SETTINGS,
         )
         if diff:
             raise RunError(f"--resume with changed settings: {diff}")
@@ -239,13 +249,27 @@ class SAC:
 
     def _evaluate(self) -> None:
         cfg = self.config
-        ret = evaluate(
-            self.eval_env,
-            lambda o: self.learner.act(o, deterministic=True),
-            cfg.eval_episodes,
-            10_000 + cfg.seed * 100,
-            self.scale,
-        )
+        seed = 10_000 + cfg.seed * 100
+
+        def act(o: np.ndarray) -> np.ndarray:
+            return self.scale(self.learner.act(o, deterministic=True))
+
+        if self.videos is not None and self.videos.wants(len(self.evals)):
+            # the first episode filmed, the rest as evaluate() plays them: the same seeds, the same return
+            frames: list[np.ndarray] = []
+            first = play_episode(self.eval_env, act, seed, frames=frames)
+            rest = episode_returns(self.eval_env, act, cfg.eval_episodes - 1, seed + 1)
+            ret = sum([first.total, *rest]) / cfg.eval_episodes  # evaluate()'s order of sums
+            label = f"{self.name} at {self.steps} steps"
+            self.videos.save(f"eval-{self.steps:08d}", frames, first.rewards, label, env_fps(self.eval_env))
+        else:
+            ret = evaluate(
+                self.eval_env,
+                lambda o: self.learner.act(o, deterministic=True),
+                cfg.eval_episodes,
+                seed,
+                self.scale,
+            )
         self.evals.append((self.steps, ret))
         elapsed = self.wall_s
         row = dict(
@@ -261,6 +285,10 @@ class SAC:
             tqdm.write(
                 f"step {self.steps}: eval return {ret:.1f}, alpha {self.learner.alpha:.3f}, {elapsed:.0f} s"
             )
+
+    def _say(self, message: str) -> None:
+        if not self.quiet:
+            print(message)
 
     def _progress_extra(self) -> dict[str, Any]:
         """Columns a subclass adds to each ``progress.csv`` row."""
@@ -288,6 +316,8 @@ class SAC:
             s_per_env_step=self.wall_s / max(1, self.steps),
             **self._progress_extra(),
         )
+        if self.videos is not None and self.videos.enabled:
+            self.videos.join(env_fps(self.eval_env))
         self.run.write_summary(summary)
         return summary
 

@@ -40,6 +40,10 @@ class SACConfig:
         gradients: ``"manual"`` (the chain rule written out with a fused Adam step, the
             fast path) or ``"autograd"`` (autograd and ``torch.optim``: the reference,
             ~2x slower, without compile or bfloat16); the same numbers to float rounding.
+        video: record episodes as MP4 and GIF in DIR/videos, the step and return on
+            each frame, joined into videos/learning.mp4 at the end.
+        video_every: record every N-th evaluation (its first episode) (and the last); about five over the run
+            when None.
     """
 
     env: str = "Pendulum-v1"
@@ -62,6 +66,8 @@ class SACConfig:
     compile: bool = False
     bfloat16: bool = False
     gradients: str = setting("manual", choices=GRADIENTS)
+    video: bool = False
+    video_every: int | None = setting(None, low=1)
 
     def __post_init__(self) -> None:
         check_settings(self)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
@@ -74,6 +75,10 @@ class MPC:
             replanning; past the horizon the pad action is returned.
         pad: how the shifted plan's tail is filled: repeat the ``"last"`` action or
             use the ``"center"`` of the bounds.
+        proposals: optional ``proposals(state (nx,), horizon) -> (M, H, nu)``, extra
+            candidate sequences handed to every plan (e.g. a policy rolled through the
+            model: :func:`mbplan.value.policy_proposals`); they are scored beside the
+            planner's samples and can win (:meth:`trace` reports their share).
     """
 
     def __init__(
@@ -85,6 +90,7 @@ class MPC:
         replan_every: int = 1,
         open_loop: bool = False,
         pad: Literal["last", "center"] = "last",
+        proposals: Callable[[Tensor, int], Tensor] | None = None,
     ) -> None:
         if not isinstance(rollout, Rollout):
             raise TypeError(
@@ -103,9 +109,11 @@ class MPC:
         self.replan_every = int(replan_every)
         self.open_loop = open_loop
         self.pad = pad
+        self.proposals = proposals
         self.last_result: PlanResult | None = None
         self.plan_ms: list[float] = []
         self.step_stats: list[IterationStats | None] = []
+        self.step_shares: list[float | None] = []
         self._plan: Tensor | None = None
         self._since_plan = 0
 
@@ -122,6 +130,7 @@ class MPC:
         replan_every: int = 1,
         open_loop: bool = False,
         pad: Literal["last", "center"] = "last",
+        proposals: Callable[[Tensor, int], Tensor] | None = None,
         **options: Any,
     ) -> MPC:
         """MPC through a model, with the rollout that model calls for (:func:`rollout_for`).
@@ -131,24 +140,34 @@ class MPC:
                 learned :class:`~mbplan.models.base.DynamicsModel`, or a
                 :class:`~mbplan.models.base.SequenceModel` such as the MuJoCo simulator.
             cost: step cost ``c(state, action, next_state) -> (B,)``.
-            planner, horizon, replan_every, open_loop, pad: as for :class:`MPC`.
+            planner, horizon, replan_every, open_loop, pad, proposals: as for :class:`MPC`.
             terminal_cost: optional ``V(x_H) -> (B,)``.
             terminated: optional ``done(next_state) -> (B,) bool``.
             **options: the chosen rollout's own options (``compile`` for known dynamics;
-                ``num_particles``, ``propagation``, ``risk``, ``seed`` for a learned model).
+                ``num_particles``, ``propagation``, ``risk``, ``seed`` for a learned model;
+                ``discount`` for all).
 
         Raises:
             TypeError: an option the chosen rollout does not take.
         """
         rollout = rollout_for(model, cost, terminal_cost=terminal_cost, terminated=terminated, **options)
-        return cls(rollout, planner, horizon, replan_every=replan_every, open_loop=open_loop, pad=pad)
+        return cls(
+            rollout,
+            planner,
+            horizon,
+            replan_every=replan_every,
+            open_loop=open_loop,
+            pad=pad,
+            proposals=proposals,
+        )
 
     def trace(self) -> dict[str, np.ndarray]:
         """This episode's per-step planner figures, ``(T,)`` each, NaN where no plan was made.
 
         ``plan_best_cost`` and ``plan_mean_cost`` are the best and the mean sampled cost
         of each plan's last iteration; ``plan_ess`` is MPPI's effective sample size
-        (NaN for the other planners).
+        (NaN for the other planners); with proposals, ``plan_proposal_share`` is how
+        much of each plan came from them (:attr:`~mbplan.types.PlanResult.proposal_share`).
         """
         nan = math.nan
         stats = self.step_stats
@@ -160,6 +179,10 @@ class MPC:
             out["plan_ess"] = np.array(
                 [s.ess if s and s.ess is not None else nan for s in stats], dtype=np.float64
             )
+        if any(s is not None for s in self.step_shares):
+            out["plan_proposal_share"] = np.array(
+                [s if s is not None else nan for s in self.step_shares], dtype=np.float64
+            )
         return out
 
     def reset(self) -> None:
@@ -169,6 +192,7 @@ class MPC:
         self.last_result = None
         self.plan_ms = []
         self.step_stats = []
+        self.step_shares = []
         self.planner.reset()
 
     @property
@@ -195,7 +219,10 @@ class MPC:
         x = as_tensor(state, device=planner.device, dtype=dtype, name="state").reshape(-1)
         if self._needs_plan():
             t0 = time.perf_counter()
-            result = planner.plan(self.rollout.objective(x), warm_start=self._plan, horizon=self.horizon)
+            extra = self.proposals(x, self.horizon) if self.proposals is not None else None
+            result = planner.plan(
+                self.rollout.objective(x), warm_start=self._plan, horizon=self.horizon, proposals=extra
+            )
             if planner.device.type == "cuda":
                 torch.cuda.synchronize(planner.device)
             self.plan_ms.append((time.perf_counter() - t0) * 1e3)
@@ -203,8 +230,10 @@ class MPC:
             self._plan = result.actions
             self._since_plan = 0
             self.step_stats.append(result.iterations[-1] if result.iterations else None)
+            self.step_shares.append(result.proposal_share)
         else:
             self.step_stats.append(None)
+            self.step_shares.append(None)
         assert self._plan is not None
         action = self._plan[0].clone()
         tail = self._plan[-1:] if self.pad == "last" else planner.center.unsqueeze(0)

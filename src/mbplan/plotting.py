@@ -18,6 +18,7 @@ PLANNER_PANELS = {
     "plan_best_cost": "plan cost",
     "plan_ess": "MPPI effective samples",
     "plan_particle_std": "particles' cost std",
+    "plan_proposal_share": "share from proposals",
 }
 
 

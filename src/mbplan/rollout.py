@@ -40,11 +40,19 @@ class Rollout(ABC):
         return lambda actions: self(state, actions)
 
 
+def check_discount(discount: float) -> float:
+    """``discount`` as a float in ``(0, 1]``; anything else is refused by name."""
+    g = float(discount)
+    if not 0.0 < g <= 1.0:
+        raise ValueError(f"discount must be in (0, 1], got {discount}")
+    return g
+
+
 class RolloutCost(Rollout):
     """Total cost of action sequences under a deterministic batched model.
 
-    ``J(u) = sum_{t<H} c(x_t, u_t, x_{t+1}) [not terminated before t] + V(x_H)``, with
-    ``x_0`` the measured state and ``x_{t+1} = f(x_t, u_t)``. After a step on which
+    ``J(u) = sum_{t<H} gamma^t c(x_t, u_t, x_{t+1}) [not terminated before t] + gamma^H V(x_H)``,
+    with ``x_0`` the measured state and ``x_{t+1} = f(x_t, u_t)``. After a step on which
     ``terminated`` fires, later step costs and the terminal cost are masked out.
 
     Args:
@@ -54,6 +62,8 @@ class RolloutCost(Rollout):
         terminated: optional ``done(next_state (B, nx)) -> (B,) bool``.
         compile: wrap the rollout in ``torch.compile`` (fuses the whole horizon into a
             few kernels; the first call pays the compile time).
+        discount: ``gamma`` in ``(0, 1]``; with a learned terminal value it is the
+            critic's own discount, so that ``J`` is the ``H``-step return it bootstraps.
     """
 
     def __init__(
@@ -64,11 +74,13 @@ class RolloutCost(Rollout):
         terminal_cost: TerminalCost | None = None,
         terminated: Termination | None = None,
         compile: bool = False,
+        discount: float = 1.0,
     ) -> None:
         self.dynamics = dynamics
         self.cost = cost
         self.terminal_cost = terminal_cost
         self.terminated = terminated
+        self.discount = check_discount(discount)
         self._fn = torch.compile(self._total, dynamic=False) if compile else self._total
 
     def _total(self, state: Tensor, actions: Tensor) -> Tensor:
@@ -81,6 +93,8 @@ class RolloutCost(Rollout):
             u = acts[t]
             nxt = self.dynamics(x, u)
             c = self.cost(x, u, nxt)
+            if self.discount != 1.0:
+                c = c * self.discount**t
             if alive is None:
                 total = total + c
             else:
@@ -90,7 +104,7 @@ class RolloutCost(Rollout):
                 alive = ~done if alive is None else alive & ~done
             x = nxt
         if self.terminal_cost is not None:
-            v = self.terminal_cost(x)
+            v = self.terminal_cost(x) * self.discount**h
             total = total + (v if alive is None else torch.where(alive, v, torch.zeros_like(v)))
         return total
 
@@ -116,6 +130,8 @@ class SequenceRolloutCost(Rollout):
         cost: ``c(state, action, next_state) -> (B,)``.
         terminal_cost: optional ``V(state (B, nx)) -> (B,)``.
         terminated: optional ``done(next_state (B, nx)) -> (B,) bool``.
+        discount: ``gamma`` in ``(0, 1]``: step ``t`` weighs ``gamma^t``, ``V(x_H)``
+            ``gamma^H``, as in :class:`RolloutCost`.
     """
 
     state_dtype = torch.float64
@@ -127,11 +143,13 @@ class SequenceRolloutCost(Rollout):
         *,
         terminal_cost: TerminalCost | None = None,
         terminated: Termination | None = None,
+        discount: float = 1.0,
     ) -> None:
         self.model = model
         self.cost = cost
         self.terminal_cost = terminal_cost
         self.terminated = terminated
+        self.discount = check_discount(discount)
 
     def __call__(self, state: Tensor, actions: Tensor) -> Tensor:
         """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``."""
@@ -144,6 +162,8 @@ class SequenceRolloutCost(Rollout):
         prev = torch.cat([start, nxt[:, :-1]], dim=1)
         acts = actions.to(nxt.dtype)
         c = self.cost(prev.reshape(n * h, nx), acts.reshape(n * h, nu), nxt.reshape(n * h, nx)).reshape(n, h)
+        if self.discount != 1.0:
+            c = c * self.discount ** torch.arange(h, device=c.device, dtype=c.dtype)
         alive: Tensor | None = None
         if self.terminated is not None:
             done = self.terminated(nxt.reshape(n * h, nx)).reshape(n, h)
@@ -153,7 +173,7 @@ class SequenceRolloutCost(Rollout):
             alive = ~done.any(dim=1)
         total = c.sum(dim=1)
         if self.terminal_cost is not None:
-            v = self.terminal_cost(nxt[:, -1])
+            v = self.terminal_cost(nxt[:, -1]) * self.discount**h
             total = total + (v if alive is None else torch.where(alive, v, torch.zeros_like(v)))
         return total.to(actions.dtype)
 
@@ -209,6 +229,7 @@ class TrajectorySampler(Rollout):
         propagation: one of :data:`PROPAGATIONS`.
         risk: weight of the particles' cost std.
         terminal_cost: optional ``V(x_H) -> (B,)``.
+        discount: ``gamma`` in ``(0, 1]``, as in :class:`RolloutCost`.
         terminated: optional ``done(next_state) -> (B,) bool``; a particle that
             terminates stops accumulating cost.
         seed: seed of the sampler's generator (member assignment and noise).
@@ -227,7 +248,9 @@ class TrajectorySampler(Rollout):
         terminated: Termination | None = None,
         seed: int | None = 0,
         generator: torch.Generator | None = None,
+        discount: float = 1.0,
     ) -> None:
+        self.discount = check_discount(discount)
         if propagation not in PROPAGATIONS:
             raise ValueError(f"unknown propagation {propagation!r}; choose one of {PROPAGATIONS}")
         if int(num_particles) < 1:
@@ -315,12 +338,14 @@ class TrajectorySampler(Rollout):
             u = acts[t]
             nxt = self._step(x, u, fixed)
             c = self.cost(x, u, nxt)
+            if self.discount != 1.0:
+                c = c * self.discount**t
             total = total + torch.where(alive, c, torch.zeros_like(c))
             if self.terminated is not None:
                 alive = alive & ~self.terminated(nxt)
             x = nxt
         if self.terminal_cost is not None:
-            v = self.terminal_cost(x)
+            v = self.terminal_cost(x) * self.discount**h
             total = total + torch.where(alive, v, torch.zeros_like(v))
         return total.reshape(n, p)
 

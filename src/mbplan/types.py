@@ -71,6 +71,10 @@ class PlanResult:
         nominal_cost: with ``keep_nominal``, the cost of the warm start it was
             compared with (``cost`` is then the chosen plan's evaluated cost).
         kept_nominal: whether the warm start won that comparison and was returned.
+        proposal_share: with ``proposals``, how much of the final plan came from them:
+            CEM's share of the last iteration's elites, MPPI's share of the last
+            iteration's weight, random shooting's 1 or 0 (whether one won); None
+            without proposals.
     """
 
     actions: Tensor
@@ -82,6 +86,7 @@ class PlanResult:
     sample_costs: list[Tensor] | None = None
     nominal_cost: float | None = None
     kept_nominal: bool = False
+    proposal_share: float | None = None
 
     @property
     def first_action(self) -> Tensor:

@@ -100,6 +100,7 @@ class Planner(ABC):
         self._scalar_bounds = (float(low_t[0]), float(high_t[0])) if uniform else None
         self.discrete = discrete
         self.generator = make_generator(seed, generator, self.device)
+        self._proposals: Tensor | None = None  # time-major, set for the length of one plan()
 
     @classmethod
     def from_space(cls, space: Any, **kwargs: Any) -> Planner:
@@ -186,6 +187,7 @@ class Planner(ABC):
         *,
         horizon: int | None = None,
         return_samples: bool = False,
+        proposals: Tensor | None = None,
     ) -> PlanResult:
         """Minimise ``objective`` over action sequences within the bounds.
 
@@ -194,6 +196,10 @@ class Planner(ABC):
             warm_start: ``(H, nu)`` initial mean (e.g. the shifted previous plan).
             horizon: ``H``; needed when ``warm_start`` is None.
             return_samples: keep every sampled sequence and its cost in the result.
+            proposals: ``(M, H, nu)`` extra candidate sequences (e.g. a policy rolled
+                through the model, as TD-MPC and LOOP do), clipped into the bounds and
+                scored beside the planner's own samples in every iteration, so they can
+                win: they enter CEM's elites, MPPI's weights and random shooting's best.
 
         Returns:
             The chosen plan and diagnostics.
@@ -218,12 +224,39 @@ class Planner(ABC):
                 raise ValueError("warm_start holds NaN or inf")
             h = warm_start.shape[0]
             warm_start = self.clip(warm_start)
+        self._proposals = self._check_proposals(proposals, h)
         rec = _Recorder(return_samples)
-        result = self._plan(objective, warm_start, h, rec)
+        try:
+            result = self._plan(objective, warm_start, h, rec)
+        finally:
+            self._proposals = None
         result.samples, result.sample_costs = rec.samples, rec.costs
         if self.keep_nominal and warm_start is not None:
             self._keep_nominal(objective, warm_start, result)
         return result
+
+    def _check_proposals(self, proposals: Tensor | None, horizon: int) -> Tensor | None:
+        """Time-major ``(H, M, nu)`` clipped proposals, or None; a bad one is refused by name."""
+        if proposals is None:
+            return None
+        p = torch.as_tensor(proposals, device=self.device, dtype=self.dtype)
+        if p.ndim != 3 or p.shape[1] != horizon or p.shape[2] != self.nu or p.shape[0] < 1:
+            raise ValueError(
+                f"proposals must have shape (M >= 1, H={horizon}, nu={self.nu}), got {tuple(p.shape)}"
+            )
+        if not torch.isfinite(p).all():
+            raise ValueError("proposals hold NaN or inf")
+        p = self.clip(p)
+        if self.discrete:
+            p = torch.round(p)
+        return p.transpose(0, 1).contiguous()
+
+    def with_proposals(self, samples: Tensor) -> tuple[Tensor, int]:
+        """``samples (H, N, nu)`` with this plan's proposals appended as the last ``M``, and ``M``."""
+        p = self._proposals
+        if p is None:
+            return samples, 0
+        return torch.cat([samples, p], dim=1), int(p.shape[1])
 
     def _keep_nominal(self, objective: Objective, nominal: Tensor, result: PlanResult) -> None:
         """Replace ``result``'s plan by ``nominal`` when the nominal costs less."""

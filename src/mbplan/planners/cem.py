@@ -215,6 +215,8 @@ class CEM(Planner):
         n_keep = math.ceil(self.keep_elite_fraction * self.num_elites)
         best_cost, best_seq = math.inf, mean.clone()
         stats = []
+        share: float | None = None
+        kept_origin: Tensor | None = None  # whether each kept elite came from this plan's proposals
         for i in range(self.iterations):
             n = self.population(i)
             noise = colored_noise(
@@ -227,9 +229,17 @@ class CEM(Planner):
             if self.add_mean and i == self.iterations - 1:
                 parts.append(mean.unsqueeze(1))
             samples = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+            samples, m = self.with_proposals(samples)
             costs = self.evaluate(objective, samples, rec)
             k = min(self.num_elites, samples.shape[1])
             order = torch.argsort(costs, stable=True)[:k]
+            if m:  # which candidates came from the proposals, kept elites of this plan included
+                origin = torch.zeros(samples.shape[1], dtype=torch.bool, device=samples.device)
+                origin[samples.shape[1] - m :] = True
+                if kept is not None and n_keep > 0 and kept_origin is not None:
+                    origin[n : n + kept.shape[1]] = kept_origin
+                share = float(origin[order].float().mean())
+                kept_origin = origin[order[:n_keep]] if n_keep > 0 else None
             elites = samples[:, order]
             elite_mean = elites.mean(dim=1)
             elite_std = ((elites - elite_mean.unsqueeze(1)) ** 2).mean(dim=1).sqrt()
@@ -242,7 +252,9 @@ class CEM(Planner):
             stats.append(self.stats(costs, costs[order].mean(), std))
         self._kept = kept.clone() if kept is not None else None
         actions = best_seq if self.return_best else self.clip(mean)
-        return PlanResult(actions=actions, cost=best_cost, mean=mean, std=std, iterations=stats)
+        return PlanResult(
+            actions=actions, cost=best_cost, mean=mean, std=std, iterations=stats, proposal_share=share
+        )
 
 
 class ICEM(CEM):

@@ -99,10 +99,12 @@ class MPPI(Planner):
         std = self.std_tensor(self.noise_std, 0.25, horizon)
         stats = []
         best_cost = float("inf")
+        share: float | None = None
         for _ in range(self.iterations):
             samples = self.sample_gaussian_(self.randn(horizon, self.num_samples, self.nu), mean, std)
             if self.add_mean:
                 samples[:, 0] = mean
+            samples, m = self.with_proposals(samples)
             costs = self.evaluate(objective, samples, rec)
             if self.control_cost_weight > 0:
                 # gamma * lambda * sum_t mu_t^T Sigma^-1 eps_t, Williams et al. (2017) eq. 8,
@@ -111,8 +113,17 @@ class MPPI(Planner):
                 quad = torch.einsum("hd,hnd->n", mean / std**2, eps)
                 costs = costs + self.control_cost_weight * self.temperature * quad
             w = mppi_weights(costs, self.temperature)
+            if m:
+                share = float(w[-m:].sum())
             mean = torch.einsum("n,hnd->hd", w, samples)
             ess = float(1.0 / (w**2).sum())
             best_cost = min(best_cost, float(costs.min()))
             stats.append(self.stats(costs, (w * torch.nan_to_num(costs, posinf=0.0)).sum(), std, ess))
-        return PlanResult(actions=self.clip(mean), cost=best_cost, mean=mean, std=std, iterations=stats)
+        return PlanResult(
+            actions=self.clip(mean),
+            cost=best_cost,
+            mean=mean,
+            std=std,
+            iterations=stats,
+            proposal_share=share,
+        )

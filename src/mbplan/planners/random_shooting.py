@@ -79,6 +79,7 @@ class RandomShooting(Planner):
         if warm_start is not None and self.include_warm_start:
             ws = torch.round(warm_start) if self.discrete else warm_start
             samples[:, 0] = ws
+        samples, m = self.with_proposals(samples)
         costs = self.evaluate(objective, samples, rec)
         best = int(torch.argmin(costs))
         stats = self.stats(costs, costs[best], std)
@@ -88,4 +89,5 @@ class RandomShooting(Planner):
             mean=mean,
             std=std.clone(),
             iterations=[stats],
+            proposal_share=float(best >= samples.shape[1] - m) if m else None,
         )

@@ -68,6 +68,9 @@ class MujocoTask(Task):
 
     nq: ClassVar[int]
     nv: ClassVar[int]
+    #: Leading joint positions the observation leaves out (the x of the runners); None
+    #: where the observation is not ``(qpos[skip:], qvel)`` (Reacher).
+    obs_qpos_skip: ClassVar[int | None] = None
     #: The env's frame skip times MuJoCo's time step, the duration of one env step.
     dt: ClassVar[float]
 
@@ -78,6 +81,19 @@ class MujocoTask(Task):
     def qvel(self, physics: Tensor) -> Tensor:
         """``(..., nv)`` joint velocities of full physics states ``(..., nstate)``."""
         return physics[..., 1 + self.nq : 1 + self.nq + self.nv]
+
+    def observation(self, physics: Tensor) -> Tensor:
+        """The env's observation ``(..., obs_dim)`` of full physics states ``(..., nstate)``.
+
+        What a policy or a critic trained on observations needs to judge a state the
+        simulator model reached (:mod:`mbplan.value`).
+
+        Raises:
+            NotImplementedError: for an env whose observation is not ``(qpos[k:], qvel)``.
+        """
+        if self.obs_qpos_skip is None:
+            raise NotImplementedError(f"{self.env_id}: its observation is not (qpos, qvel); no observation()")
+        return torch.cat([self.qpos(physics)[..., self.obs_qpos_skip :], self.qvel(physics)], dim=-1)
 
     def physics_cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Step cost ``(B,)`` from full physics states before and after the step."""
@@ -110,6 +126,7 @@ class HalfCheetahTask(MujocoTask):
     env_id = "HalfCheetah-v5"
     signals = SIGNALS["HalfCheetah-v5"]
     nq, nv, dt = 9, 9, 0.05
+    obs_qpos_skip = 1
     CTRL_WEIGHT = 0.1
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
     mbpo_defaults: ClassVar[dict[str, Any]] = dict(
@@ -153,6 +170,7 @@ class HopperTask(MujocoTask):
     env_id = "Hopper-v5"
     signals = SIGNALS["Hopper-v5"]
     nq, nv, dt = 6, 6, 0.008
+    obs_qpos_skip = 1
     CTRL_WEIGHT = 1e-3
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
     mbpo_defaults: ClassVar[dict[str, Any]] = dict(
@@ -205,6 +223,7 @@ class InvertedPendulumTask(MujocoTask):
     env_id = "InvertedPendulum-v5"
     signals = SIGNALS["InvertedPendulum-v5"]
     nq, nv, dt = 2, 2, 0.04
+    obs_qpos_skip = 0
     pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
     mbpo_defaults: ClassVar[dict[str, Any]] = dict(
         total_steps=5000,

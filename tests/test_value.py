@@ -197,7 +197,9 @@ def _reaches_goal(task, terminal_cost, steps: int = 60) -> tuple[bool, float]:
 def test_the_terminal_value_gets_a_short_horizon_round_the_wall() -> None:
     task = make_task("mbplan/PointObstacle-v0")
     greedy, d_greedy = _reaches_goal(task, None)
-    assert not greedy, f"with H = 5 and no value the point should stall at the wall (ended {d_greedy:.2f} away)"
+    assert not greedy, (
+        f"with H = 5 and no value the point should stall at the wall (ended {d_greedy:.2f} away)"
+    )
     known = CriticValue(_CostToGoCritic(task), _ZeroActor())
     assert _reaches_goal(task, known)[0]
     learned = CriticValue(_CostToGoCritic(task, _fitted_value(task)), _ZeroActor())
@@ -207,8 +209,9 @@ def test_the_terminal_value_gets_a_short_horizon_round_the_wall() -> None:
 
 def test_critic_value_is_the_pessimistic_twin() -> None:
     torch.manual_seed(0)
-    critic, actor = TwinQ(3, 1, [16], torch.Generator().manual_seed(0)), SquashedGaussianActor(
-        3, 1, [16], torch.Generator().manual_seed(1)
+    critic, actor = (
+        TwinQ(3, 1, [16], torch.Generator().manual_seed(0)),
+        SquashedGaussianActor(3, 1, [16], torch.Generator().manual_seed(1)),
     )
     x = torch.randn(7, 3, dtype=torch.float64)
     a, _ = actor(x.float(), deterministic=True)

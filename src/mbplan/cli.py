@@ -211,6 +211,16 @@ TRAIN_COMMANDS = (
         lambda s: f"final evaluation return {s['final_return']:.1f}, {s['s_per_env_step']:.3f} s/env step",
         {"reward": "auto"},
     ),
+    TrainCommand(
+        "vmpc",
+        "value-guided MPC: short-horizon planning bootstrapped by SAC's critic, with policy proposals",
+        "ValueMPCConfig",
+        "ValueMPC",
+        None,
+        lambda s: (
+            f"final MPC evaluation return {s['final_return']:.1f}, {s['s_per_env_step']:.3f} s/env step"
+        ),
+    ),
 )
 
 

@@ -4,6 +4,7 @@ from mbplan.agents.mbpo import MBPO, MBPOConfig
 from mbplan.agents.pets import PETS, PETSConfig
 from mbplan.agents.pilco import PILCO, PILCOConfig
 from mbplan.agents.sac import SAC, SACConfig, SACLearner
+from mbplan.agents.vmpc import ValueMPC, ValueMPCConfig
 
 __all__ = [
     "MBPO",
@@ -15,4 +16,6 @@ __all__ = [
     "PILCOConfig",
     "SACConfig",
     "SACLearner",
+    "ValueMPC",
+    "ValueMPCConfig",
 ]

@@ -1,0 +1,374 @@
+"""Value-guided MPC (TD-MPC / LOOP): plan a short horizon, bootstrap it with a learned critic.
+
+The agent acts with MPC in the real env, over either the MuJoCo simulator itself
+(``model="simulator"``, as POLO plans with a true model) or a probabilistic ensemble it
+refits from its own data (``model="ensemble"``, as LOOP does). Each plan scores
+``H``-step sequences by their discounted cost plus the terminal cost
+``-V(x_H) = -min(Q1, Q2)(o_H, pi(o_H))`` of SAC's critics (:class:`~mbplan.value.CriticValue`,
+discount = SAC's ``gamma``), and the planner's own samples compete with ``proposals``
+sequences of SAC's policy rolled through the same model
+(:func:`~mbplan.value.policy_proposals`). Every transition MPC collects trains the critic
+and the policy off-policy, SAC's updates unchanged (:class:`~mbplan.agents.sac.SAC`, whose
+loop, checkpoints and resume this agent inherits).
+
+Evaluations play the MPC controller (its planner reseeded per evaluation) and, beside
+it, the policy alone; each row of ``progress.csv`` also says how much of the plans came
+from the policy's proposals and how the critic's value of the visited states compares
+with the discounted return that followed them (whether the value can be trusted).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mbplan.agents.evaluation import episode_returns, play_episode
+from mbplan.agents.sac.agent import SAC
+from mbplan.agents.sac.config import SACConfig
+from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.models.simulator import MujocoSimulator
+from mbplan.mpc import MPC
+from mbplan.planners import PLANNERS, make_planner
+from mbplan.rollout import Rollout, SequenceRolloutCost, TrajectorySampler
+from mbplan.settings import SettingError, check_settings, setting
+from mbplan.tasks import MujocoTask, Task, make_task
+from mbplan.value import CriticValue, policy_proposals, simulator_step
+
+MODELS = ("simulator", "ensemble")
+
+
+@dataclass
+class ValueMPCConfig(SACConfig):
+    """Every setting of a value-guided MPC run: SAC's, then the planner's and the model's.
+
+    Attributes:
+        model: plan through MuJoCo itself (simulator) or a probabilistic ensemble refitted
+            from the run's data (ensemble).
+        planner: a planner of the registry (mbplan.planners.PLANNERS).
+        horizon: H steps planned ahead before the critic's value takes over.
+        samples: N sequences per planner iteration.
+        iterations: refits per plan (the planner's own default when None).
+        noise_std: CEM's initial and MPPI's noise std (a quarter of the range when None).
+        temperature: MPPI's lambda.
+        proposals: M sequences of the policy rolled through the model, scored beside the
+            planner's samples in every plan (0: none).
+        value: bootstrap the horizon with the critic's value as V(x_H) (off: plain MPC).
+        pessimism: k in V = mean(Q) - k std(Q) over the twin critics (1: their minimum).
+        threads: the simulator's rollout threads (torch's thread count when None).
+        model_every: env steps between ensemble refits (model ensemble).
+        ensemble_size: members of the ensemble (model ensemble).
+        model_hidden: width of the members' hidden layers.
+        model_depth: hidden layers of each member.
+        model_epochs: the most epochs per refit (holdout early stopping ends most sooner).
+        model_patience: early-stopping patience (epochs).
+        particles: trajectory-sampling particles per sequence (model ensemble).
+    """
+
+    env: str = "InvertedPendulum-v5"
+    eval_episodes: int = setting(1, low=1)
+    model: str = setting("simulator", choices=MODELS)
+    planner: str = setting("cem", choices=lambda: sorted(PLANNERS))
+    horizon: int = setting(10, low=1)
+    samples: int = setting(256, low=2)
+    iterations: int | None = setting(3, low=1)
+    noise_std: float | None = setting(None, low=0.0, low_open=True)
+    temperature: float = setting(1.0, low=0.0, low_open=True)
+    proposals: int = setting(16, low=0)
+    value: bool = True
+    pessimism: float = setting(1.0, low=0.0)
+    threads: int | None = setting(None, low=1)
+    model_every: int = setting(250, low=1)
+    ensemble_size: int = setting(5, low=1)
+    model_hidden: int = setting(200, low=1)
+    model_depth: int = setting(3, low=1)
+    model_epochs: int = setting(50, low=1)
+    model_patience: int = setting(5, low=1)
+    particles: int = setting(5, low=1)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        if self.gradients == "autograd" and (self.compile or self.bfloat16):
+            raise SettingError(
+                "gradients autograd runs without compile and bfloat16; drop them or use manual"
+            )
+
+
+class ValueMPC(SAC):
+    """Value-guided MPC writing to a run directory (see the module docstring).
+
+    Args:
+        config: the run's settings.
+        out: run directory.
+        quiet: no per-evaluation lines.
+        task: the task (made from ``config.env`` when None); it must have a torch cost,
+            and for ``model="simulator"`` be a MuJoCo task whose observation can be read
+            from a physics state (HalfCheetah, Hopper, InvertedPendulum).
+
+    Raises:
+        SettingError: a model the task cannot give.
+    """
+
+    name = "vmpc"
+
+    def __init__(
+        self, config: ValueMPCConfig, out: str | Path, quiet: bool = False, task: Task | None = None
+    ) -> None:
+        task = make_task(config.env) if task is None else task
+        if config.model == "simulator":
+            if not isinstance(task, MujocoTask):
+                raise SettingError(f"model simulator needs a MuJoCo task, got {config.env}")
+            if task.obs_qpos_skip is None:
+                raise SettingError(
+                    f"{config.env}: the critic reads observations, and this env's cannot be read from a "
+                    "physics state; use model ensemble"
+                )
+        task.check(task.make_env())
+        super().__init__(config, out, quiet, task=task)
+        self.task: Task = task
+        self.config: ValueMPCConfig = config
+        space = self.env.action_space
+        self.planner = make_planner(
+            config.planner,
+            space,
+            samples=config.samples,
+            iterations=config.iterations,
+            noise_std=config.noise_std,
+            temperature=config.temperature,
+            seed=config.seed + 101,
+            device=config.device,
+        )
+        self.proposal_gen = torch.Generator(device=config.device).manual_seed(config.seed + 202)
+        self.sim: MujocoSimulator | None = None
+        self.ensemble: ProbabilisticEnsemble | None = None
+        self.model_fits = 0
+        self.holdout_mse = math.nan
+        if config.model == "simulator":
+            self.sim = MujocoSimulator(self.env, nthread=config.threads)
+            self.eval_sim = MujocoSimulator(self.eval_env, nthread=config.threads)
+        else:
+            self.ensemble = ProbabilisticEnsemble(
+                self.task.feature_dim(self.obs_dim) + self.act_dim,
+                self.obs_dim,
+                config.ensemble_size,
+                config.model_hidden,
+                config.model_depth,
+                seed=config.seed,
+                device=config.device,
+            )
+            self.dyn = DynamicsModel(
+                self.ensemble, self.obs_dim, self.act_dim, preprocess=self.task.preprocess
+            )
+        self.mpc = self._make_mpc(self.planner, self.sim, self.proposal_gen, config.seed + 303)
+        self._shares: list[float] = []
+
+    # ------------------------------------------------------------------ parts
+    def _make_mpc(
+        self, planner: Any, sim: MujocoSimulator | None, gen: torch.Generator, sampler_seed: int
+    ) -> MPC:
+        cfg, task = self.config, self.task
+        lo, hi = self.env.action_space.low, self.env.action_space.high  # type: ignore[attr-defined]
+        rollout: Rollout
+        if sim is not None:
+            assert isinstance(task, MujocoTask)
+            observe = task.observation
+            value = CriticValue.from_learner(self.learner, observe=observe, pessimism=cfg.pessimism)
+            rollout = SequenceRolloutCost(
+                sim,
+                task.physics_cost,
+                terminal_cost=value if cfg.value else None,
+                terminated=task.physics_terminated if task.can_terminate else None,
+                discount=cfg.gamma,
+            )
+            step = simulator_step(sim)
+        else:
+            observe = None
+            value = CriticValue.from_learner(self.learner, pessimism=cfg.pessimism)
+            rollout = TrajectorySampler(
+                self.dyn,
+                task.cost,
+                num_particles=cfg.particles,
+                terminal_cost=value if cfg.value else None,
+                terminated=task.terminated if task.can_terminate else None,
+                seed=sampler_seed,
+                discount=cfg.gamma,
+            )
+            step = self.dyn
+        proposals = None
+        if cfg.proposals > 0:
+            proposals = policy_proposals(
+                self.learner.actor, step, num=cfg.proposals, low=lo, high=hi, observe=observe, generator=gen
+            )
+        return MPC(rollout, planner, cfg.horizon, proposals=proposals)
+
+    def _measure(self, env: Any, sim: MujocoSimulator | None, obs: np.ndarray) -> Any:
+        return sim.get_state(env) if sim is not None else obs
+
+    def _normalise(self, u: np.ndarray) -> np.ndarray:
+        """Env-bound actions to the ``[-1, 1]`` SAC's buffer and networks use."""
+        return (2.0 * (np.asarray(u, dtype=np.float64) - self.low) / (self.high - self.low) - 1.0).astype(
+            np.float32
+        )
+
+    # ------------------------------------------------------------------- loop
+    def _step(self) -> None:
+        cfg = self.config
+        assert self._obs is not None
+        if self.steps < cfg.learning_starts:
+            a = self.rng.uniform(-1.0, 1.0, self.act_dim)
+        else:
+            if self.ensemble is not None and self.model_fits == 0:
+                self._fit_model()
+            u = self.mpc.act(self._measure(self.env, self.sim, self._obs))
+            share = self.mpc.last_result.proposal_share if self.mpc.last_result is not None else None
+            if share is not None:
+                self._shares.append(share)
+            a = np.clip(self._normalise(u), -1.0, 1.0)
+        nxt, reward, terminated, truncated, _ = self.env.step(self.scale(a))
+        self.buffer.add(self._obs, a, nxt, float(reward), bool(terminated), bool(truncated))
+        self.steps += 1
+        if terminated or truncated:
+            self.episodes += 1
+            self._obs, _ = self.env.reset()
+            self.mpc.reset()
+        else:
+            self._obs = nxt
+        if self.steps >= cfg.learning_starts:
+            if self.ensemble is not None and self.steps % cfg.model_every == 0:
+                self._fit_model()
+            self._learn()
+
+    def _fit_model(self) -> None:
+        assert self.ensemble is not None
+        cfg = self.config
+        data = self.buffer.get()
+        metrics = self.dyn.fit(
+            data.obs, self.scale(data.action), data.next_obs, epochs=cfg.model_epochs,
+            patience=cfg.model_patience, stop_on="mse", seed=cfg.seed + self.model_fits,
+        )  # fmt: skip
+        self.model_fits += 1
+        self.holdout_mse = float(metrics.holdout_mse[metrics.best_epoch])
+
+    def _evaluate(self) -> None:
+        """The MPC controller's return (its planner reseeded for this evaluation), the
+        policy's alone, and the value figures of the MPC episodes."""
+        cfg = self.config
+        seed = 10_000 + cfg.seed * 100
+        n = len(self.evals)
+        planner = make_planner(
+            cfg.planner, self.eval_env.action_space, samples=cfg.samples, iterations=cfg.iterations,
+            noise_std=cfg.noise_std, temperature=cfg.temperature, seed=cfg.seed + 50_000 + n,
+            device=cfg.device,
+        )  # fmt: skip
+        gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 60_000 + n)
+        sim = self.eval_sim if self.sim is not None else None
+        mpc = self._make_mpc(planner, sim, gen, cfg.seed + 70_000 + n)
+        value = CriticValue.from_learner(self.learner, pessimism=cfg.pessimism)
+        returns: list[float] = []
+        predicted: list[float] = []
+        realised: list[float] = []
+        shares: list[float] = []
+        record = self.videos is not None and self.videos.wants(n)
+        for i in range(cfg.eval_episodes):
+            frames: list[np.ndarray] | None = [] if record and i == 0 else None
+            ep = play_episode(
+                self.eval_env, mpc.act, seed + i, on_reset=mpc.reset,
+                state=sim.get_state if sim is not None else None, frames=frames,
+            )  # fmt: skip
+            returns.append(ep.total)
+            v = value.value(torch.as_tensor(ep.observations[:-1], dtype=torch.float32))
+            predicted.append(float(v.mean()))
+            realised.append(float(np.mean(_discounted_to_go(ep.rewards, cfg.gamma))))
+            shares.extend(s for s in mpc.step_shares if s is not None)
+            if frames and self.videos is not None:
+                label = f"value-guided MPC at {self.steps} steps"
+                self.videos.save(f"eval-{self.steps:08d}", frames, ep.rewards, label, _fps(self.eval_env))
+        ret = sum(returns) / len(returns)
+        policy_ret = sum(
+            episode_returns(self.eval_env, lambda o: self.scale(self.learner.act(o, deterministic=True)),
+                            cfg.eval_episodes, seed)
+        ) / cfg.eval_episodes  # fmt: skip
+        self.evals.append((self.steps, ret))
+        row = dict(
+            env_steps=self.steps,
+            eval_return=ret,
+            policy_return=policy_ret,
+            episodes=self.episodes,
+            alpha=self.learner.alpha,
+            value_predicted=float(np.mean(predicted)),
+            value_realised=float(np.mean(realised)),
+            eval_proposal_share=float(np.mean(shares)) if shares else math.nan,
+            train_proposal_share=float(np.mean(self._shares)) if self._shares else math.nan,
+            plan_ms_median=float(np.median(mpc.plan_ms)) if mpc.plan_ms else math.nan,
+            wall_s=self.wall_s,
+            **self._progress_extra(),
+        )
+        self._shares = []
+        self.run.append_progress(row, step=self.steps)
+        if not self.quiet:
+            from tqdm import tqdm
+
+            tqdm.write(
+                f"step {self.steps}: MPC return {ret:.1f}, policy alone {policy_ret:.1f}, "
+                f"value {row['value_predicted']:.1f} vs realised {row['value_realised']:.1f}, "
+                f"proposals' share {row['eval_proposal_share']:.2f}"
+            )
+
+    def _progress_extra(self) -> dict[str, Any]:
+        if self.ensemble is None:
+            return {}
+        return dict(model_fits=self.model_fits, model_holdout_mse=self.holdout_mse)
+
+    # ------------------------------------------------------------ checkpoints
+    def _extra_state(self, folder: Path) -> dict[str, Any]:
+        kept = getattr(self.planner, "_kept", None)
+        state: dict[str, Any] = dict(
+            planner_rng=self.planner.generator.get_state(),
+            proposal_rng=self.proposal_gen.get_state(),
+            plan=self.mpc.plan,
+            since_plan=self.mpc._since_plan,
+            kept=kept,
+            shares=list(self._shares),
+            model_fits=self.model_fits,
+            holdout_mse=self.holdout_mse,
+        )
+        if self.ensemble is not None:
+            state["ensemble"] = self.ensemble.checkpoint()
+            assert isinstance(self.mpc.rollout, TrajectorySampler)
+            state["sampler_rng"] = self.mpc.rollout.generator.get_state()
+        return state
+
+    def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
+        self.planner.generator.set_state(state["planner_rng"])
+        self.proposal_gen.set_state(state["proposal_rng"])
+        self.mpc._plan = state["plan"]
+        self.mpc._since_plan = int(state["since_plan"])
+        if hasattr(self.planner, "_kept"):
+            self.planner._kept = state["kept"]
+        self._shares = list(state["shares"])
+        self.model_fits = int(state["model_fits"])
+        self.holdout_mse = float(state["holdout_mse"])
+        if self.ensemble is not None:
+            self.ensemble.restore(state["ensemble"])
+            assert isinstance(self.mpc.rollout, TrajectorySampler)
+            self.mpc.rollout.generator.set_state(state["sampler_rng"])
+
+
+def _discounted_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """``G_t = sum_k gamma^k r_{t+k}`` to the episode's end, ``(T,)``."""
+    out = np.empty(len(rewards))
+    g = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        g = float(rewards[t]) + gamma * g
+        out[t] = g
+    return out
+
+
+def _fps(env: Any) -> float:
+    from mbplan.video import env_fps
+
+    return env_fps(env)

@@ -1,0 +1,112 @@
+"""Value-guided MPC: the agent over the simulator and over a learned ensemble, its figures, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mbplan.agents import ValueMPC, ValueMPCConfig
+from mbplan.cli import main
+from mbplan.rollout import SequenceRolloutCost, TrajectorySampler
+from mbplan.settings import SettingError
+
+SIM = dict(env="InvertedPendulum-v5", total_steps=60, learning_starts=20, eval_every=30, batch_size=16,
+           hidden=(16,), samples=16, iterations=2, horizon=4, proposals=3, threads=1,
+           max_steps=30)  # fmt: skip
+ENS = dict(env="mbplan/Cart1D-v0", model="ensemble", total_steps=40, learning_starts=10, eval_every=20,
+           batch_size=16, hidden=(16,), samples=16, iterations=2, horizon=4, proposals=2, model_every=10,
+           ensemble_size=2, model_hidden=16, model_depth=1, model_epochs=3, particles=2)  # fmt: skip
+
+
+def rows(path) -> list[dict[str, str]]:
+    return list(csv.DictReader(open(path / "progress.csv")))
+
+
+def test_over_the_simulator_it_plans_with_the_critic_and_the_policy(tmp_path) -> None:
+    agent = ValueMPC(ValueMPCConfig(**SIM), tmp_path / "run", quiet=True)
+    rollout = agent.mpc.rollout
+    assert isinstance(rollout, SequenceRolloutCost)
+    assert rollout.terminal_cost is not None and rollout.discount == agent.config.gamma
+    assert agent.mpc.proposals is not None
+    summary = agent.train()
+    assert summary["env_steps"] == 60 and len(summary["eval_returns"]) == 2
+    got = rows(tmp_path / "run")
+    for row in got:
+        for key in (
+            "eval_return",
+            "policy_return",
+            "value_predicted",
+            "value_realised",
+            "eval_proposal_share",
+        ):
+            assert np.isfinite(float(row[key])), key
+        assert 0.0 <= float(row["eval_proposal_share"]) <= 1.0
+    # MPC collected the data after learning_starts: actions inside [-1, 1], not only the random ones
+    data = agent.buffer.get()
+    assert len(data.action) == 60 and np.abs(data.action).max() <= 1.0
+
+
+def test_the_ablations_switch_the_value_and_the_proposals_off(tmp_path) -> None:
+    plain = ValueMPC(ValueMPCConfig(**{**SIM, "value": False, "proposals": 0}), tmp_path / "a", quiet=True)
+    assert plain.mpc.rollout.terminal_cost is None and plain.mpc.proposals is None
+    value_only = ValueMPC(ValueMPCConfig(**{**SIM, "proposals": 0}), tmp_path / "b", quiet=True)
+    assert value_only.mpc.rollout.terminal_cost is not None and value_only.mpc.proposals is None
+
+
+def test_the_value_is_the_critics_on_the_observation_of_the_reached_state(tmp_path) -> None:
+    agent = ValueMPC(ValueMPCConfig(**SIM), tmp_path / "run", quiet=True)
+    env = agent.env
+    env.reset(seed=0)
+    physics = torch.as_tensor(agent.sim.get_state(env)).unsqueeze(0)
+    obs = torch.as_tensor(agent.task.observation(physics), dtype=torch.float32)
+    with torch.no_grad():
+        a, _ = agent.learner.actor(obs, deterministic=True)
+        q1, q2 = agent.learner.critic(obs, a)
+    v = agent.mpc.rollout.terminal_cost(physics)
+    assert float(v[0]) == pytest.approx(-float(torch.minimum(q1, q2)[0]), rel=1e-5)
+
+
+def test_over_a_learned_ensemble(tmp_path) -> None:
+    agent = ValueMPC(ValueMPCConfig(**ENS), tmp_path / "run", quiet=True)
+    assert isinstance(agent.mpc.rollout, TrajectorySampler)
+    agent.train()
+    got = rows(tmp_path / "run")
+    assert [int(r["env_steps"]) for r in got] == [20, 40]
+    assert int(got[-1]["model_fits"]) >= 2 and np.isfinite(float(got[-1]["model_holdout_mse"]))
+
+
+@pytest.mark.parametrize("base", [SIM, ENS], ids=["simulator", "ensemble"])
+def test_resume_equals_an_uninterrupted_run(tmp_path, base) -> None:
+    whole = ValueMPC(ValueMPCConfig(**base), tmp_path / "whole", quiet=True).train()
+    half = base["total_steps"] // 2
+    ValueMPC(ValueMPCConfig(**{**base, "total_steps": half}), tmp_path / "split", quiet=True).train()
+    rest = ValueMPC(ValueMPCConfig(**base), tmp_path / "split", quiet=True).train(resume=True)
+    assert rest["eval_returns"] == whole["eval_returns"]
+    a = [r["value_predicted"] for r in rows(tmp_path / "whole")]
+    b = [r["value_predicted"] for r in rows(tmp_path / "split")]
+    assert a == b
+
+
+def test_a_model_the_task_cannot_give_is_refused_in_one_line(tmp_path, capsys) -> None:
+    with pytest.raises(SettingError, match="model simulator needs a MuJoCo task"):
+        ValueMPC(ValueMPCConfig(env="mbplan/Cart1D-v0"), tmp_path / "a", quiet=True)
+    with pytest.raises(SettingError, match="cannot be read from a physics state"):
+        ValueMPC(ValueMPCConfig(env="Reacher-v5"), tmp_path / "b", quiet=True)
+    with pytest.raises(SystemExit) as err:
+        main(["train", "vmpc", "--env", "mbplan/Cart1D-v0", "--out", str(tmp_path / "c"), "--quiet"])
+    assert err.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "MuJoCo" in lines[0]
+
+
+def test_cli(tmp_path) -> None:
+    out = tmp_path / "cli"
+    main(["train", "vmpc", "--env", "InvertedPendulum-v5", "--steps", "30", "--learning-starts", "20",
+          "--eval-every", "30", "--samples", "8", "--horizon", "3", "--proposals", "2", "--hidden", "8",
+          "--max-steps", "20", "--out", str(out), "--quiet"])  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env_steps"] == 30 and np.isfinite(summary["final_return"])

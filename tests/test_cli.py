@@ -24,6 +24,8 @@ def test_plan_writes_the_run_directory(tmp_path):
     assert len(summary["episode_returns"]) == 2
     assert summary["mean_return"] == pytest.approx(sum(summary["episode_returns"]) / 2)
     assert summary["plan_ms_median"] > 0
+    # the first plan of the run, one-off costs included, beside the steady state (which it usually exceeds)
+    assert summary["first_plan_ms"] > 0 and summary["first_plan_ms"] >= 0.5 * summary["plan_ms_median"]
     rows = list(csv.DictReader((out / "progress.csv").open()))
     assert [int(r["episode"]) for r in rows] == [0, 1]
     assert (out / "trajectory.png").stat().st_size > 10_000

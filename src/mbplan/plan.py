@@ -247,6 +247,8 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         mean_return=float(np.mean(returns)),
         episode_returns=returns,
         plan_ms_median=float(np.median(plan_ms)),
+        # the first plan pays the one-off costs (a compile, the first allocations)
+        first_plan_ms=float(plan_ms[0]),
         episodes=config.episodes,
         env_steps=int(sum(len(c) for c in all_costs)),
         wall_s=time.perf_counter() - t_start,

@@ -441,6 +441,7 @@ class PETS:
             episodes=self.episodes_done,
             env_steps=self.env_steps,
             plan_ms_median=float(np.median(self.plan_ms)) if self.plan_ms else None,
+            first_plan_ms=float(self.plan_ms[0]) if self.plan_ms else None,
             wall_s=self.wall_s,
             **self._learned_row(),
         )

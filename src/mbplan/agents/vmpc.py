@@ -215,32 +215,24 @@ class ValueMPC(SAC):
         )
 
     # ------------------------------------------------------------------- loop
-    def _step(self) -> None:
-        cfg = self.config
-        assert self._obs is not None
-        if self.steps < cfg.learning_starts:
-            a = self.rng.uniform(-1.0, 1.0, self.act_dim)
-        else:
-            if self.ensemble is not None and self.model_fits == 0:
-                self._fit_model()
-            u = self.mpc.act(self._measure(self.env, self.sim, self._obs))
-            share = self.mpc.last_result.proposal_share if self.mpc.last_result is not None else None
-            if share is not None:
-                self._shares.append(share)
-            a = np.clip(self._normalise(u), -1.0, 1.0)
-        nxt, reward, terminated, truncated, _ = self.env.step(self.scale(a))
-        self.buffer.add(self._obs, a, nxt, float(reward), bool(terminated), bool(truncated))
-        self.steps += 1
-        if terminated or truncated:
-            self.episodes += 1
-            self._obs, _ = self.env.reset()
-            self.mpc.reset()
-        else:
-            self._obs = nxt
-        if self.steps >= cfg.learning_starts:
-            if self.ensemble is not None and self.steps % cfg.model_every == 0:
-                self._fit_model()
-            self._learn()
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        """MPC's action, in SAC's ``[-1, 1]`` (the ensemble is fitted before its first plan)."""
+        if self.ensemble is not None and self.model_fits == 0:
+            self._fit_model()
+        u = self.mpc.act(self._measure(self.env, self.sim, obs))
+        share = self.mpc.last_result.proposal_share if self.mpc.last_result is not None else None
+        if share is not None:
+            self._shares.append(share)
+        return np.clip(self._normalise(u), -1.0, 1.0)
+
+    def _episode_ended(self) -> None:
+        self.mpc.reset()
+
+    def _learn(self) -> None:
+        """The ensemble's refit when due, then SAC's updates."""
+        if self.ensemble is not None and self.steps % self.config.model_every == 0:
+            self._fit_model()
+        super()._learn()
 
     def _fit_model(self) -> None:
         assert self.ensemble is not None

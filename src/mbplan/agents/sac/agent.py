@@ -230,17 +230,25 @@ class SAC:
         if self.steps < cfg.learning_starts:
             a = self.rng.uniform(-1.0, 1.0, self.act_dim)
         else:
-            a = self.learner.act(self._obs)
+            a = self._act(self._obs)
         nxt, reward, terminated, truncated, _ = self.env.step(self.scale(a))
         self.buffer.add(self._obs, a, nxt, float(reward), bool(terminated), bool(truncated))
         self.steps += 1
         if terminated or truncated:
             self.episodes += 1
             self._obs, _ = self.env.reset()
+            self._episode_ended()
         else:
             self._obs = nxt
         if self.steps >= cfg.learning_starts:
             self._learn()
+
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        """The action in ``[-1, 1]`` once learning runs: the policy's sample (a subclass may plan)."""
+        return self.learner.act(obs)
+
+    def _episode_ended(self) -> None:  # noqa: B027 - optional hook
+        """Runs after the env is reset at the end of a training episode."""
 
     def _learn(self) -> None:
         """The updates after one env step: ``gradient_steps`` on replay batches."""

@@ -432,7 +432,7 @@ def _write_table(out: Path, rows: list[dict[str, Any]]) -> None:
         seeds = f"{len(done)}" + (f" ({fails} failed)" if fails else "")
         lines.append(
             f"| {setting} | {seeds} | {final.mean():.1f} [{lo:.1f}, {hi:.1f}] | "
-            f"{iqm(final) if len(final) >= 5 else math.nan:.1f} | "
+            f"{f'{iqm(final):.1f}' if len(final) >= 5 else '— (< 5 seeds)'} | "
             f"{np.mean([r['best_return'] for r in done]):.1f} | "
             f"{np.mean([r['env_steps'] for r in done]):.0f} | "
             f"{np.mean([r['wall_s'] for r in done]):.0f} |"

@@ -220,4 +220,4 @@ def test_field_docs_read_the_google_attributes_section():
 
 
 def test_every_train_command_is_generated():
-    assert {c.name for c in TRAIN_COMMANDS} == {"pets", "pilco", "sac", "mbpo"}
+    assert {c.name for c in TRAIN_COMMANDS} == {"pets", "pilco", "sac", "mbpo", "vmpc"}

@@ -8,6 +8,7 @@ id once registered, or by ``module:attr`` on the command line:
     mbplan train pets --env examples.point_mass:TASK --episodes 5 --out runs/point_mass_pets
     mbplan train mbpo --env examples.point_mass:TASK --steps 2000 --out runs/point_mass_mbpo
     mbplan train sac --env examples.point_mass:TASK --steps 5000 --out runs/point_mass_sac
+    mbplan plan --env examples.point_mass:TASK --video --out runs/point_mass_video  # its own frames
 
 (run from the repository root, or with it on ``PYTHONPATH``). From Python::
 
@@ -51,9 +52,10 @@ def cost(state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
 class PointMassEnv(gym.Env[np.ndarray, np.ndarray]):
     """The point mass as a Gymnasium env; its step is the torch dynamics above, in float64."""
 
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": round(1 / DT)}  # noqa: RUF012
 
-    def __init__(self, start_spread: float = 0.1) -> None:
+    def __init__(self, start_spread: float = 0.1, render_mode: str | None = None) -> None:
+        self.render_mode = render_mode  # "rgb_array": --video records it
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.start_spread = float(start_spread)
@@ -73,6 +75,17 @@ class PointMassEnv(gym.Env[np.ndarray, np.ndarray]):
         reward = -float(cost(x, torch.as_tensor(a), nxt)[0])
         self._state = nxt[0].numpy()
         return self._state.astype(np.float32), reward, False, False, {}
+
+    def render(self) -> np.ndarray | None:
+        """The point and the target, ``(H, W, 3)`` uint8, with ``render_mode="rgb_array"``."""
+        if self.render_mode != "rgb_array":
+            return None
+        from mbplan.tasks.drawing import CART, GOAL, Canvas
+
+        c = Canvas((-1.5, 1.5), (-1.0, 1.0))
+        c.ring(*TARGET, 0.07, GOAL)
+        c.disc(float(self._state[0]), float(self._state[1]), 0.05, CART)
+        return c.array()
 
     # read by mbplan's SAC and MBPO checkpoints to resume an episode where it was
     @property

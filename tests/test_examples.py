@@ -54,6 +54,17 @@ def test_the_cli_plans_with_a_module_attr_task(tmp_path, monkeypatch):
     assert json.loads((out / "config.json").read_text())["horizon"] == 15  # the task's own defaults
 
 
+def test_the_users_env_draws_itself_into_a_video(tmp_path, monkeypatch):
+    from mbplan.video import read_mp4
+
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "video"
+    main(["plan", "--env", REF, "--max-steps", "8", "--samples", "32", "--video", "--out", str(out),
+          "--quiet"])  # fmt: skip
+    frames = read_mp4(out / "videos" / "episode-0000.mp4")
+    assert len(frames) == 8 and any(not (f == frames[0]).all() for f in frames[1:])
+
+
 def _cli(*argv: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     return subprocess.Popen([sys.executable, "-m", "mbplan.cli", *argv], cwd=ROOT, env=env,

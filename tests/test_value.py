@@ -255,3 +255,41 @@ def test_observation_of_a_physics_state_is_the_envs_and_the_simulator_steps_as_t
     nxt = simulator_step(sim)(state.repeat(2, 1), u.repeat(2, 1))
     env_obs, *_ = env.step(u[0].numpy())
     np.testing.assert_allclose(task.observation(nxt)[1].numpy(), env_obs, atol=1e-6)
+
+
+def test_the_value_and_the_proposals_refuse_bad_settings_and_handle_one_row_and_many_actions() -> None:
+    critic = TwinQ(4, 2, [8], torch.Generator().manual_seed(0))
+    actor = SquashedGaussianActor(4, 2, [8], torch.Generator().manual_seed(1))
+    with pytest.raises(ValueError, match="pessimism"):
+        CriticValue(critic, actor, pessimism=-0.5)
+    x = torch.randn(1, 4)  # one row: the twins' minimum still, not their mean
+    a, _ = actor(x, deterministic=True)
+    q1, q2 = critic(x, a)
+    torch.testing.assert_close(CriticValue(critic, actor).value(x), torch.minimum(q1, q2))
+    task = make_task("mbplan/PointObstacle-v0")
+    with pytest.raises(ValueError, match="num"):
+        policy_proposals(actor, task.dynamics, num=0, low=[-1.0, -1.0], high=[1.0, 1.0])
+    # two action dimensions with their own bounds
+    seqs = policy_proposals(actor, task.dynamics, num=2, low=[-2.0, 0.0], high=[2.0, 1.0])(torch.zeros(4), 3)
+    a0, _ = actor(torch.zeros(1, 4), deterministic=True)
+    torch.testing.assert_close(
+        seqs[0, 0], torch.stack([2.0 * a0[0, 0], (a0[0, 1] + 1) / 2]), atol=1e-6, rtol=0
+    )
+
+
+def test_policy_proposals_draw_from_the_generator_they_are_given() -> None:
+    task = make_task("mbplan/Cart1D-v0")
+    actor = SquashedGaussianActor(2, 1, [16], torch.Generator().manual_seed(0))
+    state = torch.tensor([0.1, 0.0])
+
+    def draw(gen):
+        return policy_proposals(actor, task.dynamics, num=3, low=[-1.0], high=[1.0], generator=gen)(state, 4)
+
+    torch.manual_seed(123)
+    same_a, same_b = draw(torch.Generator().manual_seed(5)), draw(torch.Generator().manual_seed(5))
+    torch.testing.assert_close(same_a, same_b)
+    assert not torch.allclose(same_a[1:], draw(torch.Generator().manual_seed(6))[1:])
+    torch.manual_seed(1)
+    unseeded_a = draw(None)
+    torch.manual_seed(2)  # without a generator: a fixed seed of its own, not the global RNG
+    torch.testing.assert_close(unseeded_a, draw(None))

@@ -72,7 +72,8 @@ def main() -> int:
         killed = result.returncode != 0
         counts["killed now" if killed else "still survives"] += 1
         new = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
-        print(f"{'killed  ' if killed else 'SURVIVES'} {mutation['operator_name']:45s} {new[0][:80]}")
+        shown = new[0][:80] if new else "(a line removed)"
+        print(f"{'killed  ' if killed else 'SURVIVES'} {mutation['operator_name']:45s} {shown}")
     print(counts)
     return 0
 

@@ -5,7 +5,7 @@ for a frame after every step (so a video of ``T`` steps has ``T`` frames). MuJoC
 render headless through OpenGL: :func:`choose_gl` picks the backend (``MUJOCO_GL``
 when the user set it, else EGL, then OSMesa, each tried in a child process so a failed
 try leaves this process clean). mbplan's own envs draw themselves with Pillow
-(:meth:`~mbplan.tasks.base.Task.draw`), Gymnasium's classic-control envs with pygame.
+(their ``render()``: :mod:`mbplan.tasks.drawing`), Gymnasium's classic-control envs with pygame.
 
 Each recorded episode becomes ``videos/<name>.mp4`` (H.264 through PyAV, the optional
 ``video`` extra) and ``videos/<name>.gif`` (Pillow: smaller, for a README), with the
@@ -361,6 +361,12 @@ class EpisodeVideos:
                     images.extend(f.convert("RGB") for f in ImageSequence.Iterator(gif))
             written.append(write_gif(images, self.folder / f"{name}.gif", ms))
         return written
+
+
+def recording_env(videos: EpisodeVideos | None, make: Callable[..., gym.Env], **kwargs: Any) -> gym.Env:
+    """``make(**kwargs)``, made to render when ``videos`` is on and the env can (else a plain one)."""
+    env = videos.env(make, **kwargs) if videos is not None else None
+    return env if env is not None else make(**kwargs)
 
 
 def env_fps(env: gym.Env, default: float = 30.0) -> float:

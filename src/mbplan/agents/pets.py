@@ -52,7 +52,7 @@ from mbplan.settings import check_settings, device_setting, setting
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
 from mbplan.training import STOP_ON
-from mbplan.video import EpisodeVideos, env_fps
+from mbplan.video import EpisodeVideos, env_fps, recording_env
 
 
 #: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
@@ -177,8 +177,7 @@ class PETS:
             EpisodeVideos(out, config.episodes, config.video_every, say=self._say) if config.video else None
         )
         # with videos, the one env is made to render (frames are drawn only for the recorded episodes)
-        env = self.videos.env(self.task.make_env, **self._env_kwargs) if self.videos is not None else None
-        self.env = env if env is not None else self.task.make_env(**self._env_kwargs)
+        self.env = recording_env(self.videos, self.task.make_env, **self._env_kwargs)
         obs_space, act_space = self.env.observation_space, self.env.action_space
         assert obs_space.shape is not None and act_space.shape is not None
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])

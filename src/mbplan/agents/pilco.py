@@ -52,7 +52,7 @@ from mbplan.runs import (
 )
 from mbplan.settings import check_settings, setting
 from mbplan.tasks import Task, make_task
-from mbplan.video import EpisodeVideos, env_fps
+from mbplan.video import EpisodeVideos, env_fps, recording_env
 
 
 @dataclass
@@ -286,10 +286,7 @@ class PILCO:
         self.videos = (
             EpisodeVideos(out, config.trials + 1, config.video_every, say=self._say) if config.video else None
         )
-        env = (
-            self.videos.env(self.task.make_env, max_episode_steps=self.spec.horizon) if self.videos else None
-        )
-        self.env = env if env is not None else self.task.make_env(max_episode_steps=self.spec.horizon)
+        self.env = recording_env(self.videos, self.task.make_env, max_episode_steps=self.spec.horizon)
         self.gp = GaussianProcess(
             sparse_threshold=config.sparse_threshold,
             num_inducing=config.num_inducing,

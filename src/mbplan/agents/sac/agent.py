@@ -39,7 +39,7 @@ from mbplan.runs import (
     save_state,
 )
 from mbplan.tasks import Task, find_task
-from mbplan.video import EpisodeVideos, env_fps
+from mbplan.video import EpisodeVideos, env_fps, recording_env
 
 
 def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> float:
@@ -77,8 +77,7 @@ class SAC:
             n_evals = max(1, config.total_steps // config.eval_every)
             self.videos = EpisodeVideos(out, n_evals, config.video_every, say=self._say)
         # with videos, the evaluation env renders: the first episode of a recorded evaluation is filmed
-        env = self.videos.env(make, **kw) if self.videos is not None else None
-        self.eval_env = env if env is not None else make(**kw)
+        self.eval_env = recording_env(self.videos, make, **kw)
         space = self.env.action_space
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"SAC needs a continuous (Box) action space, got {space}")

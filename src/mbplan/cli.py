@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -442,6 +443,10 @@ def _main(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mbplan`` console script; a bad input exits 2 with one line."""
+    if "MBPLAN_SWEEP_PID" in os.environ:  # a sweep's run: end with the sweep
+        from mbplan.sweep import die_with_parent
+
+        die_with_parent()
     try:
         return _main(argv)
     except UsageError as err:

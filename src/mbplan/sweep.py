@@ -149,11 +149,27 @@ def check_command(command: Sequence[str], runs: Sequence[Run]) -> None:
             raise SweepError(f"{run.label}: {err}") from None
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+#: Set by a sweep for each run's process: the pid of the sweep that started it.
+PARENT_ENV = "MBPLAN_SWEEP_PID"
+
+
+def die_with_parent() -> None:
+    """In a run started by a sweep: have SIGTERM sent when the sweep dies (Linux).
+
+    Called by the run's own ``mbplan`` at its start, not in a ``preexec_fn``: code run
+    between fork and exec in a process with threads (the sweep's worker threads, a video
+    encoder's) can deadlock on a lock another thread held at the fork, and did (a child
+    stuck before exec). A sweep that died before the call is seen by the parent pid.
+    """
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
-        pass
+        return
+    if os.getppid() != int(parent):  # the sweep was gone before the call
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def run_one(run: Run, command: Sequence[str], threads: int) -> Outcome:
@@ -179,7 +195,8 @@ def _run_locked(run: Run, command: Sequence[str], threads: int, lock_fd: int) ->
         else:  # a plan run has no checkpoint: it starts over
             for f in sorted(run.path.rglob("*"), reverse=True):
                 f.rmdir() if f.is_dir() else f.unlink()
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
+           PARENT_ENV: str(os.getpid())}  # fmt: skip
     t0 = time.perf_counter()
     # the run folder holds the run's own files only (the run-folder rule); its output goes beside it
     with open(run.path.parent / f"{run.path.name}.log", "a") as log:
@@ -190,7 +207,6 @@ def _run_locked(run: Run, command: Sequence[str], threads: int, lock_fd: int) ->
             text=True,
             env=env,
             pass_fds=(lock_fd,),
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
         )
         log.write(proc.stderr)
     wall = time.perf_counter() - t0

@@ -76,7 +76,12 @@ def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> di
 
 
 def speed(
-    env: str, learning_steps: int, seed: int, out: Path, compile: bool = False, bfloat16: bool = False
+    env: str,
+    learning_steps: int,
+    seed: int,
+    out: Path,
+    compile: bool | None = False,
+    bfloat16: bool | None = False,
 ) -> None:
     """Seconds per env step at G = 20 once learning runs, with where the time goes
     (``compile``: the SAC update compiled before the clock starts; ``bfloat16``:
@@ -87,6 +92,7 @@ def speed(
                              eval_every=every, eval_episodes=1, gradient_steps=20,
                              compile=compile, bfloat16=bfloat16)  # fmt: skip
     agent = MBPO(cfg, out / f"speed_{env}_seed{seed}", quiet=True)
+    print(f"{env}: " + "; ".join(c.line(k) for k, c in agent.speed.items()), flush=True)
     agent.learner.warm_up(cfg.batch_size)
     update = agent.learner.update
     spent = [0.0]
@@ -114,7 +120,8 @@ def speed(
 
 
 def run_sac(env: str, steps: int, seed: int, every: int, episodes: int, out: Path) -> dict[str, Any]:
-    cfg = SACConfig(env=env, total_steps=steps, seed=seed, eval_every=every, eval_episodes=episodes)
+    cfg = SACConfig(env=env, total_steps=steps, seed=seed, eval_every=every, eval_episodes=episodes,
+                    compile=False)  # fmt: skip
     t0 = time.perf_counter()
     summary = SAC(cfg, out / f"sac_seed{seed}", quiet=True).train()
     return dict(steps=summary["eval_steps"], returns=summary["eval_returns"], wall_s=time.perf_counter() - t0)
@@ -158,11 +165,19 @@ def main() -> None:
     p.add_argument("--speed", action="store_true", help="only time env steps at G = 20 on --env")
     p.add_argument("--speed-steps", type=int, default=500)
     p.add_argument("--compile", action="store_true", help="the SAC update compiled")
+    p.add_argument(
+        "--defaults", action="store_true", help="with --speed: compile and bfloat16 left to auto (no flags)"
+    )
     p.add_argument("--bfloat16", action="store_true", help="the SAC update's hidden products in bfloat16")
     args = p.parse_args()
     if args.speed:
         speed(
-            args.env, args.speed_steps, args.seeds[0], args.out, compile=args.compile, bfloat16=args.bfloat16
+            args.env,
+            args.speed_steps,
+            args.seeds[0],
+            args.out,
+            compile=None if args.defaults else args.compile,
+            bfloat16=None if args.defaults else args.bfloat16,
         )
         return
     if (args.sac_results is None) == (args.sac_steps is None):
@@ -209,7 +224,7 @@ def main() -> None:
             eval_episodes=args.eval_episodes, gradient_steps=args.gradient_steps,
             rollout_schedule=args.rollout_schedule, model_train_freq=args.model_train_freq,
             model_stop_on=args.model_stop_on, model_min_improvement=args.model_min_improvement,
-            compile=args.compile or None, bfloat16=args.bfloat16 or None,
+            compile=args.compile, bfloat16=args.bfloat16,  # as measured: eager float32 unless asked
         )  # fmt: skip
         r = mbpo_runs[seed]
         print(f"seed {seed} MBPO: " + " ".join(f"{x:.1f}" for x in r["returns"])

@@ -104,12 +104,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     data = batches(50, args.seed)
     variants: dict[str, Any] = {
-        "mbplan": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(), args.seed), data),
+        "mbplan": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=False), args.seed), data),
         "mbplan-compiled": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=True), args.seed), data),
         "mbplan-compiled-bf16": Learner(
             SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=True, bfloat16=True), args.seed), data
         ),
-        "autograd": Learner(AutogradSACLearner(OBS_DIM, ACT_DIM, SACConfig(), args.seed), data),
+        "autograd": Learner(AutogradSACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=False), args.seed), data),
     }
     if args.no_compiled:
         del variants["mbplan-compiled"], variants["mbplan-compiled-bf16"]

@@ -12,6 +12,7 @@ and planner figure per step) and, with ``video``, ``videos/``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -29,6 +30,8 @@ from mbplan.plotting import plot_episodes, write_trajectory
 from mbplan.rollout import RolloutCost, SequenceRolloutCost
 from mbplan.runs import RunDir
 from mbplan.settings import SettingError, check_settings, device_setting, setting
+from mbplan.speed import Choice, choose_compile, rollout_saving_s
+from mbplan.speed import say as speed_say
 from mbplan.tasks import MUJOCO_TASKS, MujocoTask, Task, make_task
 from mbplan.tasks.base import signals_for
 from mbplan.video import EpisodeVideos, env_fps
@@ -57,7 +60,9 @@ class PlanConfig:
         open_loop: plan once, play the plan out.
         terminal_cost: use the task's cost-to-go heuristic as V(x_H).
         replan_every: replan every this many steps.
-        compile: torch.compile the rollout (known dynamics).
+        compile: torch.compile the rollout (known dynamics); None (auto): when the run's
+            plans are expected to save more than the compile costs and a C++ compiler is
+            present (mbplan.speed), so a short run stays eager.
         threads: the simulator's rollout threads (torch's thread count when None).
         env_kwargs: env settings shared by env and cost, e.g. push=1.0.
         video: record every episode to DIR/videos (MP4 and GIF, the step and return on
@@ -79,7 +84,7 @@ class PlanConfig:
     open_loop: bool = False
     terminal_cost: bool = False
     replan_every: int = setting(1, low=1)
-    compile: bool = False
+    compile: bool | None = None
     threads: int | None = setting(None, low=1)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     video: bool = False
@@ -127,6 +132,22 @@ def check_plan(config: PlanConfig, task: Task) -> None:
         raise SettingError(f"{config.env} has no cost-to-go heuristic for terminal_cost")
 
 
+def _compile_choice(config: PlanConfig, planner: Any, env: Any) -> Choice:
+    """Whether to compile this run's rollout (``config.compile``, or auto from its work)."""
+    if config.model == "simulator":
+        return Choice(False, "the simulator's rollouts are MuJoCo's own, not torch's")
+    limit = env.spec.max_episode_steps if env.spec is not None else None
+    steps = config.max_steps or limit or 1000
+    per_episode = 1 if config.open_loop else math.ceil(steps / config.replan_every)
+    plans = config.episodes * per_episode
+    iterations = int(getattr(planner, "iterations", 1))
+    assert config.samples is not None and config.horizon is not None
+    saving = rollout_saving_s(rollouts=plans * iterations, horizon=config.horizon, samples=config.samples)
+    return choose_compile(
+        config.compile, saving_s=saving, kind="rollout", work=f"{plans} plans", device=config.device
+    )
+
+
 def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[str, Any]:
     """Play ``config.episodes`` MPC episodes and write the run folder ``out``.
 
@@ -166,6 +187,11 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         device=config.device,
         keep_nominal=config.model == "simulator",
     )
+    compile_choice = _compile_choice(config, planner, env)
+    config = dataclasses.replace(config, compile=compile_choice.value)
+    assert config.horizon is not None
+    if not quiet and compile_choice.why != "as given":
+        speed_say(compile_choice.line("compile"))
     sim = None
     settings = dataclasses.asdict(config)
     rollout: RolloutCost | SequenceRolloutCost
@@ -186,7 +212,7 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
             task.cost,
             terminal_cost=task.cost_to_go if config.terminal_cost else None,
             terminated=task.terminated if task.can_terminate else None,
-            compile=config.compile,
+            compile=compile_choice.value,
         )
     mpc = MPC(rollout, planner, config.horizon, replan_every=config.replan_every, open_loop=config.open_loop)
     run.claim("plan")
@@ -255,6 +281,7 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         plot=plot.name,
         trajectory="trajectory.csv",
     )
+    summary["speed"] = {"compile": compile_choice.line("compile")}
     if video_files:
         summary["videos"] = video_files
     if sim is not None:

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from mbplan.models.ensemble import member_groups
+from mbplan.speed import Compiled
 from mbplan.types import Dynamics, Objective, StepCost, TerminalCost, Termination
 
 
@@ -61,7 +62,8 @@ class RolloutCost(Rollout):
         terminal_cost: optional ``V(state (B, nx)) -> (B,)``.
         terminated: optional ``done(next_state (B, nx)) -> (B,) bool``.
         compile: wrap the rollout in ``torch.compile`` (fuses the whole horizon into a
-            few kernels; the first call pays the compile time).
+            few kernels; the first call pays the compile time; a compile that fails falls
+            back to eager, saying so: :class:`~mbplan.speed.Compiled`).
         discount: ``gamma`` in ``(0, 1]``; with a learned terminal value it is the
             critic's own discount, so that ``J`` is the ``H``-step return it bootstraps.
     """
@@ -81,7 +83,7 @@ class RolloutCost(Rollout):
         self.terminal_cost = terminal_cost
         self.terminated = terminated
         self.discount = check_discount(discount)
-        self._fn = torch.compile(self._total, dynamic=False) if compile else self._total
+        self._fn = Compiled(self._total, "the rollout") if compile else self._total
 
     def _total(self, state: Tensor, actions: Tensor) -> Tensor:
         n, h, _ = actions.shape

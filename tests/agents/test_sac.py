@@ -57,7 +57,7 @@ def _assert_same_parameters(ours, ref, atol):
 
 @pytest.mark.parametrize("hidden", [(32, 32), (24, 16, 8)])
 def test_hand_written_gradients_equal_autograds_update(hidden):
-    cfg = SACConfig(hidden=hidden, learning_rate=1e-2, init_alpha=0.3)
+    cfg = SACConfig(hidden=hidden, learning_rate=1e-2, init_alpha=0.3, compile=False)
     ours, ref = SACLearner(5, 2, cfg, seed=3), AutogradSACLearner(5, 2, cfg, seed=3)
     with torch.no_grad():  # a log-std head that clamps on some rows, so the clamp's gradient is tested too
         for learner in (ours, ref):
@@ -70,7 +70,7 @@ def test_hand_written_gradients_equal_autograds_update(hidden):
 
 
 def test_the_compiled_update_learns_as_the_eager_one():
-    cfg = SACConfig(hidden=(32, 32), learning_rate=1e-2, init_alpha=0.3)
+    cfg = SACConfig(hidden=(32, 32), learning_rate=1e-2, init_alpha=0.3, compile=False)
     compiled = SACLearner(5, 2, dataclasses.replace(cfg, compile=True), seed=3)
     eager = SACLearner(5, 2, cfg, seed=3)
     assert compiled._update_fn is not compiled._update_pass and eager._update_fn == eager._update_pass

@@ -116,6 +116,8 @@ class MBPOConfig(SACConfig):
             :class:`~mbplan.models.learned_task.LearnedTask`), or ``"auto"`` (task
             where mbplan has a task for env, else learned; the command line's default).
         holdout_ratio: share of the real data held out for early stopping and elites.
+        bfloat16: as SAC's, but None (auto) by default: on where the device runs
+            bfloat16 natively (measured to learn as float32 does: BENCHMARKS.md).
     """
 
     gradient_steps: int = setting(20, low=1)
@@ -139,6 +141,7 @@ class MBPOConfig(SACConfig):
     model_max_holdout: int | None = setting(5000, low=1)
     holdout_ratio: float = setting(0.2, low=0.0, low_open=True, high=0.9)
     reward: str = setting("task", choices=("auto", *REWARDS))
+    bfloat16: bool | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -207,6 +210,8 @@ class MBPO(SAC):
         task.check(task.make_env())  # and a bad task (a cost of the wrong shape, ...)
         super().__init__(config, out, quiet, task=task)
         self.task: Task = task
+        assert isinstance(self.config, MBPOConfig)
+        config = self.config  # with compile and bfloat16 settled
         self.config: MBPOConfig = config
         dev = torch.device(config.device)
         self.ensemble = ProbabilisticEnsemble(

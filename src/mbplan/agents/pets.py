@@ -49,13 +49,19 @@ from mbplan.runs import (
     save_state,
 )
 from mbplan.settings import check_settings, device_setting, setting
+from mbplan.speed import Choice, choose_bfloat16
+from mbplan.speed import say as speed_say
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
 from mbplan.training import STOP_ON
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
 
-#: Per-env defaults. Where the PETS paper gives a setting (population 500, 5 CEM
+#: Per-env defaults. The planner is iCEM (Pinneri et al. 2020: 200 samples decaying
+#: over 5 iterations, colored noise, elites kept): on the cart-pole it solved the seeds
+#: the PETS paper's CEM (500 x 5) solved, at 0.24-0.28 s per step against 0.72 s
+#: (BENCHMARKS.md), and every PETS figure since was made with it; ``--planner cem
+#: --population 500`` is the paper's. Where the PETS paper gives another setting (5 CEM
 #: iterations, 10% elites, 20 particles, 5 members) it is used; horizons are chosen
 #: for these envs' time steps (the cart-pole here steps 0.1 s, PETS's 0.05 s). With
 #: 40-step episodes the data are few, and a holdout patience of 5 epochs stopped the
@@ -95,7 +101,8 @@ class PETSConfig:
         stop_on: the holdout score early stopping watches, ``"nll"`` or ``"mse"``.
         max_steps: steps per episode (the env's limit if None).
         device: ``"cpu"`` or ``"cuda"``.
-        bfloat16: run the ensemble's planning forward in bfloat16.
+        bfloat16: run the ensemble's planning forward in bfloat16; None (auto): where
+            the device runs bfloat16 natively (AMX, AVX-512 BF16, CUDA; mbplan.speed).
         tensorboard: also log each episode's row to TensorBoard (``out/tensorboard``).
         reward: ``"task"`` (the task's torch cost and termination), ``"learned"``
             (both learned from the env's transitions, refitted with the dynamics:
@@ -112,21 +119,21 @@ class PETSConfig:
     seed: int = 0
     seed_episodes: int = setting(1, low=0)
     horizon: int = setting(25, low=1)
-    population: int = setting(500, low=2)
+    population: int = setting(200, low=2)
     iterations: int = setting(5, low=1)
     elite_fraction: float = setting(0.1, low=0.0, low_open=True, high=1.0)
     particles: int = setting(20, low=1)
     ensemble_size: int = setting(5, low=1)
     hidden: int = setting(200, low=1)
     depth: int = setting(3, low=1)
-    planner: str = setting("cem", choices=lambda: sorted(PLANNERS))
+    planner: str = setting("icem", choices=lambda: sorted(PLANNERS))
     propagation: str = setting("tsinf", choices=PROPAGATIONS)
     epochs: int = setting(300, low=1)
     patience: int = setting(25, low=1)
     stop_on: str = setting("nll", choices=STOP_ON)
     max_steps: int | None = setting(None, low=1)
     device: str = device_setting()
-    bfloat16: bool = False
+    bfloat16: bool | None = None
     tensorboard: bool = False
     reward: str = setting("task", choices=("auto", *REWARDS))
     video: bool = False
@@ -168,6 +175,8 @@ class PETS:
     def __init__(
         self, config: PETSConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
+        self.speed = {"bfloat16": choose_bfloat16(config.bfloat16, config.device)}  # auto settled
+        config = dataclasses.replace(config, bfloat16=self.speed["bfloat16"].value)
         self.config = config
         self.quiet = quiet
         self.task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
@@ -261,10 +270,16 @@ class PETS:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
         free = ("episodes", "device", "tensorboard", "video", "video_every")  # may change on resume
-        diff = changed_settings(state["config"], dataclasses.asdict(self.config), free=free,
-                                legacy=self.LEGACY_SETTINGS)  # fmt: skip
+        mine = dataclasses.asdict(self.config)
+        if self.speed["bfloat16"].why != "as given":  # left to auto, a resumed run keeps what it chose
+            mine["bfloat16"] = bool(state["config"].get("bfloat16", False))
+        diff = changed_settings(state["config"], mine, free=free, legacy=self.LEGACY_SETTINGS)
         if diff:
             raise RunError(f"--resume with settings that differ from the checkpoint's: {diff}")
+        if mine["bfloat16"] != self.config.bfloat16:
+            self.config = dataclasses.replace(self.config, bfloat16=mine["bfloat16"])
+            self.ensemble.set_inference_dtype(torch.bfloat16 if mine["bfloat16"] else None)
+            self.speed["bfloat16"] = Choice(mine["bfloat16"], "auto: as the run was started")
         buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
         self.buffer = buffer
         self.ensemble.restore(state["ensemble"])
@@ -360,6 +375,9 @@ class PETS:
         elif resume and not self.quiet:
             print(f"resumed after episode {self.episodes_done} with {len(self.buffer)} transitions")
         self.run.write_config(dataclasses.asdict(self.config))
+        for name, choice in self.speed.items():
+            if choice.why != "as given" and not self.quiet:
+                speed_say(choice.line(name))
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             while self.episodes_done < self.config.episodes:
@@ -443,6 +461,7 @@ class PETS:
             first_plan_ms=float(self.plan_ms[0]) if self.plan_ms else None,
             wall_s=self.wall_s,
             **self._learned_row(),
+            speed={name: choice.line(name) for name, choice in self.speed.items()},
         )
         if self.videos is not None and self.videos.enabled:
             self.videos.join(env_fps(self.env))

@@ -130,6 +130,8 @@ class ValueMPC(SAC):
         task.check(task.make_env())
         super().__init__(config, out, quiet, task=task)
         self.task: Task = task
+        assert isinstance(self.config, ValueMPCConfig)
+        config = self.config  # with compile and bfloat16 settled
         self.config: ValueMPCConfig = config
         space = self.env.action_space
         self.planner = make_planner(

@@ -143,6 +143,11 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
             f"got {tuple(x.shape)}"
         )
 
+    def set_inference_dtype(self, dtype: torch.dtype | None) -> None:
+        """:meth:`predict`'s forward dtype from now on (None: the weights' own)."""
+        self.inference_dtype = dtype
+        self._cast = None
+
     def _inference_weights(self) -> list[tuple[Tensor, Tensor]]:
         dtype = self.inference_dtype
         if dtype is None or dtype == self.weights[0].dtype:

@@ -22,7 +22,7 @@ class PendulumTask(Task):
     """Swing the pendulum up and hold it (Gymnasium ``Pendulum-v1``)."""
 
     env_id = "Pendulum-v1"
-    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
+    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=20, hidden=200, depth=3)
     obs_labels: ClassVar[list[str] | None] = ["cos th", "sin th", "th_dot"]
     signals = (
         Signal("angle from upright", "rad", of=lambda o: np.arctan2(o[:, 1], o[:, 0])),

@@ -38,6 +38,8 @@ from mbplan.runs import (
     read_file,
     save_state,
 )
+from mbplan.speed import Choice
+from mbplan.speed import say as speed_say
 from mbplan.tasks import Task, find_task
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
@@ -63,6 +65,11 @@ class SAC:
     def __init__(
         self, config: SACConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
+        # compile and bfloat16 left to auto are settled now, for this machine and this run
+        self.speed = config.speed()
+        config = dataclasses.replace(
+            config, compile=self.speed["compile"].value, bfloat16=self.speed["bfloat16"].value
+        )
         self.config = config
         self.quiet = quiet
         # SAC needs no torch cost: a plain Gymnasium id without a task is built by gym.make
@@ -156,6 +163,9 @@ class SAC:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
         mine = dataclasses.asdict(self.config)
+        for name, choice in self.speed.items():  # left to auto, a resumed run keeps what it chose
+            if choice.why != "as given":
+                mine[name] = state["config"].get(name, self.LEGACY_SETTINGS.get(name, mine[name]))
         diff = changed_settings(
             state["config"],
             mine,
@@ -164,6 +174,10 @@ class SAC:
         )
         if diff:
             raise RunError(f"--resume with changed settings: {diff}")
+        if mine["bfloat16"] != self.config.bfloat16:
+            self.config = dataclasses.replace(self.config, bfloat16=mine["bfloat16"])
+            self.learner.bfloat16 = bool(mine["bfloat16"])
+            self.speed["bfloat16"] = Choice(bool(mine["bfloat16"]), "auto: as the run was started")
         buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
         extra = self._read_extra(path, state)
         self.buffer = buffer
@@ -198,7 +212,11 @@ class SAC:
         self.run.claim(self.command, resume)
         if resume and not self.load_checkpoint():
             self.run.start_over(self.quiet)
+        cfg = self.config  # as the checkpoint settled it
         self.run.write_config(dataclasses.asdict(cfg))
+        for name, choice in self.speed.items():
+            if choice.why != "as given" and not self.quiet:
+                speed_say(choice.line(name))
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         t0 = time.perf_counter() - self.wall_s
         bar = tqdm(total=cfg.total_steps, initial=self.steps, unit="step", disable=self.quiet, leave=False)
@@ -322,6 +340,7 @@ class SAC:
             wall_s=self.wall_s,
             s_per_env_step=self.wall_s / max(1, self.steps),
             **self._progress_extra(),
+            speed={name: choice.line(name) for name, choice in self.speed.items()},
         )
         if self.videos is not None and self.videos.enabled:
             self.videos.join(env_fps(self.eval_env))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from mbplan.settings import SettingError, check_settings, device_setting, setting
+from mbplan.speed import Choice, choose_bfloat16, choose_compile, sac_update_saving_s
 
 #: How the update's gradients are made (:attr:`SACConfig.gradients`).
 GRADIENTS = ("manual", "autograd")
@@ -33,10 +34,14 @@ class SACConfig:
         max_steps: episode length (the env's limit when None).
         device: ``"cpu"`` or ``"cuda"``.
         compile: ``torch.compile`` the whole update as one graph (the same numbers to
-            float rounding; ~15 s of compiling at the first update).
+            float rounding; ~15 s of compiling at the first update); None (auto): when
+            the run's updates are expected to save more than that and a C++ compiler is
+            present (mbplan.speed).
         bfloat16: the update's hidden-to-hidden products in bfloat16 (AMX on recent
             Intel CPUs; float32 accumulation, weights, Adam, sums and the first and last
-            layers); with ``compile``, whose fusion absorbs the casts.
+            layers); with ``compile``, whose fusion absorbs the casts. None (auto): on
+            where the device runs bfloat16 natively (MBPO's default; SAC's is float32,
+            the precision its match with Stable-Baselines3 was measured in).
         gradients: ``"manual"`` (the chain rule written out with a fused Adam step, the
             fast path) or ``"autograd"`` (autograd and ``torch.optim``: the reference,
             ~2x slower, without compile or bfloat16); the same numbers to float rounding.
@@ -63,8 +68,8 @@ class SACConfig:
     eval_episodes: int = setting(5, low=1)
     max_steps: int | None = setting(None, low=1)
     device: str = device_setting()
-    compile: bool = False
-    bfloat16: bool = False
+    compile: bool | None = None
+    bfloat16: bool | None = False
     gradients: str = setting("manual", choices=GRADIENTS)
     video: bool = False
     video_every: int | None = setting(None, low=1)
@@ -75,3 +80,24 @@ class SACConfig:
             raise SettingError(
                 "gradients autograd runs without compile and bfloat16; drop them or use manual"
             )
+
+    def updates(self) -> int:
+        """The SAC updates the whole run takes (``gradient_steps`` per step after ``learning_starts``)."""
+        return max(0, self.total_steps - self.learning_starts) * self.gradient_steps
+
+    def speed(self) -> dict[str, Choice]:
+        """``compile`` and ``bfloat16`` resolved (:mod:`mbplan.speed`): what each is, and why."""
+        if self.gradients == "autograd":
+            eager = Choice(False, "gradients autograd runs eager in float32")
+            given = {"compile": self.compile, "bfloat16": self.bfloat16}
+            return {k: eager if v is None else Choice(bool(v), "as given") for k, v in given.items()}
+        bf16 = choose_bfloat16(self.bfloat16, self.device)
+        n = self.updates()
+        compile = choose_compile(
+            self.compile,
+            saving_s=sac_update_saving_s(n, bfloat16=bf16.value),
+            kind="sac update",
+            work=f"{n} updates",
+            device=self.device,
+        )
+        return dict(compile=compile, bfloat16=bf16)

@@ -32,6 +32,7 @@ from mbplan.agents.sac.fused_adam import FusedAdamStep
 from mbplan.agents.sac.gradients import actor_grads, twin_q_grads, twin_q_input_grad
 from mbplan.agents.sac.networks import Squashed, SquashedGaussianActor, TwinQ
 from mbplan.buffer import TransitionBatch
+from mbplan.speed import Compiled
 
 
 class SACLearner:
@@ -66,13 +67,14 @@ class SACLearner:
         self._critic_step = FusedAdamStep(self.critic_opt)
         self._actor_alpha_step = FusedAdamStep(self.actor_opt, self.alpha_opt)
         self.gamma, self.tau = config.gamma, config.tau
-        self.bfloat16 = config.bfloat16
+        speed = config.speed()  # as given, or auto settled for this machine (mbplan.speed)
+        self.bfloat16 = speed["bfloat16"].value
         self._params: list[Tensor] = list(self.critic.parameters())
         # under compile, the whole update below (both passes, both Adam steps and the
         # Polyak average) is one graph, so the compiler fuses each parameter's Adam and
         # Polyak arithmetic with the kernels that made its gradient
         self._update_fn = (
-            torch.compile(self._update_pass, dynamic=False) if config.compile else self._update_pass
+            Compiled(self._update_pass, "the SAC update") if speed["compile"].value else self._update_pass
         )
         self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)

@@ -1,0 +1,207 @@
+"""The speed settings a run takes when the user names none: compile and bfloat16, chosen
+for this machine and this run, with the reason said.
+
+A config's ``compile`` (and PETS's and MBPO's ``bfloat16``) defaults to ``None``, "auto".
+Before a run starts, each agent (and ``mbplan plan``) resolves it here, once, to ``True``
+or ``False``; the run's ``config.json`` records the value chosen and its ``run.json`` the
+reason, and the command line says it in one line. ``True`` and ``False`` given by the
+user are kept as they are (``--compile``, ``--no-compile``, ``--bfloat16``,
+``--float32``).
+
+- **compile** pays when the run is long enough: ``torch.compile`` costs seconds once per
+  process (:data:`COMPILE_SECONDS`; inductor's on-disk cache, on by default, makes a
+  second process's compile about a quarter of the first's) and saves a fixed amount per
+  call. The saving per call is an estimate from the run's sizes, calibrated on this
+  project's measurements (BENCHMARKS.md), so the choice is the same for the same settings
+  on any machine, and a seeded run repeats. It also needs a C++ compiler on the CPU (and
+  Triton on CUDA); without one the run is eager and the line says why.
+- **bfloat16** (the networks' products in bfloat16 with float32 accumulation) pays where
+  the hardware does it natively: AMX or AVX-512 BF16 on the CPU, or a CUDA device with
+  bfloat16 support. Elsewhere it is emulated and slower, so the run stays in float32.
+
+:class:`Compiled` is the fallback at run time: a ``torch.compile`` that fails (a broken
+toolchain, an operator inductor cannot lower) runs the function eagerly from then on,
+after one line saying why.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import shutil
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+__all__ = [
+    "COMPILE_SECONDS",
+    "Choice",
+    "Compiled",
+    "bfloat16_hardware",
+    "choose_bfloat16",
+    "choose_compile",
+    "compiler_missing",
+    "rollout_saving_s",
+    "sac_update_saving_s",
+]
+
+#: What a first ``torch.compile`` is taken to cost, in seconds, per kind of work: the
+#: whole-horizon rollout (Pendulum, H = 40: 19 s cold, 4.6 s with inductor's cache warm,
+#: 2 CPU cores) and SAC's update (two passes and the Adam steps as one graph: ~10-15 s).
+COMPILE_SECONDS: dict[str, float] = {"rollout": 10.0, "sac update": 15.0}
+
+
+@dataclass(frozen=True)
+class Choice:
+    """A speed setting's value and why it was chosen.
+
+    Attributes:
+        value: on or off.
+        why: one clause for the run's line and ``run.json``, e.g.
+            ``"auto: on, 2 000 plans save ~12 s against ~10 s of compiling"``.
+    """
+
+    value: bool
+    why: str
+
+    def line(self, name: str) -> str:
+        """``"compile: on (why)"``."""
+        return f"{name}: {'on' if self.value else 'off'} ({self.why})"
+
+
+def compiler_missing(device: str | torch.device = "cpu") -> str | None:
+    """Why ``torch.compile`` cannot run here, or None when it can.
+
+    Inductor builds CPU kernels with a C++ compiler (``$CXX``, else ``g++``, as its own
+    builder looks) and CUDA kernels with Triton.
+    """
+    if torch.device(device).type == "cuda":
+        return None if importlib.util.find_spec("triton") is not None else "Triton is not installed"
+    names = [os.environ["CXX"]] if os.environ.get("CXX") else ["g++", "c++", "clang++"]
+    if any(shutil.which(n) for n in names):
+        return None
+    return f"no C++ compiler ({' or '.join(names)}) on PATH"
+
+
+def bfloat16_hardware(device: str | torch.device = "cpu") -> str | None:
+    """What makes bfloat16 fast here (``"AMX"``, ``"AVX-512 BF16"``, ``"CUDA"``), or None."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return "CUDA" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else None
+    cpu = getattr(torch, "cpu", None)
+    if cpu is not None and getattr(cpu, "_is_amx_tile_supported", lambda: False)():
+        return "AMX"
+    if cpu is not None and getattr(cpu, "_is_avx512_bf16_supported", lambda: False)():
+        return "AVX-512 BF16"
+    return None
+
+
+def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> Choice:
+    """bfloat16 as given, or (None) on where the hardware runs it natively."""
+    if value is not None:
+        return Choice(bool(value), "as given")
+    hw = bfloat16_hardware(device)
+    if hw is None:
+        return Choice(False, "auto: this device has no native bfloat16 (AMX, AVX-512 BF16 or CUDA)")
+    return Choice(True, f"auto: {hw} runs bfloat16 products natively")
+
+
+def choose_compile(
+    value: bool | None,
+    *,
+    saving_s: float,
+    kind: str,
+    work: str,
+    device: str | torch.device = "cpu",
+) -> Choice:
+    """``torch.compile`` as given, or (None) on when it is expected to pay.
+
+    Args:
+        value: the setting (None: auto).
+        saving_s: the seconds compiling is expected to save over the run.
+        kind: a key of :data:`COMPILE_SECONDS`.
+        work: the run's work in words, for the reason (``"2 000 plans"``).
+        device: where the run computes.
+    """
+    if value is not None:
+        return Choice(bool(value), "as given")
+    missing = compiler_missing(device)
+    if missing is not None:
+        return Choice(False, f"auto: {missing}, so eager")
+    cost = COMPILE_SECONDS[kind]
+    verdict = "on" if saving_s >= cost else "off"
+    return Choice(
+        saving_s >= cost,
+        f"auto: {verdict}, {work} save ~{saving_s:.0f} s against ~{cost:.0f} s of compiling",
+    )
+
+
+def rollout_saving_s(*, rollouts: float, horizon: int, samples: int) -> float:
+    """Seconds a compiled rollout saves over ``rollouts`` eager calls of ``samples x horizon``.
+
+    Eager, every operation of a step pays its dispatch (~0.08 ms for the ~35 operations of
+    a Pendulum step) and a pass over memory; compiled, the horizon is a few fused loops.
+    Per step the saving is ~0.08 ms + 9 ns per sample, fitted to the eager-against-compiled
+    scaling tables of BENCHMARKS.md (N 1 024-32 768, H 10-80, 2 CPU cores).
+    """
+    return rollouts * horizon * (0.08e-3 + 9e-9 * samples)
+
+
+def sac_update_saving_s(updates: int, *, bfloat16: bool) -> float:
+    """Seconds a compiled SAC update saves over ``updates`` eager ones (Hopper's sizes:
+    5.45 ms eager, 4.41 compiled, 3.43 compiled with bfloat16 products; BENCHMARKS.md)."""
+    return updates * (2.0e-3 if bfloat16 else 1.0e-3)
+
+
+def say(line: str) -> None:
+    """One line on standard error, prefixed ``mbplan:``."""
+    print(f"mbplan: {line}", file=sys.stderr, flush=True)
+
+
+def _is_compile_error(exc: BaseException) -> bool:
+    """An exception raised by the compiler stack (Dynamo, Inductor, its C++ build)."""
+    return any(c.__module__.startswith(("torch._dynamo", "torch._inductor")) for c in type(exc).__mro__)
+
+
+class Compiled:
+    """``torch.compile(fn)`` that falls back to ``fn`` itself if compiling fails.
+
+    The first call (and a call with new shapes) compiles. If that raises an error of the
+    compiler stack, one line says so and every call from then on runs ``fn`` eagerly (the
+    same numbers to float rounding). An error the function raises itself is raised as it
+    is.
+
+    Args:
+        fn: the function.
+        what: its name in the fallback line (``"the rollout"``).
+    """
+
+    def __init__(self, fn: Callable[..., Any], what: str) -> None:
+        self.fn = fn
+        self.what = what
+        self._compiled: Callable[..., Any] | None = torch.compile(fn, dynamic=False)
+
+    @property
+    def active(self) -> bool:
+        """Still compiled (False after a fallback)."""
+        return self._compiled is not None
+
+    def __call__(self, *args: Any) -> Any:
+        if self._compiled is None:
+            return self.fn(*args)
+        try:
+            out = self._compiled(*args)
+        except Exception as e:
+            if not _is_compile_error(e):
+                raise
+            root: BaseException = e  # the compiler's own error, under dynamo's wrapper
+            while (inner := getattr(root, "inner_exception", None) or root.__cause__) is not None:
+                root = inner
+            first = (str(root).strip().splitlines() or [""])[0][:160]
+            say(f"compiling {self.what} failed ({type(root).__name__}: {first}); running it eagerly")
+            self._compiled = None
+            return self.fn(*args)
+        return out

@@ -1,0 +1,147 @@
+"""Speed settings left to auto: compile and bfloat16 chosen per machine and per run, said why,
+recorded, kept on resume, and a failing compile falls back to eager."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from mbplan import speed
+from mbplan.agents.mbpo import MBPOConfig
+from mbplan.agents.pets import PETS, PETSConfig
+from mbplan.agents.sac import SACConfig
+from mbplan.speed import Choice, Compiled, choose_bfloat16, choose_compile, rollout_saving_s
+
+from .agents.test_pets import TINY
+
+
+def test_a_given_value_is_kept_whatever_the_machine(monkeypatch):
+    monkeypatch.setenv("PATH", "/nonexistent")
+    for value in (True, False):
+        assert choose_compile(value, saving_s=0.0, kind="rollout", work="1 plan") == Choice(value, "as given")
+        assert choose_bfloat16(value) == Choice(value, "as given")
+
+
+def test_auto_compiles_only_a_run_long_enough_to_repay_it():
+    def choice(plans: int) -> Choice:
+        saving = rollout_saving_s(rollouts=plans, horizon=40, samples=8192)
+        return choose_compile(None, saving_s=saving, kind="rollout", work=f"{plans} plans")
+
+    short, long = choice(200), choice(2000)  # one Pendulum episode; ten
+    assert not short.value and long.value
+    assert short.why.startswith("auto: off, 200 plans save ~1 s") and "compiling" in short.why
+    assert long.why.startswith("auto: on, 2000 plans save ~")
+    assert choice(2000) == long  # the same settings choose the same on every call
+
+
+def test_auto_without_a_cxx_compiler_runs_eager_and_says_so(monkeypatch):
+    monkeypatch.setenv("CXX", "/nonexistent/g++")
+    c = choose_compile(None, saving_s=1e6, kind="sac update", work="1e9 updates")
+    assert c == Choice(False, "auto: no C++ compiler (/nonexistent/g++) on PATH, so eager")
+    monkeypatch.delenv("CXX")
+    monkeypatch.setenv("PATH", "/nonexistent")
+    assert (
+        "no C++ compiler (g++ or c++ or clang++)"
+        in choose_compile(None, saving_s=1e6, kind="rollout", work="x").why
+    )
+
+
+def test_bfloat16_auto_follows_the_hardware(monkeypatch):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    assert choose_bfloat16(None) == Choice(
+        False, "auto: this device has no native bfloat16 (AMX, AVX-512 BF16 or CUDA)"
+    )
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
+    assert choose_bfloat16(None) == Choice(True, "auto: AVX-512 BF16 runs bfloat16 products natively")
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert choose_bfloat16(None).why == "auto: AMX runs bfloat16 products natively"
+
+
+def test_sac_and_mbpo_settle_auto_from_their_updates(monkeypatch):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    short = SACConfig(total_steps=600, learning_starts=100).speed()  # 500 updates
+    assert short["compile"].value is False and "500 updates" in short["compile"].why
+    assert short["bfloat16"] == Choice(False, "as given")  # SAC's own default is float32
+    mbpo = MBPOConfig(env="Pendulum-v1", total_steps=3000, learning_starts=250, gradient_steps=30).speed()
+    assert mbpo["compile"].value and "82500 updates" in mbpo["compile"].why
+    assert mbpo["bfloat16"].value and mbpo["bfloat16"].why.startswith("auto: AMX")
+    manual = MBPOConfig(env="Pendulum-v1", gradients="autograd").speed()
+    assert (
+        manual["compile"] == manual["bfloat16"] == Choice(False, "gradients autograd runs eager in float32")
+    )
+    assert SACConfig(gradients="autograd", compile=False).speed()["compile"] == Choice(False, "as given")
+
+
+def _fails_to_compile(monkeypatch):
+    def backend(gm, example_inputs):
+        raise RuntimeError("no toolchain")
+
+    real = torch.compile
+    monkeypatch.setattr(
+        speed.torch, "compile", lambda fn, dynamic: real(fn, backend=backend, dynamic=dynamic)
+    )
+
+
+def test_a_compile_that_fails_runs_eagerly_after_one_line(monkeypatch, capsys):
+    _fails_to_compile(monkeypatch)
+    torch._dynamo.reset()
+    fn = Compiled(lambda x: torch.sin(x) * 2.0, "the rollout")
+    x = torch.linspace(0, 1, 7)
+    assert torch.equal(fn(x), torch.sin(x) * 2.0)
+    assert not fn.active
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mbplan: compiling the rollout failed (")
+    assert err[0].endswith("running it eagerly") and "no toolchain" in err[0]
+    assert torch.equal(fn(x), torch.sin(x) * 2.0) and capsys.readouterr().err == ""  # said once
+
+
+def test_the_functions_own_error_is_not_taken_for_a_compile_failure():
+    def bad(x):
+        raise ValueError("wrong shape (3,)")
+
+    with pytest.raises(ValueError, match="wrong shape"):
+        Compiled(bad, "the rollout")(torch.zeros(3))
+
+
+def test_pets_records_its_choice_and_a_resume_keeps_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    cfg = PETSConfig.for_env("Pendulum-v1", **{**TINY, "max_steps": 10, "episodes": 2, "bfloat16": False})
+    PETS(cfg, tmp_path / "run", quiet=True).train()
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["bfloat16"] is False
+    auto = PETSConfig.for_env("Pendulum-v1", **{**TINY, "max_steps": 10, "episodes": 3})
+    assert auto.bfloat16 is None
+    fresh = PETS(auto, tmp_path / "other", quiet=True)
+    assert fresh.config.bfloat16 is True and fresh.ensemble.inference_dtype == torch.bfloat16
+    resumed = PETS(auto, tmp_path / "run", quiet=True)
+    summary = resumed.train(resume=True)  # auto is not a changed setting: the run keeps float32
+    assert resumed.config.bfloat16 is False and resumed.ensemble.inference_dtype is None
+    assert summary["speed"] == {"bfloat16": "bfloat16: off (auto: as the run was started)"}
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["bfloat16"] is False
+
+
+def test_plan_says_and_records_what_auto_chose(tmp_path):
+    def plan(out, *flags):
+        cmd = [sys.executable, "-m", "mbplan.cli", "plan", "--env", "Pendulum-v1", "--max-steps", "3"]
+        return subprocess.run(
+            [*cmd, "--samples", "16", "--horizon", "4", "--out", str(out), *flags],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+
+    auto = plan(tmp_path / "auto")
+    line = "mbplan: compile: off (auto: off, 3 plans save ~0 s against ~10 s of compiling)"
+    assert line in auto.stderr.splitlines()
+    assert json.loads((tmp_path / "auto" / "config.json").read_text())["compile"] is False
+    summary = json.loads((tmp_path / "auto" / "summary.json").read_text())
+    assert summary["speed"]["compile"] == line.removeprefix("mbplan: ")
+    given = plan(tmp_path / "given", "--no-compile")
+    assert "compile" not in given.stderr
+    assert json.loads((tmp_path / "given" / "summary.json").read_text())["speed"]["compile"] == (
+        "compile: off (as given)"
+    )

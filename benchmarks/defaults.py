@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import re
 import shlex
@@ -49,14 +50,15 @@ MPPI_CMD = [
 ]
 
 
-def run_cli(args: list[str], out: Path) -> dict[str, Any]:
-    """One ``mbplan`` process; its wall time and ``summary.json``."""
+def run_cli(args: list[str], out: Path, env: dict[str, str] | None = None) -> dict[str, Any]:
+    """One ``mbplan`` process (``env``: added to the environment); its wall time and ``summary.json``."""
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "mbplan.cli", *args, "--out", str(out), "--quiet"],
         capture_output=True,
         text=True,
         cwd=ROOT,
+        env={**os.environ, **(env or {})},
     )
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -98,13 +100,18 @@ def peer_episodes(episodes: int) -> dict[str, Any]:
 def mppi(scratch: Path) -> dict[str, Any]:
     results: dict[str, Any] = {}
     for episodes in (1, 10):
-        for name, flags in (
-            ("as typed", []),
-            ("--no-compile", ["--no-compile"]),
-            ("--compile", ["--compile"]),
-        ):
-            out = scratch / f"mppi_{episodes}_{name.strip('-').replace(' ', '_')}"
-            r = run_cli([*MPPI_CMD, "--episodes", str(episodes), *flags], out)
+        variants: list[tuple[str, list[str], dict[str, str]]] = [
+            ("as typed", [], {}),
+            ("--no-compile", ["--no-compile"], {}),
+            ("--compile", ["--compile"], {}),
+        ]
+        if episodes == 10:  # inductor's on-disk cache emptied: a first compile on a new machine
+            variants.insert(
+                1, ("as typed, cold cache", [], {"TORCHINDUCTOR_CACHE_DIR": str(scratch / "cold")})
+            )
+        for name, flags, env in variants:
+            out = scratch / f"mppi_{episodes}_{re.sub(r'[^a-z]+', '_', name)}"
+            r = run_cli([*MPPI_CMD, "--episodes", str(episodes), *flags], out, env)
             s = r["summary"]
             results[f"{episodes} episodes, {name}"] = dict(
                 process_s=r["process_s"],
@@ -114,7 +121,7 @@ def mppi(scratch: Path) -> dict[str, Any]:
                 compile=s["speed"]["compile"],
             )
             print(
-                f"{episodes:2d} episodes, {name:12s}: {r['process_s']:6.1f} s end to end, "
+                f"{episodes:2d} episodes, {name:20s}: {r['process_s']:6.1f} s end to end, "
                 f"{s['plan_ms_median']:6.2f} ms per plan (first {s['first_plan_ms']:7.0f} ms), "
                 f"mean return {np.mean(s['episode_returns']):7.1f}; {s['speed']['compile']}",
                 flush=True,
@@ -134,15 +141,18 @@ def mppi(scratch: Path) -> dict[str, Any]:
 def readme_commands() -> list[str]:
     """The complete ``mbplan`` commands of README.md's shell blocks."""
     text = (ROOT / "README.md").read_text()
-    commands = []
+    lines = []
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
-        for line in block.replace("\\\n", " ").splitlines():
-            line = line.split("  #")[0].strip()
-            if "mbplan " not in line or line.startswith("#"):
-                continue
-            cmd = line[line.index("mbplan ") :]
-            if re.search(r"\b[A-Z]{3,}\b|\[|\||\.\.\.", cmd):  # ENV, [--FIELD ...], a|b
-                continue
+        lines += [line.split("  #")[0].strip() for line in block.replace("\\\n", " ").splitlines()]
+    lines += re.findall(r"`(mbplan [^`]+)`", text)  # inline ones
+    commands: list[str] = []
+    for line in lines:
+        if "mbplan " not in line or line.startswith("#"):
+            continue
+        cmd = " ".join(line[line.index("mbplan ") :].split())
+        if re.search(r"(?<!:)\b[A-Z]{3,}\b|\[|\||\.\.\.|…", cmd) or cmd in commands:  # ENV, [--FIELD ...]
+            continue
+        if "--env" in cmd and " -3" not in cmd:  # a whole command (not the README's refused-value example)
             commands.append(cmd)
     return commands
 

@@ -180,8 +180,10 @@ def main() -> None:
             bfloat16=None if args.defaults else args.bfloat16,
         )
         return
-    if (args.sac_results is None) == (args.sac_steps is None):
-        p.error("give exactly one of --sac-results and --sac-steps")
+    if args.sac_results is not None and args.sac_steps is not None:
+        p.error("give one of --sac-results and --sac-steps, not both")
+    if args.sac_results is None and args.sac_steps is None and args.level is None:
+        p.error("give --sac-results or --sac-steps (the SAC runs to compare with), or --level for MBPO alone")
 
     sac_runs: dict[str, dict[int, dict[str, Any]]] = {}
     for path in args.sac_results or []:

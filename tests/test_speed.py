@@ -145,3 +145,27 @@ def test_plan_says_and_records_what_auto_chose(tmp_path):
     assert json.loads((tmp_path / "given" / "summary.json").read_text())["speed"]["compile"] == (
         "compile: off (as given)"
     )
+
+
+def test_float32_and_no_compile_are_one_flag_away(tmp_path):
+    from mbplan.cli import main
+
+    from .test_cli import TINY_PETS
+
+    main(
+        [
+            "train",
+            "pets",
+            "--env",
+            "Pendulum-v1",
+            *TINY_PETS,
+            "--float32",
+            "--out",
+            str(tmp_path / "a"),
+            "--quiet",
+        ]
+    )
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["bfloat16"] is False
+    parser_defaults = PETSConfig(env="Pendulum-v1")
+    assert parser_defaults.bfloat16 is None and parser_defaults.planner == "icem"
+    assert parser_defaults.population == 200

@@ -22,6 +22,7 @@ when the newest is damaged (a truncated file, a kill inside the swap).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -29,6 +30,7 @@ import os
 import pickle
 import re
 import shutil
+import signal
 import sys
 import zipfile
 from collections.abc import Callable, Iterator
@@ -221,6 +223,23 @@ def changed_settings(
     old = {**(legacy or {}), **saved}
     keys = (set(old) | set(mine)) - set(free)
     return sorted(k for k in keys if k not in old or k not in mine or old[k] != mine[k])
+
+
+@contextlib.contextmanager
+def stop_signals(handler: Callable[[int, Any], None]) -> Iterator[None]:
+    """``handler`` for SIGINT and SIGTERM inside the block, the previous handlers after.
+
+    Every training loop takes both itself: SIGTERM (a scheduler's, a sweep's) otherwise
+    kills without a checkpoint, and a process started in the background inherits SIGINT
+    ignored, so Python installs no KeyboardInterrupt of its own. The handler only notes
+    the signal; the loop checkpoints at its next safe point.
+    """
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 class RunDir:

@@ -40,6 +40,7 @@ __all__ = [
     "COMPILE_SECONDS",
     "Choice",
     "Compiled",
+    "announce",
     "bfloat16_hardware",
     "choose_bfloat16",
     "choose_compile",
@@ -159,6 +160,13 @@ def sac_update_saving_s(updates: int, *, bfloat16: bool) -> float:
 def say(line: str) -> None:
     """One line on standard error, prefixed ``mbplan:``."""
     print(f"mbplan: {line}", file=sys.stderr, flush=True)
+
+
+def announce(choices: dict[str, Choice], quiet: bool = False) -> None:
+    """One line (:func:`say`) for each setting left to auto, unless ``quiet``."""
+    for name, choice in choices.items():
+        if choice.why != "as given" and not quiet:
+            say(choice.line(name))
 
 
 def _is_compile_error(exc: BaseException) -> bool:

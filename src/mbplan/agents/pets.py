@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +32,8 @@ import torch
 
 from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer
-from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.models import ProbabilisticEnsemble
+from mbplan.models.ensemble import ensemble_dynamics
 from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
@@ -47,10 +47,10 @@ from mbplan.runs import (
     mbplan_version,
     read_file,
     save_state,
+    stop_signals,
 )
 from mbplan.settings import check_settings, device_setting, setting
-from mbplan.speed import Choice, choose_bfloat16
-from mbplan.speed import say as speed_say
+from mbplan.speed import Choice, announce, choose_bfloat16
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
 from mbplan.training import STOP_ON
@@ -193,18 +193,13 @@ class PETS:
         self.run = RunDir(out, tensorboard=config.tensorboard)
         self.ckpt_dir = self.run.checkpoint_dir
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, seed=config.seed)
-        ensemble = ProbabilisticEnsemble(
-            self.task.feature_dim(self.obs_dim) + self.act_dim,
-            self.obs_dim,
-            config.ensemble_size,
-            config.hidden,
-            config.depth,
-            seed=config.seed,
-            device=config.device,
+        self.model = ensemble_dynamics(
+            self.task, self.obs_dim, self.act_dim, members=config.ensemble_size, hidden=config.hidden,
+            depth=config.depth, seed=config.seed, device=config.device,
             inference_dtype=torch.bfloat16 if config.bfloat16 else None,
-        )
-        self.ensemble = ensemble
-        self.model = DynamicsModel(ensemble, self.obs_dim, self.act_dim, preprocess=self.task.preprocess)
+        )  # fmt: skip
+        assert isinstance(self.model.regressor, ProbabilisticEnsemble)
+        self.ensemble = self.model.regressor
         self.planner = make_planner(
             config.planner,
             act_space,
@@ -375,47 +370,42 @@ class PETS:
         elif resume and not self.quiet:
             print(f"resumed after episode {self.episodes_done} with {len(self.buffer)} transitions")
         self.run.write_config(dataclasses.asdict(self.config))
-        for name, choice in self.speed.items():
-            if choice.why != "as given" and not self.quiet:
-                speed_say(choice.line(name))
-        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            while self.episodes_done < self.config.episodes:
-                ep = self.episodes_done
-                t0 = time.perf_counter()
-                ret, nll, ms = self._episode(ep)
-                self.wall_s += time.perf_counter() - t0
-                self.returns.append(ret)
-                self.plan_ms.extend(ms)
-                self.episodes_done += 1
-                row = dict(
-                    episode=ep,
-                    episode_return=ret,
-                    env_steps=self.env_steps,
-                    holdout_nll=nll if nll is not None else math.nan,
-                    plan_ms_median=float(np.median(ms)) if ms else math.nan,
-                    wall_s=self.wall_s,
-                    **self._learned_row(),
-                )
-                # the row before the checkpoint that holds its episode: a kill between the two
-                # replays the episode and rewrites the row (after, the row would be lost)
-                self.run.append_progress(row, step=self.env_steps)
+        announce(self.speed, self.quiet)
+        with stop_signals(self._on_signal):
+            try:
+                while self.episodes_done < self.config.episodes:
+                    ep = self.episodes_done
+                    t0 = time.perf_counter()
+                    ret, nll, ms = self._episode(ep)
+                    self.wall_s += time.perf_counter() - t0
+                    self.returns.append(ret)
+                    self.plan_ms.extend(ms)
+                    self.episodes_done += 1
+                    row = dict(
+                        episode=ep,
+                        episode_return=ret,
+                        env_steps=self.env_steps,
+                        holdout_nll=nll if nll is not None else math.nan,
+                        plan_ms_median=float(np.median(ms)) if ms else math.nan,
+                        wall_s=self.wall_s,
+                        **self._learned_row(),
+                    )
+                    # the row before the checkpoint that holds its episode: a kill between the two
+                    # replays the episode and rewrites the row (after, the row would be lost)
+                    self.run.append_progress(row, step=self.env_steps)
+                    self.save_checkpoint()
+                    if not self.quiet:
+                        kind = "random" if ep < self.config.seed_episodes else "PETS"
+                        nll_s = f"{nll:.3f}" if nll is not None else "-"
+                        ms_s = f"{np.median(ms):.0f}" if ms else "-"
+                        print(f"episode {ep} ({kind}): return {ret:.1f}, holdout NLL {nll_s}, "
+                              f"plan {ms_s} ms/step, {self.wall_s:.0f} s")  # fmt: skip
+            except _Interrupted:
                 self.save_checkpoint()
                 if not self.quiet:
-                    kind = "random" if ep < self.config.seed_episodes else "PETS"
-                    nll_s = f"{nll:.3f}" if nll is not None else "-"
-                    ms_s = f"{np.median(ms):.0f}" if ms else "-"
-                    print(f"episode {ep} ({kind}): return {ret:.1f}, holdout NLL {nll_s}, "
-                          f"plan {ms_s} ms/step, {self.wall_s:.0f} s")  # fmt: skip
-        except _Interrupted:
-            self.save_checkpoint()
-            if not self.quiet:
-                n = len(self.buffer)
-                print(f"stopped by signal {self._stop_signal}: checkpoint written with {n} transitions")
-            raise KeyboardInterrupt from None
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
+                    n = len(self.buffer)
+                    print(f"stopped by signal {self._stop_signal}: checkpoint written with {n} transitions")
+                raise KeyboardInterrupt from None
         return self._finish()
 
     def _write_trajectory(

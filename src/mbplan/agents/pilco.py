@@ -21,7 +21,6 @@ continues after the last trial.
 from __future__ import annotations
 
 import math
-import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,6 +48,7 @@ from mbplan.runs import (
     load_state,
     mbplan_version,
     save_state,
+    stop_signals,
 )
 from mbplan.settings import check_settings, setting
 from mbplan.tasks import Task, make_task
@@ -483,10 +483,7 @@ class PILCO:
         if resume and not self.load_checkpoint():
             self.run.start_over(self.quiet)
         self.run.write_config(asdict(self.config))
-        # SIGINT too, explicitly: a process started in the background inherits SIGINT
-        # ignored, and Python then installs no KeyboardInterrupt of its own
-        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
+        with stop_signals(self._on_signal):
             t_start = time.perf_counter() - self.wall_s
             if self.trial == 0:
                 real = self.rollout(random=True)
@@ -498,9 +495,6 @@ class PILCO:
                 if self.config.stop_when_solved and any(r.solved for r in self.records):
                     break
                 self._one_trial(t_start)
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
         return self._finish()
 
     def _one_trial(self, t_start: float) -> None:

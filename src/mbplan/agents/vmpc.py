@@ -30,7 +30,8 @@ import torch
 from mbplan.agents.evaluation import episode_returns, play_episode
 from mbplan.agents.sac.agent import SAC
 from mbplan.agents.sac.config import SACConfig
-from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.models import ProbabilisticEnsemble
+from mbplan.models.ensemble import ensemble_dynamics
 from mbplan.models.simulator import MujocoSimulator
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
@@ -153,18 +154,12 @@ class ValueMPC(SAC):
             self.sim = MujocoSimulator(self.env, nthread=config.threads)
             self.eval_sim = MujocoSimulator(self.eval_env, nthread=config.threads)
         else:
-            self.ensemble = ProbabilisticEnsemble(
-                self.task.feature_dim(self.obs_dim) + self.act_dim,
-                self.obs_dim,
-                config.ensemble_size,
-                config.model_hidden,
-                config.model_depth,
-                seed=config.seed,
-                device=config.device,
-            )
-            self.dyn = DynamicsModel(
-                self.ensemble, self.obs_dim, self.act_dim, preprocess=self.task.preprocess
-            )
+            self.dyn = ensemble_dynamics(
+                self.task, self.obs_dim, self.act_dim, members=config.ensemble_size,
+                hidden=config.model_hidden, depth=config.model_depth, seed=config.seed, device=config.device,
+            )  # fmt: skip
+            assert isinstance(self.dyn.regressor, ProbabilisticEnsemble)
+            self.ensemble = self.dyn.regressor
         self.mpc = self._make_mpc(self.planner, self.sim, self.proposal_gen, config.seed + 303)
         self._shares: list[float] = []
 

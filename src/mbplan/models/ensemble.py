@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mbplan.models.base import Regressor, check_xy
+from mbplan.models.base import DynamicsModel, Regressor, check_xy
 
 ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 #: In-place versions, used by the inference path, which writes into reused buffers.
@@ -269,6 +269,42 @@ class MLPModel(ProbabilisticEnsemble):
 
     def __init__(self, in_dim: int, out_dim: int, hidden: int = 200, depth: int = 3, **kwargs: Any) -> None:
         super().__init__(in_dim, out_dim, 1, hidden, depth, probabilistic=False, **kwargs)
+
+
+def ensemble_dynamics(
+    task: Any,
+    obs_dim: int,
+    act_dim: int,
+    *,
+    members: int,
+    hidden: int,
+    depth: int,
+    seed: int,
+    device: str | torch.device,
+    num_elites: int | None = None,
+    inference_dtype: torch.dtype | None = None,
+) -> DynamicsModel:
+    """A task's learned dynamics: a :class:`ProbabilisticEnsemble` over
+    ``[task.preprocess(state), action]`` predicting the state change (PETS's, MBPO's and
+    vmpc's model; the ensemble is ``.regressor``).
+
+    Args:
+        task: gives ``feature_dim(obs_dim)`` and ``preprocess``.
+        obs_dim: nx.
+        act_dim: nu.
+        members: E.
+        hidden: units per hidden layer.
+        depth: hidden layers.
+        seed: the weights' and bootstraps' seed.
+        device: where it computes.
+        num_elites: members used by trajectory sampling (all when None).
+        inference_dtype: :meth:`ProbabilisticEnsemble.predict`'s dtype (None: float32).
+    """
+    ensemble = ProbabilisticEnsemble(
+        task.feature_dim(obs_dim) + act_dim, obs_dim, members, hidden, depth,
+        num_elites=num_elites, seed=seed, device=device, inference_dtype=inference_dtype,
+    )  # fmt: skip
+    return DynamicsModel(ensemble, obs_dim, act_dim, preprocess=task.preprocess)
 
 
 def member_groups(member: Tensor, num_members: int) -> tuple[Tensor, Tensor]:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
 import sys
 import time
 from functools import partial
@@ -37,9 +36,9 @@ from mbplan.runs import (
     mbplan_version,
     read_file,
     save_state,
+    stop_signals,
 )
-from mbplan.speed import Choice
-from mbplan.speed import say as speed_say
+from mbplan.speed import Choice, announce
 from mbplan.tasks import Task, find_task
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
@@ -208,36 +207,31 @@ class SAC:
 
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) to ``total_steps``; returns the summary."""
-        cfg = self.config
         self.run.claim(self.command, resume)
         if resume and not self.load_checkpoint():
             self.run.start_over(self.quiet)
         cfg = self.config  # as the checkpoint settled it
         self.run.write_config(dataclasses.asdict(cfg))
-        for name, choice in self.speed.items():
-            if choice.why != "as given" and not self.quiet:
-                speed_say(choice.line(name))
-        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        announce(self.speed, self.quiet)
         t0 = time.perf_counter() - self.wall_s
         bar = tqdm(total=cfg.total_steps, initial=self.steps, unit="step", disable=self.quiet, leave=False)
-        try:
-            if self._obs is None:
-                self._obs, _ = self.env.reset(seed=cfg.seed)
-            while self.steps < cfg.total_steps:
-                if self._stop is not None:
-                    self.wall_s = time.perf_counter() - t0
-                    self.save_checkpoint()
-                    raise KeyboardInterrupt(f"signal {self._stop}")
-                self._step()
-                bar.update(1)
-                if self.steps % cfg.eval_every == 0:
-                    self.wall_s = time.perf_counter() - t0
-                    self._evaluate()
-                    self.save_checkpoint()
-        finally:
-            bar.close()
-            for s, h in handlers.items():
-                signal.signal(s, h)
+        with stop_signals(self._on_signal):
+            try:
+                if self._obs is None:
+                    self._obs, _ = self.env.reset(seed=cfg.seed)
+                while self.steps < cfg.total_steps:
+                    if self._stop is not None:
+                        self.wall_s = time.perf_counter() - t0
+                        self.save_checkpoint()
+                        raise KeyboardInterrupt(f"signal {self._stop}")
+                    self._step()
+                    bar.update(1)
+                    if self.steps % cfg.eval_every == 0:
+                        self.wall_s = time.perf_counter() - t0
+                        self._evaluate()
+                        self.save_checkpoint()
+            finally:
+                bar.close()
         self.wall_s = time.perf_counter() - t0
         return self._finish()
 

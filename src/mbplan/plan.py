@@ -60,7 +60,7 @@ class PlanConfig:
         open_loop: plan once, play the plan out.
         terminal_cost: use the task's cost-to-go heuristic as V(x_H).
         replan_every: replan every this many steps.
-        compile: torch.compile the rollout (known dynamics); None (auto): when the run's
+        compile: torch.compile the rollout (known dynamics); unset (auto; None from Python): when the run's
             plans are expected to save more than the compile costs and a C++ compiler is
             present (mbplan.speed), so a short run stays eager.
         threads: the simulator's rollout threads (torch's thread count when None).

@@ -116,7 +116,7 @@ class MBPOConfig(SACConfig):
             :class:`~mbplan.models.learned_task.LearnedTask`), or ``"auto"`` (task
             where mbplan has a task for env, else learned; the command line's default).
         holdout_ratio: share of the real data held out for early stopping and elites.
-        bfloat16: as SAC's, but None (auto) by default: on where the device runs
+        bfloat16: as SAC's, but unset (auto; None from Python) by default: on where the device runs
             bfloat16 natively (measured to learn as float32 does: BENCHMARKS.md).
     """
 

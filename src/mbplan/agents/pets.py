@@ -101,7 +101,7 @@ class PETSConfig:
         stop_on: the holdout score early stopping watches, ``"nll"`` or ``"mse"``.
         max_steps: steps per episode (the env's limit if None).
         device: ``"cpu"`` or ``"cuda"``.
-        bfloat16: run the ensemble's planning forward in bfloat16; None (auto): where
+        bfloat16: run the ensemble's planning forward in bfloat16; unset (auto; None from Python): where
             the device runs bfloat16 natively (AMX, AVX-512 BF16, CUDA; mbplan.speed).
         tensorboard: also log each episode's row to TensorBoard (``out/tensorboard``).
         reward: ``"task"`` (the task's torch cost and termination), ``"learned"``

@@ -34,12 +34,12 @@ class SACConfig:
         max_steps: episode length (the env's limit when None).
         device: ``"cpu"`` or ``"cuda"``.
         compile: ``torch.compile`` the whole update as one graph (the same numbers to
-            float rounding; ~15 s of compiling at the first update); None (auto): when
+            float rounding; ~15 s of compiling at the first update); unset (auto; None from Python): when
             the run's updates are expected to save more than that and a C++ compiler is
             present (mbplan.speed).
         bfloat16: the update's hidden-to-hidden products in bfloat16 (AMX on recent
             Intel CPUs; float32 accumulation, weights, Adam, sums and the first and last
-            layers); with ``compile``, whose fusion absorbs the casts. None (auto): on
+            layers); with ``compile``, whose fusion absorbs the casts. Unset (auto; None from Python): on
             where the device runs bfloat16 natively (MBPO's default; SAC's is float32,
             the precision its match with Stable-Baselines3 was measured in).
         gradients: ``"manual"`` (the chain rule written out with a fused Adam step, the

@@ -137,3 +137,21 @@ def test_constructor_errors_name_the_problem():
     with pytest.raises(ValueError, match="continuous"):
         CEM([0], [3], discrete=True)
     assert math.isfinite(CEM([-1.0], [1.0]).num_elites)
+
+
+def test_refit_and_population_edges_the_mutation_run_of_cem_py_found_untested():
+    # the population variance of the K cheapest, with deviations beyond 1 and of both signs
+    samples = torch.tensor([[0.0], [1.0], [5.0], [9.0]])
+    mean, var = cem_refit(samples, torch.tensor([0.0, 1.0, 2.0, 3.0]), 3)
+    assert mean.item() == pytest.approx(2.0) and var.item() == pytest.approx(14 / 3)
+    # iCEM's decaying population never falls below twice the elites, nor rises above N
+    cem = CEM([-1.0], [1.0], num_samples=100, num_elites=10, iterations=3, population_decay=10.0)
+    assert [cem.population(i) for i in range(3)] == [100, 20, 20]
+    assert CEM([-1.0], [1.0], num_samples=10, num_elites=5, population_decay=1.5).population(1) == 10
+    # the edges the constructor accepts
+    assert CEM([-1.0], [1.0], num_samples=2).num_samples == 2
+    assert CEM([-1.0], [1.0], num_samples=8, elite_fraction=1.0).num_elites == 8
+    assert CEM([-1.0], [1.0], num_samples=8, num_elites=8).num_elites == 8
+    assert CEM([-1.0], [1.0], min_std=0.0).min_std == 0.0
+    with pytest.raises(ValueError, match="num_elites"):
+        CEM([-1.0], [1.0], num_samples=8, num_elites=9)

@@ -155,3 +155,18 @@ def test_refit_and_population_edges_the_mutation_run_of_cem_py_found_untested():
     assert CEM([-1.0], [1.0], min_std=0.0).min_std == 0.0
     with pytest.raises(ValueError, match="num_elites"):
         CEM([-1.0], [1.0], num_samples=8, num_elites=9)
+
+
+def test_the_proposals_share_counts_the_elites_kept_from_them():
+    """A proposal at the optimum wins every iteration, and the copies of it kept as elites
+    (iCEM's kept elites) count as the proposals' too: 1, 2, 3 of the 4 elites after 1, 2,
+    3 iterations. A miscounted origin of the kept elites (cosmic-ray's slice mutants of
+    cem.py) gives 1 of 4 every time."""
+    target = torch.full((3, 1), 0.3)
+    shares = []
+    for iterations in (1, 2, 3):
+        planner = CEM([-1.0], [1.0], num_samples=16, num_elites=4, keep_elite_fraction=1.0,
+                      iterations=iterations, init_std=0.8, seed=0)  # fmt: skip
+        res = planner.plan(quadratic_objective(target), horizon=3, proposals=target.unsqueeze(0))
+        shares.append(res.proposal_share)
+    assert shares == [0.25, 0.5, 0.75]

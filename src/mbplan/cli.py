@@ -23,7 +23,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -446,10 +445,9 @@ def _main(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mbplan`` console script; a bad input exits 2 with one line."""
-    if "MBPLAN_SWEEP_PID" in os.environ:  # a sweep's run: end with the sweep
-        from mbplan.sweep import die_with_parent
+    from mbplan.sweep import die_with_parent
 
-        die_with_parent()
+    die_with_parent()  # a sweep's run (MBPLAN_SWEEP_PID set) ends with its sweep; elsewhere a no-op
     try:
         return _main(argv)
     except UsageError as err:

@@ -30,8 +30,8 @@ from mbplan.plotting import plot_episodes, write_trajectory
 from mbplan.rollout import RolloutCost, SequenceRolloutCost
 from mbplan.runs import RunDir
 from mbplan.settings import SettingError, check_settings, device_setting, setting
-from mbplan.speed import Choice, choose_compile, rollout_saving_s
-from mbplan.speed import say as speed_say
+from mbplan.speed import Choice, announce, choose_compile, rollout_saving_s
+from mbplan.speed import lines as speed_lines
 from mbplan.tasks import MUJOCO_TASKS, MujocoTask, Task, make_task
 from mbplan.tasks.base import signals_for
 from mbplan.video import EpisodeVideos, env_fps
@@ -190,8 +190,8 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
     compile_choice = _compile_choice(config, planner, env)
     config = dataclasses.replace(config, compile=compile_choice.value)
     assert config.horizon is not None
-    if not quiet and compile_choice.why != "as given":
-        speed_say(compile_choice.line("compile"))
+    speed = {"compile": compile_choice}
+    announce(speed, quiet)
     sim = None
     settings = dataclasses.asdict(config)
     rollout: RolloutCost | SequenceRolloutCost
@@ -281,7 +281,7 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         plot=plot.name,
         trajectory="trajectory.csv",
     )
-    summary["speed"] = {"compile": compile_choice.line("compile")}
+    summary["speed"] = speed_lines(speed)
     if video_files:
         summary["videos"] = video_files
     if sim is not None:

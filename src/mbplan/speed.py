@@ -41,6 +41,7 @@ __all__ = [
     "Choice",
     "Compiled",
     "announce",
+    "lines",
     "bfloat16_hardware",
     "choose_bfloat16",
     "choose_compile",
@@ -160,6 +161,11 @@ def sac_update_saving_s(updates: int, *, bfloat16: bool) -> float:
 def say(line: str) -> None:
     """One line on standard error, prefixed ``mbplan:``."""
     print(f"mbplan: {line}", file=sys.stderr, flush=True)
+
+
+def lines(choices: dict[str, Choice]) -> dict[str, str]:
+    """Each setting's :meth:`Choice.line`, as a run's ``summary.json`` records them."""
+    return {name: choice.line(name) for name, choice in choices.items()}
 
 
 def announce(choices: dict[str, Choice], quiet: bool = False) -> None:

@@ -41,7 +41,6 @@ from torch import Tensor
 
 from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
-from mbplan.models import ProbabilisticEnsemble
 from mbplan.models.ensemble import ensemble_dynamics, member_groups
 from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
 from mbplan.runs import read_file
@@ -214,12 +213,10 @@ class MBPO(SAC):
         config = self.config  # with compile and bfloat16 settled
         self.config: MBPOConfig = config
         dev = torch.device(config.device)
-        self.model = ensemble_dynamics(
+        self.ensemble, self.model = ensemble_dynamics(
             self.task, self.obs_dim, self.act_dim, members=config.ensemble_size, hidden=config.model_hidden,
             depth=config.model_depth, num_elites=config.num_elites, seed=config.seed, device=dev,
         )  # fmt: skip
-        assert isinstance(self.model.regressor, ProbabilisticEnsemble)
-        self.ensemble = self.model.regressor
         self.model_rng = torch.Generator(device=dev).manual_seed(config.seed + 31)
         self.k = rollout_length(config.rollout_schedule, 0)
         self.model_buffer = ReplayBuffer(

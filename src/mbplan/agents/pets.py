@@ -32,7 +32,6 @@ import torch
 
 from mbplan.agents.evaluation import episode_returns
 from mbplan.buffer import ReplayBuffer
-from mbplan.models import ProbabilisticEnsemble
 from mbplan.models.ensemble import ensemble_dynamics
 from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
 from mbplan.mpc import MPC
@@ -51,6 +50,7 @@ from mbplan.runs import (
 )
 from mbplan.settings import check_settings, device_setting, setting
 from mbplan.speed import Choice, announce, choose_bfloat16
+from mbplan.speed import lines as speed_lines
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
 from mbplan.training import STOP_ON
@@ -193,13 +193,11 @@ class PETS:
         self.run = RunDir(out, tensorboard=config.tensorboard)
         self.ckpt_dir = self.run.checkpoint_dir
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, seed=config.seed)
-        self.model = ensemble_dynamics(
+        self.ensemble, self.model = ensemble_dynamics(
             self.task, self.obs_dim, self.act_dim, members=config.ensemble_size, hidden=config.hidden,
             depth=config.depth, seed=config.seed, device=config.device,
             inference_dtype=torch.bfloat16 if config.bfloat16 else None,
         )  # fmt: skip
-        assert isinstance(self.model.regressor, ProbabilisticEnsemble)
-        self.ensemble = self.model.regressor
         self.planner = make_planner(
             config.planner,
             act_space,
@@ -451,7 +449,7 @@ class PETS:
             first_plan_ms=float(self.plan_ms[0]) if self.plan_ms else None,
             wall_s=self.wall_s,
             **self._learned_row(),
-            speed={name: choice.line(name) for name, choice in self.speed.items()},
+            speed=speed_lines(self.speed),
         )
         if self.videos is not None and self.videos.enabled:
             self.videos.join(env_fps(self.env))

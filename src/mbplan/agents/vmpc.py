@@ -154,12 +154,10 @@ class ValueMPC(SAC):
             self.sim = MujocoSimulator(self.env, nthread=config.threads)
             self.eval_sim = MujocoSimulator(self.eval_env, nthread=config.threads)
         else:
-            self.dyn = ensemble_dynamics(
+            self.ensemble, self.dyn = ensemble_dynamics(
                 self.task, self.obs_dim, self.act_dim, members=config.ensemble_size,
                 hidden=config.model_hidden, depth=config.model_depth, seed=config.seed, device=config.device,
             )  # fmt: skip
-            assert isinstance(self.dyn.regressor, ProbabilisticEnsemble)
-            self.ensemble = self.dyn.regressor
         self.mpc = self._make_mpc(self.planner, self.sim, self.proposal_gen, config.seed + 303)
         self._shares: list[float] = []
 

@@ -283,10 +283,10 @@ def ensemble_dynamics(
     device: str | torch.device,
     num_elites: int | None = None,
     inference_dtype: torch.dtype | None = None,
-) -> DynamicsModel:
+) -> tuple[ProbabilisticEnsemble, DynamicsModel]:
     """A task's learned dynamics: a :class:`ProbabilisticEnsemble` over
     ``[task.preprocess(state), action]`` predicting the state change (PETS's, MBPO's and
-    vmpc's model; the ensemble is ``.regressor``).
+    vmpc's model).
 
     Args:
         task: gives ``feature_dim(obs_dim)`` and ``preprocess``.
@@ -299,12 +299,15 @@ def ensemble_dynamics(
         device: where it computes.
         num_elites: members used by trajectory sampling (all when None).
         inference_dtype: :meth:`ProbabilisticEnsemble.predict`'s dtype (None: float32).
+
+    Returns:
+        ``(ensemble, model)``: the ensemble, and the dynamics model around it.
     """
     ensemble = ProbabilisticEnsemble(
         task.feature_dim(obs_dim) + act_dim, obs_dim, members, hidden, depth,
         num_elites=num_elites, seed=seed, device=device, inference_dtype=inference_dtype,
     )  # fmt: skip
-    return DynamicsModel(ensemble, obs_dim, act_dim, preprocess=task.preprocess)
+    return ensemble, DynamicsModel(ensemble, obs_dim, act_dim, preprocess=task.preprocess)
 
 
 def member_groups(member: Tensor, num_members: int) -> tuple[Tensor, Tensor]:

@@ -39,6 +39,7 @@ from mbplan.runs import (
     stop_signals,
 )
 from mbplan.speed import Choice, announce
+from mbplan.speed import lines as speed_lines
 from mbplan.tasks import Task, find_task
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
@@ -162,9 +163,8 @@ class SAC:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
         mine = dataclasses.asdict(self.config)
-        for name, choice in self.speed.items():  # left to auto, a resumed run keeps what it chose
-            if choice.why != "as given":
-                mine[name] = state["config"].get(name, self.LEGACY_SETTINGS.get(name, mine[name]))
+        if self.speed["bfloat16"].why != "as given":  # left to auto, a resumed run keeps what it chose
+            mine["bfloat16"] = bool(state["config"].get("bfloat16", self.LEGACY_SETTINGS["bfloat16"]))
         diff = changed_settings(
             state["config"],
             mine,
@@ -175,8 +175,8 @@ class SAC:
             raise RunError(f"--resume with changed settings: {diff}")
         if mine["bfloat16"] != self.config.bfloat16:
             self.config = dataclasses.replace(self.config, bfloat16=mine["bfloat16"])
-            self.learner.bfloat16 = bool(mine["bfloat16"])
-            self.speed["bfloat16"] = Choice(bool(mine["bfloat16"]), "auto: as the run was started")
+            self.learner.bfloat16 = mine["bfloat16"]
+            self.speed["bfloat16"] = Choice(mine["bfloat16"], "auto: as the run was started")
         buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
         extra = self._read_extra(path, state)
         self.buffer = buffer
@@ -334,7 +334,7 @@ class SAC:
             wall_s=self.wall_s,
             s_per_env_step=self.wall_s / max(1, self.steps),
             **self._progress_extra(),
-            speed={name: choice.line(name) for name, choice in self.speed.items()},
+            speed=speed_lines(self.speed),
         )
         if self.videos is not None and self.videos.enabled:
             self.videos.join(env_fps(self.eval_env))

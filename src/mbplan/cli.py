@@ -3,6 +3,7 @@
 ``mbplan plan``: closed-loop MPC in a real env, with the task's true equations or the
 MuJoCo simulator itself as the model.
 ``mbplan demo``: the lecture's widgets and labs as pictures.
+``mbplan lab``: the same widgets and labs as live pages in the browser.
 ``mbplan train pets``: PETS, learning a probabilistic ensemble and planning through it.
 ``mbplan train pilco``: PILCO, a GP model and an analytically optimised policy.
 ``mbplan train sac``: soft actor-critic, model-free, with Stable-Baselines3's defaults.
@@ -254,6 +255,15 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--push", type=_number(float), help="mpc-vs-open-loop: highlighted push std")
 
+    lab = sub.add_parser("lab", help="serve the lecture's widgets and labs as live pages in the browser")
+    lab.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
+    lab.add_argument("--port", type=_port, default=5006, help="port (0 picks a free one; default: 5006)")
+    lab.add_argument("--seed", type=int, default=0, help="seed of every page's planners and models")
+    lab.add_argument("--no-browser", action="store_true", help="do not open a browser")
+    lab.add_argument(
+        "--cache", type=Path, help="folder for the trained models (default: ~/.cache/mbplan/lab)"
+    )
+
     train = sub.add_parser("train", help="model-based learning loops")
     algos = train.add_subparsers(dest="algo", required=True)
     agents = _agents()
@@ -428,6 +438,28 @@ def run_sweep_command(argv: Sequence[str]) -> list[Any]:
     return outcomes
 
 
+def run_lab_command(args: argparse.Namespace) -> None:
+    """Run ``mbplan lab`` until Ctrl-C; a missing Bokeh or a busy port is one line."""
+    from mbplan.lab import serve
+
+    try:
+        serve(args.host, args.port, open_browser=not args.no_browser, cache_dir=args.cache, seed=args.seed)
+    except RuntimeError as err:
+        raise UsageError(str(err)) from None
+    except OSError as err:
+        raise UsageError(f"cannot listen on {args.host}:{args.port}: {err.strerror or err}") from None
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a port is a whole number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is in [0, 65535], got {value}")
+    return value
+
+
 def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["sweep"]:
@@ -438,6 +470,8 @@ def _main(argv: Sequence[str] | None) -> int:
         run_plan_command(args)
     elif args.command == "demo":
         run_demo_command(args)
+    elif args.command == "lab":
+        run_lab_command(args)
     else:
         run_train(args)
     return 0

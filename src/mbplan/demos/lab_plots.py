@@ -13,12 +13,12 @@ import torch  # noqa: E402
 
 from mbplan.demos.labs import (  # noqa: E402
     SHOOTING_NOISE,
+    disagreement_ensemble,
     lab_cem_pencil,
     lab_ensemble_disagreement,
     lab_random_shooting,
 )
 from mbplan.demos.widgets import ELITE, FAINT, MEAN, TRUTH, Demo, _save  # noqa: E402
-from mbplan.models import LinearEnsemble  # noqa: E402
 
 
 def shooting_lab(out: Path, seed: int = 0) -> Demo:
@@ -85,11 +85,7 @@ def pencil_lab(out: Path, seed: int = 0) -> Demo:
 def disagreement_lab(out: Path, seed: int = 0) -> Demo:
     """Linear ensemble disagreement as the query leaves the data."""
     dist = lab_ensemble_disagreement(seed=seed)
-    g = torch.Generator().manual_seed(seed)
-    x = torch.rand(40, 1, generator=g, dtype=torch.float64) * 2.0
-    y = 0.5 * x + torch.sin(2 * x) + 0.1 * torch.randn(40, 1, generator=g, dtype=torch.float64)
-    ens = LinearEnsemble(1, 1, num_members=5, degree=1, seed=seed)
-    ens.fit(x, y)
+    x, y, ens = disagreement_ensemble(5, 2.0, seed)
     grid = torch.linspace(-1, 10, 200, dtype=torch.float64).unsqueeze(1)
     mean, _ = ens.predict(grid)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))

@@ -71,34 +71,103 @@ class PencilResult:
     var_after: float
 
 
-def lab_cem_pencil() -> PencilResult:
-    """One CEM iteration on ``C(u) = (u - 3)^2`` from ``N(0, 4)`` with six samples, K = 3."""
-    samples = torch.tensor([-1.0, 0.5, 1.5, 2.5, 3.5, 4.5], dtype=torch.float64).unsqueeze(1)
-    costs = (samples[:, 0] - 3.0) ** 2
-    mean, var = cem_refit(samples, costs, num_elites=3)
-    elites = samples[torch.argsort(costs, stable=True)[:3], 0]
-    return PencilResult(samples[:, 0], costs, elites, 0.0, 4.0, float(mean), float(var))
+#: The lecture's six draws from N(0, 4), rounded.
+PENCIL_SAMPLES = (-1.0, 0.5, 1.5, 2.5, 3.5, 4.5)
+
+
+def lab_cem_pencil(samples: tuple[float, ...] | None = None, num_elites: int = 3) -> PencilResult:
+    """One CEM iteration on ``C(u) = (u - 3)^2`` from ``N(0, 4)``: the lecture's six samples and K = 3.
+
+    Args:
+        samples: the draws to refit to; the lecture's (:data:`PENCIL_SAMPLES`) by default.
+        num_elites: K, how many of the cheapest to keep.
+
+    Raises:
+        ValueError: for K outside ``[1, len(samples)]`` (from :func:`cem_refit`).
+    """
+    u = torch.tensor(PENCIL_SAMPLES if samples is None else samples, dtype=torch.float64).unsqueeze(1)
+    costs = (u[:, 0] - 3.0) ** 2
+    mean, var = cem_refit(u, costs, num_elites=int(num_elites))
+    elites = u[torch.argsort(costs, stable=True)[: int(num_elites)], 0]
+    return PencilResult(u[:, 0], costs, elites, 0.0, 4.0, float(mean), float(var))
+
+
+def pencil_draws(count: int = 6, seed: int = 0) -> tuple[float, ...]:
+    """``count`` fresh draws from the lab's ``N(0, 4)``, rounded to 0.1 as the lecture rounds them."""
+    g = torch.Generator().manual_seed(seed)
+    return tuple(round(float(v), 1) for v in 2.0 * torch.randn(count, generator=g, dtype=torch.float64))
+
+
+def shooting_trial(num_samples: int, seed: int = 0) -> dict[str, object]:
+    """One decision of the random-shooting lab, every dart kept.
+
+    Returns:
+        ``actions (N,)`` the drawn actions, ``outcomes (N,)`` where each landed when rolled
+        once, ``chosen`` the index of the argmin, ``realised`` where the chosen action lands
+        when executed for real, and ``guess``/``guess_outcome``, one random action executed.
+    """
+    g = torch.Generator().manual_seed(seed)
+    planner = RandomShooting([-SHOOTING_BOUND], [SHOOTING_BOUND], int(num_samples), generator=g)
+    seen: dict[str, Tensor] = {}
+
+    def objective(actions: Tensor) -> Tensor:
+        seen["u"], seen["x"] = actions[:, 0, 0], noisy_outcome(actions[:, 0, 0], g)
+        return (seen["x"] - SHOOTING_TARGET) ** 2
+
+    u = planner.plan(objective, horizon=1).actions[0, 0]
+    guess = (torch.rand(1, generator=g) * 2 - 1) * SHOOTING_BOUND
+    return {
+        "actions": seen["u"].numpy(),
+        "outcomes": seen["x"].numpy(),
+        "chosen": int(torch.argmin((seen["x"] - SHOOTING_TARGET) ** 2)),
+        "action": float(u),
+        "realised": float(noisy_outcome(u.reshape(1), g)[0]),
+        "guess": float(guess[0]),
+        "guess_outcome": float(noisy_outcome(guess, g)[0]),
+    }
+
+
+def disagreement_ensemble(
+    num_members: int = 5, data_high: float = 2.0, seed: int = 0
+) -> tuple[Tensor, Tensor, LinearEnsemble]:
+    """The disagreement lab's data and ensemble: lines fit by least squares on bootstraps.
+
+    Returns:
+        ``x (40, 1)``, ``y (40, 1)`` (``y = 0.5 x + sin(2x) + noise`` on ``[0, data_high]``)
+        and the fitted :class:`LinearEnsemble`.
+
+    Raises:
+        ValueError: for a data range that is not positive or fewer than 2 members.
+    """
+    if not data_high > 0.0:
+        raise ValueError(f"the data range [0, data_high] needs data_high > 0, got {data_high}")
+    if int(num_members) < 2:
+        raise ValueError(f"an ensemble needs at least 2 members, got {num_members}")
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(40, 1, generator=g, dtype=torch.float64) * float(data_high)
+    y = 0.5 * x + torch.sin(2 * x) + 0.1 * torch.randn(40, 1, generator=g, dtype=torch.float64)
+    ens = LinearEnsemble(1, 1, num_members=int(num_members), degree=1, seed=seed)
+    ens.fit(x, y)
+    return x, y, ens
 
 
 def lab_ensemble_disagreement(
     distances: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0),
     num_members: int = 5,
     seed: int = 0,
+    data_high: float = 2.0,
 ) -> dict[float, float]:
     """Disagreement of a linear ensemble as a query leaves the data.
 
     Five linear models are fit by least squares on bootstraps of 40 noisy points of
-    ``y = 0.5 x + sin(2x)`` drawn on ``[0, 2]``; their disagreement (the variance of
-    their predictions) is measured at ``2 + d`` for each distance ``d`` past the data.
+    ``y = 0.5 x + sin(2x)`` drawn on ``[0, data_high]`` (``[0, 2]`` by default); their
+    disagreement (the variance of their predictions) is measured at ``data_high + d``
+    for each distance ``d`` past the data.
 
     Returns:
         ``{d: epistemic variance}``.
     """
-    g = torch.Generator().manual_seed(seed)
-    x = torch.rand(40, 1, generator=g, dtype=torch.float64) * 2.0
-    y = 0.5 * x + torch.sin(2 * x) + 0.1 * torch.randn(40, 1, generator=g, dtype=torch.float64)
-    ens = LinearEnsemble(1, 1, num_members=num_members, degree=1, seed=seed)
-    ens.fit(x, y)
-    q = torch.tensor([[2.0 + d] for d in distances], dtype=torch.float64)
+    _, _, ens = disagreement_ensemble(num_members, data_high, seed)
+    q = torch.tensor([[data_high + d] for d in distances], dtype=torch.float64)
     _, epistemic = decompose_uncertainty(*ens.predict(q))
     return {d: float(v) for d, v in zip(distances, epistemic[:, 0], strict=True)}

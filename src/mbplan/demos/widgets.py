@@ -14,15 +14,21 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 from matplotlib.patches import Ellipse, Rectangle  # noqa: E402
 
-from mbplan.models import MLPModel, ProbabilisticEnsemble, decompose_uncertainty  # noqa: E402
-from mbplan.mpc import MPC  # noqa: E402
-from mbplan.planners import CEM, MPPI, mppi_weights  # noqa: E402
-from mbplan.rollout import RolloutCost, rollout_states  # noqa: E402
-from mbplan.tasks import make_task  # noqa: E402
+from mbplan.demos.compute import (  # noqa: E402
+    CEM_GOAL,
+    MPPI_OPTIMUM,
+    OBSTACLE_START,
+    cart_episode,
+    cem_iterations,
+    ensemble_choice,
+    ensemble_fit,
+    mppi_samples,
+    mppi_vote,
+    obstacle_refits,
+)
 from mbplan.tasks.cart1d import Cart1DTask  # noqa: E402
 from mbplan.tasks.point_obstacle import PointObstacleTask  # noqa: E402
 
@@ -55,7 +61,7 @@ def _draw_world(ax: plt.Axes, task: PointObstacleTask) -> None:
             label="wall",
         )
     )
-    ax.plot(task.START[0], -0.3, "o", color="k", ms=7, label="start")
+    ax.plot(*OBSTACLE_START, "o", color="k", ms=7, label="start")
     ax.plot(*task.GOAL, "*", color=TRUTH, ms=14, label="goal")
     ax.set_xlim(-1.4, 1.4)
     ax.set_ylim(-1.4, 1.4)
@@ -75,22 +81,9 @@ def _draw_refit(ax: plt.Axes, task: PointObstacleTask, xy: np.ndarray, elite: np
 
 def obstacle(out: Path, seed: int = 0, iterations: int = 6) -> Demo:
     """CEM reaching a goal past a wall: sampled trajectories, elites, refits."""
-    task = make_task("mbplan/PointObstacle-v0")
-    assert isinstance(task, PointObstacleTask)
-    # Start a little below the wall's middle so that one way round is shorter: from dead
-    # centre the elites split above and below, and a single Gaussian averages them
-    # straight into the wall (CEM is unimodal).
-    state = torch.tensor([task.START[0], -0.3, 0.0, 0.0])
-    planner = CEM([-1.0, -1.0], [1.0, 1.0], 500, num_elites=25, iterations=iterations, alpha=0.0,
-                  init_std=1.0, seed=seed)  # fmt: skip
-    rollout = RolloutCost(task.dynamics, task.cost)
-    res = planner.plan(rollout.objective(state), horizon=30, return_samples=True)
-    assert res.samples is not None and res.sample_costs is not None
-    paths_per_iter = []
-    for samples, sample_costs in zip(res.samples, res.sample_costs, strict=True):
-        xy = rollout_states(task.dynamics, state, samples)[..., :2].numpy()
-        elite = torch.argsort(sample_costs, stable=True)[: planner.num_elites].numpy()
-        paths_per_iter.append((xy, elite, sample_costs.numpy()))
+    task = PointObstacleTask()
+    refits = obstacle_refits(500, 25, iterations, 30, seed=seed)
+    paths_per_iter = [(r.paths, r.elites, r.costs) for r in refits]
     cols = 3
     rows = -(-iterations // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows))
@@ -139,23 +132,13 @@ def mpc_vs_open_loop(out: Path, seed: int = 0, push: float = 0.5) -> Demo:
     final_err: dict[str, list[float]] = {"open loop": [], "MPC": []}
     traces: dict[str, np.ndarray] = {}
     for p in pushes:
-        task = make_task("mbplan/Cart1D-v0", push=p)
-        assert isinstance(task, Cart1DTask)
         for mode in ("open loop", "MPC"):
             errs = []
             for s in seeds:
-                env = task.make_env()
-                planner = CEM.from_space(env.action_space, num_samples=300, iterations=5, seed=s)
-                mpc = MPC.for_model(task.dynamics, task.cost, planner, 50, open_loop=mode == "open loop")
-                obs, _ = env.reset(seed=s)
-                xs, done = [obs[0]], False
-                while not done:
-                    obs, _, term, trunc, _ = env.step(mpc.act(obs))
-                    xs.append(obs[0])
-                    done = term or trunc
-                errs.append(abs(xs[-1] - task.target))
+                xs = cart_episode(p, open_loop=mode == "open loop", seed=s)
+                errs.append(abs(xs[-1] - Cart1DTask().target))
                 if p == push and s == seed:
-                    traces[mode] = np.array(xs)
+                    traces[mode] = xs
             final_err[mode].append(float(np.mean(errs)))
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
     t = np.arange(len(traces["MPC"])) * 0.1
@@ -191,36 +174,22 @@ def mpc_vs_open_loop(out: Path, seed: int = 0, push: float = 0.5) -> Demo:
 # ------------------------------------------------------------------------------ cem
 def cem_elite_fractions(out: Path, seed: int = 0, iterations: int = 5) -> Demo:
     """CEM on a 2-D aim point for elite fractions 0.05, 0.1 and 0.5."""
-    goal = torch.tensor([2.5, 2.0])
-
-    def objective(actions: torch.Tensor) -> torch.Tensor:
-        return ((actions[:, 0, :] - goal) ** 2).sum(dim=1)
-
     fractions = (0.05, 0.1, 0.5)
     fig, axes = plt.subplots(len(fractions), iterations, figsize=(3.2 * iterations, 3.3 * len(fractions)))
     for r, frac in enumerate(fractions):
-        planner = CEM([-4.0, -4.0], [4.0, 4.0], 100, elite_fraction=frac, iterations=iterations, alpha=0.0,
-                      init_std=1.0, min_std=1e-3, seed=seed)  # fmt: skip
-        mean, std = planner.center.unsqueeze(0).clone(), torch.full((1, 2), 1.0)
-        res = planner.plan(objective, horizon=1, return_samples=True)
-        assert res.samples is not None and res.sample_costs is not None
+        steps = cem_iterations(frac, 100, iterations, seed=seed)
         for c in range(iterations):
-            ax = axes[r, c]
-            samples, costs = res.samples[c][:, 0, :].numpy(), res.sample_costs[c].numpy()
-            elite = np.argsort(costs, kind="stable")[: planner.num_elites]
-            center = (float(mean[0, 0]), float(mean[0, 1]))
-            ax.plot(*goal.numpy(), "*", color=TRUTH, ms=16, label="goal", zorder=1)
+            ax, it = axes[r, c], steps[c]
+            samples, elite = it.samples, it.elites
+            ax.plot(*CEM_GOAL, "*", color=TRUTH, ms=16, label="goal", zorder=1)
             ax.scatter(samples[:, 0], samples[:, 1], s=10, color=FAINT, label="samples", zorder=2)
             ax.scatter(samples[elite, 0], samples[elite, 1], s=18, color=ELITE, label="elites", zorder=3)
-            ax.add_patch(Ellipse(center, 4 * std[0, 0].item(), 4 * std[0, 1].item(), fill=False,
+            ax.add_patch(Ellipse(tuple(it.mean), 4 * it.std[0], 4 * it.std[1], fill=False,
                                  color=MEAN, lw=1.5, label="N(mu, Sigma), 2 sigma", zorder=4))  # fmt: skip
-            elites_t = torch.as_tensor(samples[elite])
-            mean = elites_t.mean(dim=0, keepdim=True)
-            std = torch.clamp(elites_t.std(dim=0, unbiased=False, keepdim=True), min=1e-3)
             ax.set_xlim(-2.5, 4)
             ax.set_ylim(-2.5, 4)
             ax.set_aspect("equal")
-            ax.set_title(f"fraction {frac:g} (K={planner.num_elites}), iteration {c + 1}", fontsize="small")
+            ax.set_title(f"fraction {frac:g} (K={len(elite)}), iteration {c + 1}", fontsize="small")
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4)
     fig.suptitle("Elite fraction: 0.05 tightens fast (and can collapse), 0.5 barely tightens")
@@ -240,27 +209,20 @@ def cem_elite_fractions(out: Path, seed: int = 0, iterations: int = 5) -> Demo:
 def mppi_temperature(out: Path, seed: int = 0) -> Demo:
     """MPPI's weights exp(-C/lambda) over sampled controls, for several temperatures."""
 
-    def cost_fn(u: torch.Tensor) -> torch.Tensor:
-        return (u - 3.0) ** 2
-
-    planner = MPPI([-6.0], [6.0], 40, noise_std=2.0, temperature=1.0, seed=seed)
-    res = planner.plan(lambda a: cost_fn(a[:, 0, 0]), horizon=1, return_samples=True)
-    assert res.samples is not None and res.sample_costs is not None
-    u = res.samples[0][:, 0, 0]
-    costs = res.sample_costs[0]
+    u, costs = mppi_samples(40, seed=seed)
     temperatures = (0.1, 1.0, 10.0, 100.0)
-    grid = torch.linspace(-6, 6, 200)
+    grid = np.linspace(-6, 6, 200)
     fig, axes = plt.subplots(1, len(temperatures), figsize=(4.2 * len(temperatures), 4), sharey=True)
     for ax, lam in zip(axes, temperatures, strict=True):
-        w = mppi_weights(costs, lam)
-        weighted = float((w * u).sum())
-        shade = (w / w.max()).numpy()
-        ax.bar(u.numpy(), 0.03 + shade, width=0.12, color=plt.cm.Oranges(0.2 + 0.8 * shade))
-        ax.plot(grid.numpy(), (cost_fn(grid) / 40.0).numpy(), color="#1098ad", label="cost C(u) / 40")
+        vote = mppi_vote(u, costs, lam)
+        weighted = vote.weighted_mean
+        shade = vote.weights / vote.weights.max()
+        ax.bar(vote.controls, 0.03 + shade, width=0.12, color=plt.cm.Oranges(0.2 + 0.8 * shade))
+        ax.plot(grid, (grid - MPPI_OPTIMUM) ** 2 / 40.0, color="#1098ad", label="cost C(u) / 40")
         ax.axvline(weighted, color=MEAN, lw=2.5, label=f"weighted mean {weighted:.2f}")
-        ax.axvline(float(u.mean()), color="k", ls=":", lw=2, label=f"plain mean {float(u.mean()):.2f}")
+        ax.axvline(vote.plain_mean, color="k", ls=":", lw=2, label=f"plain mean {vote.plain_mean:.2f}")
         ax.axvline(3.0, color=TRUTH, ls="--", label="optimum u = 3")
-        ax.set_title(f"lambda = {lam:g}, ESS {float(1 / (w**2).sum()):.1f} of {len(u)}")
+        ax.set_title(f"lambda = {lam:g}, ESS {vote.ess:.1f} of {len(u)}")
         ax.set_xlabel("control u")
         ax.set_ylim(0, 1.6)
         ax.legend(loc="upper left", fontsize="x-small")
@@ -284,40 +246,27 @@ def mppi_temperature(out: Path, seed: int = 0) -> Demo:
 # ------------------------------------------------------------------------- ensemble
 def ensemble_exploitation(out: Path, seed: int = 0) -> Demo:
     """One confident model against an ensemble that fans out in the data desert."""
-    g = torch.Generator().manual_seed(seed)
-    x = torch.rand(100, 1, generator=g) * 3 - 3
-    y = torch.sin(x) + 0.02 * torch.randn(100, 1, generator=g)
-    fit = dict(epochs=500, patience=50, batch_size=16)
-    single = MLPModel(1, 1, hidden=64, depth=2, activation="tanh", seed=seed)
-    single.fit(x, y, **fit)
-    ens = ProbabilisticEnsemble(1, 1, 5, hidden=64, depth=2, activation="tanh", seed=seed)
-    ens.fit(x, y, **fit)
-    grid = torch.linspace(-3, 4, 300).unsqueeze(1)
-    s_mean = single.predict(grid)[0][0, :, 0]
-    e_mean_all, e_var = ens.predict(grid)
-    _, epistemic = decompose_uncertainty(e_mean_all, e_var)
-    e_mean, e_std = e_mean_all.mean(dim=0)[:, 0], epistemic.sqrt()[:, 0]
     beta = 6.0
-
-    def best(score: torch.Tensor) -> float:
-        return float(grid[torch.argmax(score), 0])
-
-    pick_single, pick_ens = best(s_mean), best(e_mean - beta * e_std)
+    fit = ensemble_fit(0.0, members=5, seed=seed)
+    choice = ensemble_choice(fit, beta)
+    grid, x, y = fit.grid, fit.x, fit.y
+    e_mean, e_std = choice.mean, choice.std
+    pick_single, pick_ens = choice.pick_single, choice.pick_penalised
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True)
     for ax, title in zip(axes, ("a single network", "an ensemble of five"), strict=True):
         ax.axvspan(0, 4, color="#fff3bf", label="data desert")
-        ax.plot(grid[:, 0].numpy(), torch.sin(grid[:, 0]).numpy(), "--", color=TRUTH, label="true function")
-        ax.scatter(x[:, 0].numpy(), y[:, 0].numpy(), s=10, color="k", label="training data")
+        ax.plot(grid, np.sin(grid), "--", color=TRUTH, label="true function")
+        ax.scatter(x, y, s=10, color="k", label="training data")
         ax.set_title(f"{title}")
         ax.set_xlabel("action x")
-    axes[0].plot(grid[:, 0].numpy(), s_mean.numpy(), color=ELITE, lw=2, label="model's prediction")
+    axes[0].plot(grid, fit.single, color=ELITE, lw=2, label="model's prediction")
     axes[0].axvline(pick_single, color=MEAN, lw=2, label=f"planner's best x = {pick_single:.2f}")
-    for m in range(ens.num_members):
-        axes[1].plot(grid[:, 0].numpy(), e_mean_all[m, :, 0].numpy(), color=FAINT, lw=0.8)
+    for member in fit.members:
+        axes[1].plot(grid, member, color=FAINT, lw=0.8)
     axes[1].plot([], [], color=FAINT, lw=0.8, label="members")
-    axes[1].fill_between(grid[:, 0].numpy(), (e_mean - 2 * e_std).numpy(), (e_mean + 2 * e_std).numpy(),
+    axes[1].fill_between(grid, e_mean - 2 * e_std, e_mean + 2 * e_std,
                          color=ELITE, alpha=0.25, label="mean +/- 2 std (epistemic)")  # fmt: skip
-    axes[1].plot(grid[:, 0].numpy(), e_mean.numpy(), color=ELITE, lw=2, label="ensemble mean")
+    axes[1].plot(grid, e_mean, color=ELITE, lw=2, label="ensemble mean")
     axes[1].axvline(pick_ens, color=MEAN, lw=2, label=f"best of mean - {beta:g} std: x = {pick_ens:.2f}")
     axes[0].set_ylabel("predicted outcome (higher is better)")
     for ax in axes:

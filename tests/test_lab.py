@@ -87,9 +87,9 @@ def test_the_pencil_lab_takes_other_samples_and_elites_and_a_shooting_decision_k
     draws = pencil_draws(6, seed=1)
     assert len(draws) == 6 and draws != PENCIL_SAMPLES and draws == pencil_draws(6, seed=1)
     t = shooting_trial(20, seed=3)
-    assert t["actions"].shape == (20,) and t["outcomes"].shape == (20,)
-    assert t["actions"][t["chosen"]] == pytest.approx(t["action"])  # the argmin is what is executed
-    assert np.argmin(np.abs(t["outcomes"] - 2.0)) == t["chosen"]
+    assert t.actions.shape == (20,) and t.outcomes.shape == (20,)
+    assert t.actions[t.chosen] == pytest.approx(t.action)  # the argmin is what is executed
+    assert np.argmin(np.abs(t.outcomes - 2.0)) == t.chosen
 
 
 def test_lab_command_errors_are_one_line(monkeypatch, capsys):
@@ -187,6 +187,10 @@ def test_buttons_step_the_planner_and_a_refused_setting_shows_the_library_error_
     lb.wait_for(lambda: lb.source_data(driver, "paths") != before, 5, "a refit changes the paths")
     assert time.perf_counter() - t0 < BUDGET_S
     assert lb.js_model(driver, "status", "m.text").startswith("round 2 of 6")
+    lb.click(driver, "Run to convergence")  # plays the remaining rounds, one every 0.6 s, and stops
+    lb.wait_for(lambda: lb.js_model(driver, "status", "m.text").startswith("round 6 of 6"), 10, "round 6")
+    lb.click(driver, "Back to the first round")
+    lb.wait_for(lambda: lb.js_model(driver, "status", "m.text").startswith("round 1 of 6"), 5, "round 1")
     # fewer samples than elites: CEM refuses, and the page shows its words
     lb.press(driver, 0, Keys.HOME)  # N = 50
     lb.wait_for(lambda: "N = 50," in lb.js_model(driver, "status", "m.text"), 5, "N = 50")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -98,14 +99,30 @@ def pencil_draws(count: int = 6, seed: int = 0) -> tuple[float, ...]:
     return tuple(round(float(v), 1) for v in 2.0 * torch.randn(count, generator=g, dtype=torch.float64))
 
 
-def shooting_trial(num_samples: int, seed: int = 0) -> dict[str, object]:
+@dataclass
+class ShootingTrial:
     """One decision of the random-shooting lab, every dart kept.
 
-    Returns:
-        ``actions (N,)`` the drawn actions, ``outcomes (N,)`` where each landed when rolled
-        once, ``chosen`` the index of the argmin, ``realised`` where the chosen action lands
-        when executed for real, and ``guess``/``guess_outcome``, one random action executed.
+    Attributes:
+        actions: ``(N,)`` the drawn actions.
+        outcomes: ``(N,)`` where each landed when rolled once through the noisy system.
+        chosen: the index of the argmin, the action random shooting executes.
+        action: that action.
+        realised: where it lands when executed for real.
+        guess, guess_outcome: one random action, and where it lands.
     """
+
+    actions: np.ndarray
+    outcomes: np.ndarray
+    chosen: int
+    action: float
+    realised: float
+    guess: float
+    guess_outcome: float
+
+
+def shooting_trial(num_samples: int, seed: int = 0) -> ShootingTrial:
+    """One decision of the random-shooting lab (N darts, the argmin, the real outcome)."""
     g = torch.Generator().manual_seed(seed)
     planner = RandomShooting([-SHOOTING_BOUND], [SHOOTING_BOUND], int(num_samples), generator=g)
     seen: dict[str, Tensor] = {}
@@ -116,15 +133,15 @@ def shooting_trial(num_samples: int, seed: int = 0) -> dict[str, object]:
 
     u = planner.plan(objective, horizon=1).actions[0, 0]
     guess = (torch.rand(1, generator=g) * 2 - 1) * SHOOTING_BOUND
-    return {
-        "actions": seen["u"].numpy(),
-        "outcomes": seen["x"].numpy(),
-        "chosen": int(torch.argmin((seen["x"] - SHOOTING_TARGET) ** 2)),
-        "action": float(u),
-        "realised": float(noisy_outcome(u.reshape(1), g)[0]),
-        "guess": float(guess[0]),
-        "guess_outcome": float(noisy_outcome(guess, g)[0]),
-    }
+    return ShootingTrial(
+        seen["u"].numpy(),
+        seen["x"].numpy(),
+        int(torch.argmin((seen["x"] - SHOOTING_TARGET) ** 2)),
+        float(u),
+        float(noisy_outcome(u.reshape(1), g)[0]),
+        float(guess[0]),
+        float(noisy_outcome(guess, g)[0]),
+    )
 
 
 def disagreement_ensemble(

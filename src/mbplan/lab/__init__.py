@@ -32,6 +32,14 @@ def page_names() -> list[str]:
     return list(PAGES)
 
 
+def _has_display() -> bool:
+    """Whether a graphical browser can open here (on a headless Linux, ``webbrowser`` would
+    start a text-mode browser in the terminal, or nothing)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def _free_port(host: str) -> int:
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
         s.bind((host, 0))
@@ -52,7 +60,8 @@ def serve(
     Args:
         host: the address to listen on; the loopback by default, so only this machine reaches it.
         port: the port; 0 picks a free one.
-        open_browser: open the index in the default browser once the server listens.
+        open_browser: open the index in the default browser once the server listens (where
+            there is a display).
         cache_dir: where trained models are kept between runs (``default_cache_dir()`` if None).
         seed: the seed of every page's planners and models.
         on_ready: called with the index URL once the server listens.
@@ -89,7 +98,7 @@ def serve(
     print(f"mbplan lab: serving {len(PAGES)} pages at {url} (Ctrl-C stops it)", flush=True)
     if on_ready is not None:
         on_ready(url)
-    if open_browser:
+    if open_browser and _has_display():
         import webbrowser
 
         server.io_loop.add_callback(lambda: webbrowser.open(url))

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from bokeh.document import Document
 from bokeh.layouts import column, row
 from bokeh.models import ColumnDataSource, Range1d
@@ -85,8 +86,6 @@ def _train_missing(cache_dir: str, seed: int) -> None:
     A process, not a thread, so that its Python does not hold the server's GIL while a
     learner drags a slider; it ends when the server does.
     """
-    import torch
-
     parent = os.getppid()
 
     def watch() -> None:
@@ -739,10 +738,9 @@ def shooting_lab_page(doc: Document, ctx: LabContext) -> None:
     def update() -> None:
         k = int(n.value)
         t = shooting_trial(k, seed=state["seed"])
-        darts.data = {"u": t["actions"], "x": t["outcomes"]}
-        c = int(t["chosen"])  # type: ignore[call-overload]
-        chosen.data = {"u": [t["action"]], "x": [t["outcomes"][c]], "real": [t["realised"]]}  # type: ignore[index]
-        guess.data = {"u": [t["guess"]], "x": [t["guess_outcome"]]}
+        darts.data = {"u": t.actions, "x": t.outcomes}
+        chosen.data = {"u": [t.action], "x": [t.outcomes[t.chosen]], "real": [t.realised]}
+        guess.data = {"u": [t.guess], "x": [t.guess_outcome]}
         full = _shooting_curve(ctx.seed)
         curve.data = {
             "n": list(full),
@@ -752,7 +750,7 @@ def shooting_lab_page(doc: Document, ctx: LabContext) -> None:
         mine = lab_random_shooting((k,), trials=400, seed=ctx.seed)[k]
         here.data = {"n": [k], "cost": [mine["shooting"]]}
         status.text = (
-            f"N = {k}: this decision lands at {t['realised']:.2f} (target 2); over 400 decisions best "
+            f"N = {k}: this decision lands at {t.realised:.2f} (target 2); over 400 decisions best "
             f"of N costs {mine['shooting']:.3f} against {mine['guess']:.2f} for guessing once "
             f"(noise floor {SHOOTING_NOISE**2:.2f})"
         )
@@ -899,8 +897,6 @@ def disagreement_lab_page(doc: Document, ctx: LabContext) -> None:
         h, m = float(high.value), int(members.value)
         x, y, ens = disagreement_ensemble(m, h, ctx.seed)
         grid = np.linspace(-1, h + 8.5, 60)
-        import torch
-
         mean, _ = ens.predict(torch.as_tensor(grid, dtype=torch.float64).unsqueeze(1))
         data.data = {"x": x[:, 0].numpy(), "y": y[:, 0].numpy()}
         lines.data = {"xs": [grid] * m, "ys": [mean[i, :, 0].numpy() for i in range(m)]}

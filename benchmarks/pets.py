@@ -133,6 +133,10 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="episode length (the env's limit)")
     parser.add_argument("--particles", type=int, default=None)
     parser.add_argument("--seed-episodes", type=int, default=None, help="random-action episodes first")
+    parser.add_argument("--hidden", type=int, default=None, help="units per hidden layer of each member")
+    parser.add_argument("--depth", type=int, default=None, help="hidden layers of each member")
+    parser.add_argument("--ensemble-size", type=int, default=None, help="members of the ensemble")
+    parser.add_argument("--propagation", default=None, help="tsinf, ts1, expectation, mean")
     parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate the final controller")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_pets"))
     args = parser.parse_args()
@@ -145,7 +149,9 @@ def main() -> None:
                                 bfloat16=args.bfloat16, planner=args.planner, population=args.population,
                                 iterations=args.iterations, horizon=args.horizon, patience=args.patience,
                                 epochs=args.epochs, max_steps=args.max_steps, stop_on=args.stop_on,
-                                particles=args.particles, seed_episodes=args.seed_episodes))  # fmt: skip
+                                particles=args.particles, seed_episodes=args.seed_episodes,
+                                hidden=args.hidden, depth=args.depth, ensemble_size=args.ensemble_size,
+                                propagation=args.propagation))  # fmt: skip
         print(json.dumps(results[-1]), flush=True)
     has_bar = args.env in SOLVE_BARS
     if has_bar:

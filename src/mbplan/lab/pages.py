@@ -221,6 +221,12 @@ def _slider(name: str, title: str, start: float, end: float, value: float, step:
     return Slider(start=start, end=end, value=value, step=step, title=title, name=name, width=260)
 
 
+def _square(lo: float, hi: float) -> Any:
+    """A square figure over ``[lo, hi]^2`` for a world seen from above."""
+    return figure(width=560, height=560, x_range=Range1d(start=lo, end=hi), y_range=Range1d(start=lo, end=hi),
+                  tools=TOOLS, match_aspect=True)  # fmt: skip
+
+
 def _paths(paths: np.ndarray, limit: int) -> dict[str, np.ndarray]:
     """``(N, T, 2)`` paths as one line broken by NaNs, at most ``limit`` of them (every k-th).
 
@@ -254,14 +260,7 @@ def obstacle_page(doc: Document, ctx: LabContext) -> None:
     faint = ColumnDataSource({"x": [], "y": []}, name="paths")
     elite = ColumnDataSource({"x": [], "y": []}, name="elites")
     mean = ColumnDataSource({"x": [], "y": []}, name="mean")
-    p = figure(
-        width=560,
-        height=560,
-        x_range=Range1d(start=-1.4, end=1.4),
-        y_range=Range1d(start=-1.4, end=1.4),
-        tools=TOOLS,
-        match_aspect=True,
-    )
+    p = _square(-1.4, 1.4)
     p.quad(
         left=-task.WALL_HALF_WIDTH,
         right=task.WALL_HALF_WIDTH,
@@ -413,14 +412,7 @@ def cem_page(doc: Document, ctx: LabContext) -> None:
     ell = ColumnDataSource({"x": [], "y": [], "w": [], "h": []}, name="ellipse")
     nxt = ColumnDataSource({"x": [], "y": [], "w": [], "h": []}, name="next")
     track = ColumnDataSource({"x": [], "y": []}, name="track")
-    p = figure(
-        width=560,
-        height=560,
-        x_range=Range1d(start=-3, end=4.5),
-        y_range=Range1d(start=-3, end=4.5),
-        tools=TOOLS,
-        match_aspect=True,
-    )
+    p = _square(-3, 4.5)
     p.scatter(
         [compute.CEM_GOAL[0]], [compute.CEM_GOAL[1]], marker="star", size=22, color=TRUTH, legend_label="goal"
     )

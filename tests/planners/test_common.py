@@ -158,3 +158,77 @@ def test_cem_smoothing_keeps_alpha_of_the_previous_mean():
     }
     assert float(plans[0.0].mean()) > 0.1  # the elites moved towards the target
     assert torch.allclose(plans[0.5], 0.5 * plans[0.0], atol=1e-6)
+
+
+def test_base_planner_edges_the_mutation_run_of_base_py_found_untested():
+    # horizon 0 is refused like a missing one
+    with pytest.raises(ValueError, match="horizon must be a positive int"):
+        CEM([-1.0], [1.0], num_samples=8, seed=0).plan(quadratic_objective(torch.zeros(1, 1)), horizon=0)
+    # a std of exactly zero, or below, is refused; one value for two dimensions is fine
+    for bad in (0.0, -0.5, [0.5, 0.0]):
+        with pytest.raises(ValueError, match="std must be positive and finite"):
+            MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=bad, seed=0).plan(
+                lambda a: a.sum(dim=(1, 2)), horizon=2
+            )
+    planner = MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=[0.5], seed=0)
+    assert torch.equal(planner.std_tensor([0.5], 0.25, 3), torch.full((3, 2), 0.5))
+    # bounds: shapes must agree whichever is longer; a discrete space may be one action
+    # wide (low == high) but not inverted; the centre is the midpoint
+    with pytest.raises(ValueError):
+        CEM([-1.0, -1.0, -1.0], [1.0, 1.0], 8)
+    RandomShooting([2], [2], 4, discrete=True)
+    with pytest.raises(ValueError):
+        RandomShooting([3], [2], 4, discrete=True)
+    assert torch.equal(CEM([0.0, -4.0], [2.0, 2.0], 8).center, torch.tensor([1.0, -1.0]))
+    # a Discrete space that starts elsewhere than 0 keeps its n values
+    shifted = RandomShooting.from_space(gym.spaces.Discrete(5, start=2), num_samples=4)
+    assert shifted.low.tolist() == [2.0] and shifted.high.tolist() == [6.0]
+
+    # shapes named: a 2-D std, a std of the wrong length, a 1-D warm start, a warm start
+    # of the wrong length, proposals without their batch axis, a 2-D Box, empty bounds,
+    # continuous bounds with no room between them
+    two = MPPI([-1.0, -1.0], [1.0, 1.0], 8, seed=0)
+    with pytest.raises(ValueError, match="std must be a scalar or have shape"):
+        two.std_tensor(torch.ones(2, 2), 0.25, 3)
+    with pytest.raises(ValueError, match="std must be a scalar or have shape"):
+        two.std_tensor(torch.ones(3), 0.25, 3)
+    flat = lambda a: a.sum(dim=(1, 2))  # noqa: E731
+    with pytest.raises(ValueError, match="warm_start"):
+        two.plan(flat, warm_start=torch.zeros(4))
+    with pytest.raises(ValueError, match="warm_start has 3 steps but horizon=5"):
+        two.plan(flat, warm_start=torch.zeros(3, 2), horizon=5)
+    with pytest.raises(ValueError, match="proposals"):
+        two.plan(flat, horizon=3, proposals=torch.zeros(3, 2))
+    with pytest.raises(ValueError):
+        CEM.from_space(gym.spaces.Box(-1.0, 1.0, shape=(2, 2)))
+    with pytest.raises(ValueError):
+        CEM([], [], 8)
+    with pytest.raises(ValueError):
+        CEM([1.0], [1.0], 8)
+    # per-dimension bounds are each dimension's own (the scalar fast path only where all agree)
+    lopsided = RandomShooting([0.0, -1.0], [1.0, 1.0], 512, seed=0)
+    seen = lopsided.plan(flat, horizon=2, return_samples=True).samples[0]
+    assert seen[..., 0].min() >= 0.0 and seen[..., 1].min() < -0.5
+
+    # the stats count the invalid candidates exactly
+    def three_nan(a):
+        c = a.sum(dim=(1, 2)).clone()
+        c[:3] = float("nan")
+        return c
+
+    res = RandomShooting([-1.0], [1.0], 8, seed=0).plan(three_nan, horizon=2)
+    assert res.iterations[0].num_invalid == 3
+
+
+def test_keep_nominal_keeps_a_warm_start_that_beats_the_new_plan():
+    target = torch.full((4, 1), 0.9)
+    objective = quadratic_objective(target)
+    # CEM's refit mean of a handful of samples cannot beat a warm start on the target
+    planner = CEM([-1.0], [1.0], 4, iterations=1, seed=0, keep_nominal=True)
+    res = planner.plan(objective, warm_start=target.clone())
+    assert res.kept_nominal and torch.equal(res.actions, target)
+    assert res.nominal_cost == pytest.approx(0.0, abs=1e-9)
+    # a warm start worse than the plan is not kept
+    bad = torch.full((4, 1), -1.0)
+    res = CEM([-1.0], [1.0], 256, iterations=3, seed=0, keep_nominal=True).plan(objective, warm_start=bad)
+    assert not res.kept_nominal and not torch.equal(res.actions, bad)

@@ -232,3 +232,15 @@ def test_keep_nominal_keeps_a_warm_start_that_beats_the_new_plan():
     bad = torch.full((4, 1), -1.0)
     res = CEM([-1.0], [1.0], 256, iterations=3, seed=0, keep_nominal=True).plan(objective, warm_start=bad)
     assert not res.kept_nominal and not torch.equal(res.actions, bad)
+
+
+def test_from_settings_defaults_and_the_abstract_base():
+    from mbplan.planners import Planner
+
+    space = gym.spaces.Box(-1.0, 1.0, shape=(1,))
+    cem = CEM.from_settings(space, samples=100, seed=0)
+    assert cem.num_elites == 10  # the shared default elite fraction, 0.1
+    mppi = MPPI.from_settings(space, samples=16, temperature=0.5, seed=0)
+    assert mppi.temperature == 0.5
+    with pytest.raises(TypeError):
+        Planner([-1.0], [1.0], 8)  # a planner must say how it plans

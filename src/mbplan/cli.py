@@ -451,10 +451,7 @@ def run_lab_command(args: argparse.Namespace) -> None:
 
 
 def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a port is a whole number, got {text!r}") from None
+    value = _number(int)(text)
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"a port is in [0, 65535], got {value}")
     return value

@@ -110,9 +110,6 @@ class LabContext:
     only reads them; a setting asked for before its turn is trained on the spot, once.
     """
 
-    DATA_HIGHS = DATA_HIGHS
-    MEMBERS = ENSEMBLE_MEMBERS
-
     def __init__(self, cache_dir: Path, seed: int = 0) -> None:
         self.cache_dir = Path(cache_dir)
         self.seed = seed
@@ -567,7 +564,7 @@ def mppi_samples_cached(count: int, seed: int) -> tuple[Any, Any]:
 def ensemble_page(doc: Document, ctx: LabContext) -> None:
     training = Div(text="", name="training", width=1000)
     high = _slider("data_high", "the data cover x from -3 to", -2.0, 3.0, 0.0, 0.5)
-    members = _slider("members", "ensemble size", 2, ctx.MEMBERS, 5, 1)
+    members = _slider("members", "ensemble size", 2, ENSEMBLE_MEMBERS, 5, 1)
     beta = _slider("beta", "uncertainty penalty β", 0.0, 10.0, 6.0, 0.5)
     data = ColumnDataSource({"x": [], "y": []}, name="data")
     curves = ColumnDataSource(
@@ -642,7 +639,7 @@ def ensemble_page(doc: Document, ctx: LabContext) -> None:
         )
 
     def progress() -> None:
-        n, total = ctx.fits_ready, len(ctx.DATA_HIGHS)
+        n, total = ctx.fits_ready, len(DATA_HIGHS)
         training.text = f"models trained for {n} of {total} data ranges" + (
             "; the rest train in the background (a range asked for first is trained on the spot, ~2 s)"
             if n < total

@@ -1,5 +1,83 @@
+"""Shared fixtures, and how the suite shares the CPU when pytest-xdist runs it.
+
+``pyproject.toml`` runs the suite on one pytest-xdist worker per CPU. Each worker (and
+every process it starts) then computes on one thread: two torch processes that each
+use every core slow each other tenfold and more (OpenMP's spinning threads). A test
+that times something against a budget takes the ``alone`` fixture and times inside
+``with alone():``, which waits for the other workers' running tests to end and keeps
+them from starting new ones until it leaves.
+"""
+
+import contextlib
+import fcntl
+import os
+import tempfile
+from pathlib import Path
+
 import pytest
 import torch
+
+WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+if WORKER:
+    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[_name] = "1"  # the processes a test starts inherit it
+    torch.set_num_threads(1)
+
+
+class _Room:
+    """A fair readers-writer lock across the run's workers, from two ``flock`` files.
+
+    Every test holds the room shared from its setup to its teardown (module fixtures
+    included); a timed test gives its share up, takes the turnstile (so no new test
+    slips in), waits for the room to empty and holds it alone.
+    """
+
+    def __init__(self) -> None:
+        run = os.environ.get("PYTEST_XDIST_TESTRUNUID", "solo")
+        base = Path(tempfile.gettempdir()) / f"mbplan-tests-{run}"
+        self.turnstile = open(base.with_suffix(".turnstile"), "a")  # noqa: SIM115 (held for the session)
+        self.room = open(base.with_suffix(".room"), "a")  # noqa: SIM115
+
+    def enter(self) -> None:
+        fcntl.flock(self.turnstile, fcntl.LOCK_EX)
+        fcntl.flock(self.room, fcntl.LOCK_SH)
+        fcntl.flock(self.turnstile, fcntl.LOCK_UN)
+
+    def leave(self) -> None:
+        fcntl.flock(self.room, fcntl.LOCK_UN)
+
+    @contextlib.contextmanager
+    def alone(self):
+        self.leave()  # first, so that two timed tests on two workers cannot wait on each other
+        fcntl.flock(self.turnstile, fcntl.LOCK_EX)
+        fcntl.flock(self.room, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(self.room, fcntl.LOCK_UN)
+            fcntl.flock(self.turnstile, fcntl.LOCK_UN)
+            self.enter()
+
+
+_ROOM = _Room() if WORKER else None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if _ROOM is None:
+        yield
+        return
+    _ROOM.enter()
+    try:
+        yield
+    finally:
+        _ROOM.leave()
+
+
+@pytest.fixture
+def alone():
+    """A context manager: inside it no other test of this run computes (with pytest-xdist)."""
+    return _ROOM.alone if _ROOM is not None else contextlib.nullcontext
 
 
 def quadratic_objective(target: torch.Tensor):

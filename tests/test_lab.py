@@ -136,7 +136,7 @@ def lab(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_every_page_loads_without_console_errors_and_moving_its_slider_redraws_within_budget(lab):
+def test_every_page_loads_without_console_errors_and_moving_its_slider_redraws_within_budget(lab, alone):
     from selenium.webdriver.common.keys import Keys
 
     from mbplan.lab import page_names
@@ -153,19 +153,22 @@ def test_every_page_loads_without_console_errors_and_moving_its_slider_redraws_w
     lb.wait_for(lambda: "trained for 11 of 11" in (lb.js_model(driver, "training", "m.text") or ""),
                 240, "the ensemble fits")  # fmt: skip
     timings = {}
-    for name, (slider, source) in MOVES.items():
-        lb.open_page(driver, url + name)
-        before = lb.source_data(driver, source)
-        assert before not in ("None", "{}")
-        handle = lb.slider_handles(driver)[slider]
-        pressed = lb.arm_change_clock(driver, source)  # the page's clock, ms
-        handle.send_keys(Keys.ARROW_RIGHT)
-        # timed on the page's clock, so a slow poll loses no precision and leaves the CPU to the server
-        changed = lb.wait_for(lambda: lb.changed_at(driver), 5, f"{name}: {source} unchanged", interval=0.1)
-        timings[name] = (changed - pressed) / 1000.0
-        assert lb.source_data(driver, source) != before, f"{name}: {source} changed to the same data"
-        assert lb.severe_logs(driver) == [], name
-        assert lb.js_model(driver, "error", "m.text") == "", name
+    with alone():  # no other test computes while the pages are timed
+        for name, (slider, source) in MOVES.items():
+            lb.open_page(driver, url + name)
+            before = lb.source_data(driver, source)
+            assert before not in ("None", "{}")
+            handle = lb.slider_handles(driver)[slider]
+            pressed = lb.arm_change_clock(driver, source)  # the page's clock, ms
+            handle.send_keys(Keys.ARROW_RIGHT)
+            # timed on the page's clock, so a slow poll loses no precision and leaves the CPU to the server
+            changed = lb.wait_for(
+                lambda: lb.changed_at(driver), 5, f"{name}: {source} unchanged", interval=0.1
+            )
+            timings[name] = (changed - pressed) / 1000.0
+            assert lb.source_data(driver, source) != before, f"{name}: {source} changed to the same data"
+            assert lb.severe_logs(driver) == [], name
+            assert lb.js_model(driver, "error", "m.text") == "", name
     rounded = {k: round(v, 3) for k, v in timings.items()}
     print("seconds from the key press to the changed data (the page's clock):", rounded)
     slow = {k: round(v, 3) for k, v in timings.items() if v > BUDGET_S}

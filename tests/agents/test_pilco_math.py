@@ -152,15 +152,18 @@ def test_ten_step_cascade_agrees_with_monte_carlo(agent):
     with torch.no_grad():
         means, covs, costs, _ = predict_trajectory(agent.policy, agent.gp, spec, horizon=10)
     torch.manual_seed(1)
-    x = sample(torch.tensor(spec.init_mean, dtype=F64), spec.init_std**2 * torch.eye(4, dtype=F64), 1)
+    # 20 000 particles put the Monte Carlo mean within ~0.007 std and the std within ~0.5%
+    # (one standard error); the approximation's own error measured 0.2% and 1.7% at 200 000
+    m0, s0 = torch.tensor(spec.init_mean, dtype=F64), spec.init_std**2 * torch.eye(4, dtype=F64)
+    x = sample(m0, s0, 1, n=20_000)
     mc_costs = []
     for _ in range(10):
         x = mc_step(x, agent)
         mc_costs.append(float(spec.cost(x).mean()))
     sd = torch.sqrt(torch.diagonal(torch.cov(x.T)))
-    # ten Gaussian approximations compound: means within 10% of a std, stds within 15%
-    assert torch.all((means[-1] - x.mean(0)).abs() < 0.1 * sd + 1e-3), (means[-1], x.mean(0))
-    assert torch.allclose(torch.sqrt(torch.diagonal(covs[-1])), sd, rtol=0.15)
+    # ten Gaussian approximations compound: means within 5% of a std, stds within 5%
+    assert torch.all((means[-1] - x.mean(0)).abs() < 0.05 * sd + 1e-3), (means[-1], x.mean(0))
+    assert torch.allclose(torch.sqrt(torch.diagonal(covs[-1])), sd, rtol=0.05)
     assert np.allclose(costs.numpy(), mc_costs, atol=0.01)
 
 

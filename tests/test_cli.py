@@ -81,11 +81,35 @@ def test_open_loop_and_terminal_cost_flags(tmp_path):
         (["plan", "--env", "Nope-v0"], "unknown env id 'Nope-v0'"),
         (["plan", "--env", "Pendulum-v1", "--terminal-cost"], "no cost-to-go"),
         (["plan", "--env", "Pendulum-v1", "--device", "tpu"], "device must be cpu, cuda or cuda:N"),
+        # an env setting is named with what the env wants, before any env is built
+        (
+            ["plan", "--env", "Pendulum-v1", "--env-arg", "g=abc"],
+            r"g='abc': Pendulum-v1's g is a number \(default 10.0\)",
+        ),
+        (
+            ["plan", "--env", "Pendulum-v1", "--env-arg", "gravity=9"],
+            r"has no setting 'gravity' \(it has: .*\bg\b",
+        ),
+        (["plan", "--env", "mbplan/Cart1D-v0", "--env-arg", "push=true"], "Cart1D-v0's push is a number"),
+        (
+            ["plan", "--env", "Hopper-v5", "--model", "simulator", "--env-arg", "terminate_when_unhealthy=1"],
+            "terminate_when_unhealthy is true or false",
+        ),
     ],
 )
 def test_bad_input_gets_a_clear_error(argv, message, tmp_path):
     with pytest.raises(SystemExit, match=message):
         main([*argv, "--out", str(tmp_path / "x"), "--quiet"])
+    assert not (tmp_path / "x").exists()  # refused before the run folder is made
+
+
+def test_env_settings_the_env_takes_pass_the_check():
+    from mbplan.tasks import check_env_kwargs
+
+    check_env_kwargs("Pendulum-v1", {"g": 9})  # an int where the default is a float
+    check_env_kwargs("mbplan/Cart1D-v0", {"push": 0.0, "target": 2})
+    check_env_kwargs("Hopper-v5", {"terminate_when_unhealthy": False, "healthy_z_range": [0.5, 2.0]})
+    check_env_kwargs("NotRegistered-v0", {"anything": "goes"})  # left to its own constructor
 
 
 def test_console_script_help():

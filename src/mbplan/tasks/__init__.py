@@ -12,6 +12,8 @@ its id once it is registered (:func:`register`, or an entry point in the
 
 from __future__ import annotations
 
+import inspect
+import numbers
 import os
 import sys
 from typing import Any
@@ -177,6 +179,55 @@ def agent_settings(env: str | Task, profile: str, overrides: dict[str, Any]) -> 
     return env_id, {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
 
 
+def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
+    """Refuse env settings the env's constructor cannot take, naming the setting.
+
+    Read from the constructor Gymnasium registered for ``env_id``: a setting it has no
+    parameter for (where it takes no ``**kwargs``), and a value whose kind differs from
+    the parameter's default (a number, a flag, a text) are refused before any env or
+    task is built. Ids Gymnasium does not know, and settings without a default, are
+    left to the constructor.
+
+    Raises:
+        ValueError: naming the setting, the value and what the env wants.
+    """
+    if not env_kwargs or env_id not in gym.registry:
+        return
+    spec = gym.spec(env_id)
+    try:
+        creator = (
+            spec.entry_point
+            if callable(spec.entry_point)
+            else gym.envs.registration.load_env_creator(str(spec.entry_point))
+        )
+        params = inspect.signature(creator).parameters
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return  # an env whose constructor cannot be read: its own errors stand
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        named = {k: p for k, p in params.items() if p.kind is not inspect.Parameter.VAR_KEYWORD}
+        open_ended = True
+    else:
+        named, open_ended = dict(params), False
+    takes = ", ".join(k for k, p in named.items() if p.default is not inspect.Parameter.empty)
+    for key, value in env_kwargs.items():
+        what = f"env setting {key}={value!r}: {env_id}"
+        if key not in named:
+            if open_ended:
+                continue
+            raise ValueError(f"{what} has no setting {key!r} (it has: {takes or 'none'})")
+        default = named[key].default
+        if default is inspect.Parameter.empty or default is None:
+            continue
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"{what}'s {key} is true or false (default {default})")
+        elif isinstance(default, numbers.Real):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"{what}'s {key} is a number (default {default})")
+        elif isinstance(default, str) and not isinstance(value, str):
+            raise ValueError(f"{what}'s {key} is a text (default {default!r})")
+
+
 def make_task(env: str | Task, **env_kwargs: Any) -> Task:
     """The task for a Gymnasium id (or a ``module:attr`` reference, or a task itself),
     with env settings shared by env and cost.
@@ -199,6 +250,7 @@ def make_task(env: str | Task, **env_kwargs: Any) -> Task:
             f"unknown env id {env!r}; mbplan knows: {known} (a task of your own: register it, "
             f"or pass module:attr)"
         ) from None
+    check_env_kwargs(env, env_kwargs)
     if isinstance(held, Task):
         return held.with_env_kwargs(**env_kwargs) if env_kwargs else held
     return held(**env_kwargs)
@@ -223,6 +275,7 @@ __all__ = [
     "TorchTaskEnv",
     "ENTRY_POINT_GROUP",
     "agent_settings",
+    "check_env_kwargs",
     "resolve_reward",
     "find_task",
     "FunctionTask",

@@ -11,6 +11,8 @@ them from starting new ones until it leaves.
 import contextlib
 import fcntl
 import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -78,6 +80,27 @@ def pytest_runtest_protocol(item, nextitem):
 def alone():
     """A context manager: inside it no other test of this run computes (with pytest-xdist)."""
     return _ROOM.alone if _ROOM is not None else contextlib.nullcontext
+
+
+@pytest.fixture(autouse=True)
+def _no_python_left_running(monkeypatch):
+    """Kill the Python processes a test started and left running (a reference run
+    beside a killed one, when an assertion stops the test before it waits for it), so
+    that a failure does not slow the rest of the suite or outlive it."""
+    started: list[subprocess.Popen] = []
+    init = subprocess.Popen.__init__
+
+    def tracked(self, args, *rest, **kwargs):
+        init(self, args, *rest, **kwargs)
+        if isinstance(args, (list, tuple)) and args and str(args[0]) == sys.executable:
+            started.append(self)
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", tracked)
+    yield
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def quadratic_objective(target: torch.Tensor):

@@ -209,3 +209,25 @@ def test_mpc_edges_the_mutation_run_of_mpc_py_found_untested():
     seen = []
     MPC(Float64(), CEM([-1.0], [1.0], num_samples=10, iterations=1), horizon=2).act(np.array([1.0]))
     assert seen and all(d == torch.float64 for d in seen)  # measured in the rollout's dtype
+
+
+def test_a_state_or_cost_of_the_wrong_shape_is_named_not_planned_on():
+    task = mbplan.make_task("Pendulum-v1")
+    planner = CEM([-2.0], [2.0], num_samples=20, iterations=1)
+    mpc = MPC.for_model(task.dynamics, task.cost, planner, 5)
+    # a measured state of 5 numbers for a 3-number model: Pendulum's equations would
+    # read its first three columns and plan on, silently
+    with pytest.raises(ValueError, match=r"took states \(2, 5\) .* returned \(2, 3\)"):
+        mpc.act(np.zeros(5))
+    assert np.isfinite(mpc.act(np.array([1.0, 0.0, 0.0]))).all()  # the right size still plans
+    # a cost of shape (B, 1) would broadcast the total into (N, N)
+    column = MPC.for_model(task.dynamics, lambda x, u, nxt: (x**2).sum(1, keepdim=True), planner, 5)
+    with pytest.raises(ValueError, match=r"step cost returned \(2, 1\)"):
+        column.act(np.array([1.0, 0.0, 0.0]))
+    for kw, name in (
+        (dict(terminal_cost=lambda x: x), "terminal cost returned \\(2, 3\\)"),
+        (dict(terminated=lambda x: x[:, :1] > 0), "termination returned \\(2, 1\\)"),
+    ):
+        rollout = RolloutCost(task.dynamics, task.cost, **kw)
+        with pytest.raises(ValueError, match=name):
+            rollout(torch.tensor([1.0, 0.0, 0.0]), torch.zeros(4, 3, 1))

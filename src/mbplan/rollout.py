@@ -84,6 +84,40 @@ class RolloutCost(Rollout):
         self.terminated = terminated
         self.discount = check_discount(discount)
         self._fn = Compiled(self._total, "the rollout") if compile else self._total
+        self._checked: set[tuple[int, int, torch.dtype]] = set()
+
+    def _check_shapes(self, state: Tensor, actions: Tensor) -> None:
+        """One step of two candidates through the functions, their shapes checked, once
+        per state size, action size and dtype: a measured state of the wrong size (or a
+        cost of the wrong shape) is named here, not planned on, nor broadcast into an
+        ``(N, N)`` total.
+
+        Raises:
+            ValueError: naming the function and the shapes it took and gave.
+        """
+        nx, nu = state.shape[-1], actions.shape[-1]
+        key = (nx, nu, actions.dtype)
+        if key in self._checked:
+            return
+        x, u = state.expand(2, nx), actions[:1, 0].expand(2, nu)
+        nxt = self.dynamics(x, u)
+        if not isinstance(nxt, Tensor) or nxt.shape != x.shape:
+            got = tuple(nxt.shape) if isinstance(nxt, Tensor) else type(nxt).__name__
+            raise ValueError(
+                f"the dynamics took states (2, {nx}) and actions (2, {nu}) and returned {got}: "
+                f"a state must come out as it went in (is the measured state of size {nx} the model's?)"
+            )
+        c = self.cost(x, u, nxt)
+        if not isinstance(c, Tensor) or c.shape != (2,):
+            got = tuple(c.shape) if isinstance(c, Tensor) else type(c).__name__
+            raise ValueError(f"the step cost returned {got} for a batch of 2 steps, expected (2,)")
+        for name, fn in (("terminal cost", self.terminal_cost), ("termination", self.terminated)):
+            if fn is not None:
+                out = fn(nxt)
+                if not isinstance(out, Tensor) or out.shape != (2,):
+                    got = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
+                    raise ValueError(f"the {name} returned {got} for a batch of 2 states, expected (2,)")
+        self._checked.add(key)
 
     def _total(self, state: Tensor, actions: Tensor) -> Tensor:
         n, h, _ = actions.shape
@@ -114,7 +148,9 @@ class RolloutCost(Rollout):
         """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``."""
         if actions.ndim != 3:
             raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
-        return self._fn(state.reshape(1, -1).to(actions.dtype), actions)
+        x0 = state.reshape(1, -1).to(actions.dtype)
+        self._check_shapes(x0, actions)
+        return self._fn(x0, actions)
 
 
 class SequenceRolloutCost(Rollout):

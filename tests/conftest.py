@@ -64,6 +64,24 @@ class _Room:
 _ROOM = _Room() if WORKER else None
 
 
+#: The files that take longest (seconds at one thread, measured 2026-12-17), run first.
+LONGEST = {
+    "tests/test_faults.py": 270,
+    "tests/test_sweep.py": 140,
+    "tests/test_lab.py": 105,
+    "tests/test_examples.py": 100,
+    "tests/test_quality.py": 95,
+    "tests/agents/test_pets.py": 70,
+    "tests/demos/test_demos.py": 60,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """The longest files first, each file's tests in their order: the workers take whole
+    files, so a long file started last would run on alone at the end."""
+    items.sort(key=lambda item: -LONGEST.get(item.nodeid.split("::")[0], 0))  # stable
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     if _ROOM is None:

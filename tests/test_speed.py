@@ -20,10 +20,18 @@ from .agents.test_pets import TINY
 
 
 def test_a_given_value_is_kept_whatever_the_machine(monkeypatch):
+    import mbplan.speed as speed
+
     monkeypatch.setenv("PATH", "/nonexistent")
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": "AMX")
     for value in (True, False):
         assert choose_compile(value, saving_s=0.0, kind="rollout", work="1 plan") == Choice(value, "as given")
         assert choose_bfloat16(value) == Choice(value, "as given")
+    # bfloat16 forced where it is emulated stays on, and says what that costs
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
+    forced = choose_bfloat16(True)
+    assert forced.value and forced.given and "emulated, expect them slower than float32" in forced.why
+    assert choose_bfloat16(False) == Choice(False, "as given")
 
 
 def test_auto_compiles_only_a_run_long_enough_to_repay_it():

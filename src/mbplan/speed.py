@@ -69,6 +69,11 @@ class Choice:
     value: bool
     why: str
 
+    @property
+    def given(self) -> bool:
+        """Whether the value was the user's (not left to auto)."""
+        return self.why.startswith("as given")
+
     def line(self, name: str) -> str:
         """``"compile: on (why)"``."""
         return f"{name}: {'on' if self.value else 'off'} ({self.why})"
@@ -102,10 +107,18 @@ def bfloat16_hardware(device: str | torch.device = "cpu") -> str | None:
 
 
 def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> Choice:
-    """bfloat16 as given, or (None) on where the hardware runs it natively."""
-    if value is not None:
-        return Choice(bool(value), "as given")
+    """bfloat16 as given, or (None) on where the hardware runs it natively.
+
+    Forced on where the hardware has no native bfloat16, the choice says so (and so is
+    announced): the products are then emulated, 12x slower than float32 in SAC's update
+    on a 2-core AMD EPYC (232 against 18.6 ms at one thread, 2026-12-17).
+    """
     hw = bfloat16_hardware(device)
+    if value is not None:
+        if value and hw is None:
+            why = "as given, but this device has no native bfloat16 (AMX, AVX-512 BF16 or CUDA)"
+            return Choice(True, f"{why}: its products are emulated, expect them slower than float32")
+        return Choice(bool(value), "as given")
     if hw is None:
         return Choice(False, "auto: this device has no native bfloat16 (AMX, AVX-512 BF16 or CUDA)")
     return Choice(True, f"auto: {hw} runs bfloat16 products natively")
@@ -169,7 +182,7 @@ def lines(choices: dict[str, Choice]) -> dict[str, str]:
 
 
 def announce(choices: dict[str, Choice], quiet: bool = False) -> None:
-    """One line (:func:`say`) for each setting left to auto, unless ``quiet``."""
+    """One line (:func:`say`) for each setting left to auto or given with a warning, unless ``quiet``."""
     for name, choice in choices.items():
         if choice.why != "as given" and not quiet:
             say(choice.line(name))

@@ -264,7 +264,7 @@ class PETS:
         check_command(state, self.command, path)
         free = ("episodes", "device", "tensorboard", "video", "video_every")  # may change on resume
         mine = dataclasses.asdict(self.config)
-        if self.speed["bfloat16"].why != "as given":  # left to auto, a resumed run keeps what it chose
+        if not self.speed["bfloat16"].given:  # left to auto, a resumed run keeps what it chose
             mine["bfloat16"] = bool(state["config"].get("bfloat16", False))
         diff = changed_settings(state["config"], mine, free=free, legacy=self.LEGACY_SETTINGS)
         if diff:

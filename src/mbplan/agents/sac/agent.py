@@ -163,7 +163,7 @@ class SAC:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
         mine = dataclasses.asdict(self.config)
-        if self.speed["bfloat16"].why != "as given":  # left to auto, a resumed run keeps what it chose
+        if not self.speed["bfloat16"].given:  # left to auto, a resumed run keeps what it chose
             mine["bfloat16"] = bool(state["config"].get("bfloat16", self.LEGACY_SETTINGS["bfloat16"]))
         diff = changed_settings(
             state["config"],

@@ -4,6 +4,8 @@ Times, on the same fixed random batches (11-D observations, 3-D actions, SB3's 2
 networks), interleaved round by round so drift on a shared machine hits all alike:
 
 - ``mbplan``: :class:`mbplan.agents.SACLearner`, the hand-written gradients;
+- ``mbplan-bf16``: the same, eager, with ``bfloat16=True`` (hidden-to-hidden products in
+  bfloat16: fast with AMX, emulated and slow on a CPU without native bfloat16);
 - ``mbplan-compiled``: the same with ``compile=True`` (the update as one
   ``torch.compile`` graph; compiled before timing starts);
 - ``mbplan-compiled-bf16``: compiled, with ``bfloat16=True`` (hidden-to-hidden
@@ -105,6 +107,9 @@ def main() -> None:
     data = batches(50, args.seed)
     variants: dict[str, Any] = {
         "mbplan": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=False), args.seed), data),
+        "mbplan-bf16": Learner(
+            SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=False, bfloat16=True), args.seed), data
+        ),
         "mbplan-compiled": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=True), args.seed), data),
         "mbplan-compiled-bf16": Learner(
             SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=True, bfloat16=True), args.seed), data

@@ -110,8 +110,8 @@ def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> C
     """bfloat16 as given, or (None) on where the hardware runs it natively.
 
     Forced on where the hardware has no native bfloat16, the choice says so (and so is
-    announced): the products are then emulated, 12x slower than float32 in SAC's update
-    on a 2-core AMD EPYC (232 against 18.6 ms at one thread, 2026-12-17).
+    announced): the products are then emulated, 14x slower than float32 in SAC's update
+    on a 2-core AMD EPYC (239 against 17.4 ms at one thread, BENCHMARKS.md).
     """
     hw = bfloat16_hardware(device)
     if value is not None:

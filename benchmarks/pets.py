@@ -166,7 +166,12 @@ def main() -> None:
               + " ".join(f"{m:.1f}" for m in means_of_five(r["returns"]))
               + f", {r['plan_ms_median']:.0f} ms/step, {r['wall_s']:.0f} s")  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"results_{args.env.replace('/', '_')}.json").write_text(json.dumps(results, indent=2))
+    # merged by seed with what another process (other seeds, same --out) wrote there
+    path = args.out / f"results_{args.env.replace('/', '_')}.json"
+    kept = json.loads(path.read_text()) if path.exists() else []
+    mine = {r["seed"] for r in results}
+    merged = sorted([r for r in kept if r["seed"] not in mine] + results, key=lambda r: r["seed"])
+    path.write_text(json.dumps(merged, indent=2))
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ cat > "$work/cosmic-ray.toml" <<TOML
 module-path = "$module"
 timeout = $timeout
 excluded-modules = []
-test-command = "env PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 -m pytest -x -q -p no:cacheprovider $tests"
+test-command = "env PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 -m pytest -x -q -n 0 -p no:cacheprovider $tests"
 
 [cosmic-ray.distributor]
 name = "local"

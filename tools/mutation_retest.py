@@ -66,7 +66,19 @@ def main() -> int:
         original = path.read_text()
         subprocess.run(["cosmic-ray", "apply", mutation["module_path"], mutation["operator_name"],
                         str(mutation["occurrence"])], cwd=work, check=True, capture_output=True)  # fmt: skip
-        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests.split()]
+        # -n 0: one process, no xdist workers to start for each mutant
+        cmd = [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-x",
+            "-q",
+            "-n",
+            "0",
+            "-p",
+            "no:cacheprovider",
+            *tests.split(),
+        ]
         result = subprocess.run(cmd, cwd=work, env=env, capture_output=True, timeout=300)
         path.write_text(original)
         killed = result.returncode != 0

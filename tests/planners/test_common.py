@@ -180,6 +180,7 @@ def test_base_planner_edges_the_mutation_run_of_base_py_found_untested():
     with pytest.raises(ValueError):
         RandomShooting([3], [2], 4, discrete=True)
     assert torch.equal(CEM([0.0, -4.0], [2.0, 2.0], 8).center, torch.tensor([1.0, -1.0]))
+    assert torch.equal(CEM([-1.0], [2.0], 8).center, torch.tensor([0.5]))  # not floored: (-1 + 2) // 2 is 0
     # a Discrete space that starts elsewhere than 0 keeps its n values
     shifted = RandomShooting.from_space(gym.spaces.Discrete(5, start=2), num_samples=4)
     assert shifted.low.tolist() == [2.0] and shifted.high.tolist() == [6.0]

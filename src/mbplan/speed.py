@@ -113,12 +113,12 @@ def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> C
     announced): the products are then emulated, 14x slower than float32 in SAC's update
     on a 2-core AMD EPYC (239 against 17.4 ms at one thread, BENCHMARKS.md).
     """
-    hw = bfloat16_hardware(device)
     if value is not None:
-        if value and hw is None:
+        if value and bfloat16_hardware(device) is None:
             why = "as given, but this device has no native bfloat16 (AMX, AVX-512 BF16 or CUDA)"
             return Choice(True, f"{why}: its products are emulated, expect them slower than float32")
         return Choice(bool(value), "as given")
+    hw = bfloat16_hardware(device)
     if hw is None:
         return Choice(False, "auto: this device has no native bfloat16 (AMX, AVX-512 BF16 or CUDA)")
     return Choice(True, f"auto: {hw} runs bfloat16 products natively")

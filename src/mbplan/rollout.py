@@ -49,6 +49,11 @@ def check_discount(discount: float) -> float:
     return g
 
 
+def _shape_of(value: Any) -> Any:
+    """A returned tensor's shape, or the type of what came back instead, for an error."""
+    return tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+
+
 class RolloutCost(Rollout):
     """Total cost of action sequences under a deterministic batched model.
 
@@ -102,20 +107,18 @@ class RolloutCost(Rollout):
         x, u = state.expand(2, nx), actions[:1, 0].expand(2, nu)
         nxt = self.dynamics(x, u)
         if not isinstance(nxt, Tensor) or nxt.shape != x.shape:
-            got = tuple(nxt.shape) if isinstance(nxt, Tensor) else type(nxt).__name__
             raise ValueError(
-                f"the dynamics took states (2, {nx}) and actions (2, {nu}) and returned {got}: "
+                f"the dynamics took states (2, {nx}) and actions (2, {nu}) and returned {_shape_of(nxt)}: "
                 f"a state must come out as it went in (is the measured state of size {nx} the model's?)"
             )
         c = self.cost(x, u, nxt)
         if not isinstance(c, Tensor) or c.shape != (2,):
-            got = tuple(c.shape) if isinstance(c, Tensor) else type(c).__name__
-            raise ValueError(f"the step cost returned {got} for a batch of 2 steps, expected (2,)")
+            raise ValueError(f"the step cost returned {_shape_of(c)} for a batch of 2 steps, expected (2,)")
         for name, fn in (("terminal cost", self.terminal_cost), ("termination", self.terminated)):
             if fn is not None:
                 out = fn(nxt)
                 if not isinstance(out, Tensor) or out.shape != (2,):
-                    got = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
+                    got = _shape_of(out)
                     raise ValueError(f"the {name} returned {got} for a batch of 2 states, expected (2,)")
         self._checked.add(key)
 

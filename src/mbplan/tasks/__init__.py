@@ -203,11 +203,8 @@ def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
         params = inspect.signature(creator).parameters
     except (ImportError, AttributeError, TypeError, ValueError):
         return  # an env whose constructor cannot be read: its own errors stand
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        named = {k: p for k, p in params.items() if p.kind is not inspect.Parameter.VAR_KEYWORD}
-        open_ended = True
-    else:
-        named, open_ended = dict(params), False
+    open_ended = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    named = {k: p for k, p in params.items() if p.kind is not inspect.Parameter.VAR_KEYWORD}
     takes = ", ".join(k for k, p in named.items() if p.default is not inspect.Parameter.empty)
     for key, value in env_kwargs.items():
         what = f"env setting {key}={value!r}: {env_id}"

@@ -5,8 +5,8 @@ what is left is the planner. A planner setting that does not swing the cart-pole
 hold it with a perfect model cannot do so through a learned one. Each setting plays
 ``--episodes`` MPC episodes (``MPC.for_model(task.dynamics, task.cost, planner, H)``,
 the env reset with seeds ``seed, seed + 1, ...``, the planner seeded once); an episode is
-solved as ``benchmarks/pets.py`` judges PETS's: mean step cost over the last second (10
-steps) below 0.1.
+solved as ``benchmarks/pets.py`` judges PETS's (``swing_up_held``: mean step cost over
+the last second, 10 steps, below 0.1).
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/cartpole_planner.py [--only NAME ...]
 [--episodes 5] [--seed 0] [--json out.json]``.
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pets import swing_up_held
 
 from mbplan import MPC
 from mbplan.planners import CEM, ICEM
@@ -61,7 +62,7 @@ def play(name: str, episodes: int, seed: int) -> dict[str, Any]:
             costs.append(-float(reward))
             done = term or trunc
         returns.append(-float(np.sum(costs)))
-        solved.append(bool(np.mean(costs[-10:]) < 0.1))
+        solved.append(swing_up_held(costs))
     return dict(returns=returns, solved=solved, plan_ms=1e3 * float(np.median(plan_s)))
 
 

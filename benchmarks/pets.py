@@ -34,12 +34,15 @@ from mbplan.training import STOP_ON
 SOLVE_BARS = ("mbplan/CartPoleSwingUp-v0", "Pendulum-v1")
 
 
+def swing_up_held(step_costs: Any) -> bool:
+    """The cart-pole's bar: the mean step cost over an episode's last second (10 steps) below 0.1."""
+    return bool(np.mean(np.asarray(step_costs)[-10:]) < 0.1)
+
+
 def solved(env: str, agent: PETS, episode_return: float) -> bool | None:
     """The issue's success criterion for one episode (None: the env has none)."""
     if env == "mbplan/CartPoleSwingUp-v0":
-        data = agent.buffer.get()
-        last = -data.reward[-10:]  # the episode just played ends the buffer
-        return bool(last.mean() < 0.1)
+        return swing_up_held(-agent.buffer.get().reward)  # the episode just played ends the buffer
     if env == "Pendulum-v1":
         return episode_return >= -200.0
     return None

@@ -67,18 +67,8 @@ def main() -> int:
         subprocess.run(["cosmic-ray", "apply", mutation["module_path"], mutation["operator_name"],
                         str(mutation["occurrence"])], cwd=work, check=True, capture_output=True)  # fmt: skip
         # -n 0: one process, no xdist workers to start for each mutant
-        cmd = [
-            sys.executable,
-            "-m",
-            "pytest",
-            "-x",
-            "-q",
-            "-n",
-            "0",
-            "-p",
-            "no:cacheprovider",
-            *tests.split(),
-        ]
+        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider",
+               *tests.split()]  # fmt: skip
         result = subprocess.run(cmd, cwd=work, env=env, capture_output=True, timeout=300)
         path.write_text(original)
         killed = result.returncode != 0

@@ -28,7 +28,10 @@ name = "local"
 TOML
 cd "$work"
 db=$out/$name.sqlite
-[ -f "$db" ] || cosmic-ray init cosmic-ray.toml "$db"
+if [ ! -f "$db" ]; then
+  cosmic-ray init cosmic-ray.toml "$db"
+  python3 "$root/tools/mutation_annotations.py" "$db"  # equivalent by construction: not run
+fi
 cosmic-ray baseline cosmic-ray.toml
 cosmic-ray exec cosmic-ray.toml "$db"
 cr-report "$db" --show-pending | tee "$out/$name.report.txt" | tail -5

@@ -3,7 +3,10 @@
     python tools/mutation_retest.py runs/mutation/mpc.sqlite "tests/test_mpc.py"
 
 In a scratch copy of the tree, each survivor is applied (``cosmic-ray apply``), the
-tests are run, and the file is put back. Mutants of type annotations are not run: under
+tests are run, and the file is put back. The mutant shown (and judged) is the one applied
+to today's file: a session names a mutant by operator and occurrence, so once the module
+has changed an occurrence may fall on another line than the session's diff shows (run
+the session again to count today's file afresh). Mutants of type annotations are not run: under
 ``from __future__ import annotations`` an annotation is a string that is never
 evaluated, so no test can tell them apart (equivalent mutants). Prints a line per
 survivor and the counts.
@@ -11,6 +14,7 @@ survivor and the counts.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import re
@@ -58,14 +62,19 @@ def main() -> int:
         shutil.copy2(ROOT / f, work / f)
     env = {**os.environ, "PYTHONPATH": f"{work / 'src'}:{work}", "OMP_NUM_THREADS": "1"}
     counts = {"annotation (equivalent)": 0, "killed now": 0, "still survives": 0}
-    for mutation, diff in survivors(session):
-        if is_annotation(diff):
-            counts["annotation (equivalent)"] += 1
-            continue
+    for mutation, _ in survivors(session):
         path = work / mutation["module_path"]
         original = path.read_text()
         subprocess.run(["cosmic-ray", "apply", mutation["module_path"], mutation["operator_name"],
                         str(mutation["occurrence"])], cwd=work, check=True, capture_output=True)  # fmt: skip
+        # the mutant as applied to today's file: the session's diff was taken on the file of
+        # its day, and an occurrence lands elsewhere once lines of its kind are added or cut
+        mutated = path.read_text().splitlines()
+        diff = "\n".join(difflib.unified_diff(original.splitlines(), mutated, lineterm=""))
+        if is_annotation(diff):
+            path.write_text(original)
+            counts["annotation (equivalent)"] += 1
+            continue
         # -n 0: one process, no xdist workers to start for each mutant
         cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider",
                *tests.split()]  # fmt: skip
@@ -73,9 +82,12 @@ def main() -> int:
         path.write_text(original)
         killed = result.returncode != 0
         counts["killed now" if killed else "still survives"] += 1
-        new = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
-        shown = new[0][:80] if new else "(a line removed)"
-        print(f"{'killed  ' if killed else 'SURVIVES'} {mutation['operator_name']:45s} {shown}")
+        lines = diff.splitlines()
+        at = next((ln for ln in lines if ln.startswith("@@")), "@@ ? @@").split()[1].lstrip("-").split(",")[0]
+        new = [ln[1:].strip() for ln in lines if ln.startswith("+") and not ln.startswith("+++")]
+        old = [ln[1:].strip() for ln in lines if ln.startswith("-") and not ln.startswith("---")]
+        shown = new[0][:80] if new else f"(removed: {old[0][:60] if old else '?'})"
+        print(f"{'killed  ' if killed else 'SURVIVES'} {mutation['operator_name']:45s} {at:>4s} {shown}")
     print(counts)
     return 0
 

@@ -283,3 +283,47 @@ def test_proposals_costs_and_defaults_the_base_py_survivors_left_untested():
         quadratic_objective(target), warm_start=target.clone()
     )
     assert not res.kept_nominal and not torch.equal(res.actions, target)
+
+
+def test_the_last_base_py_survivors_bounds_warm_starts_ties_and_defaults():
+    """The base.py mutants the finished mutation run still let live (docs/testing.md)."""
+    flat = lambda a: a.sum(dim=(1, 2))  # noqa: E731
+    # per-dimension bounds where only one side differs, or where the first dimension is
+    # the lowest or the highest: each keeps its own bounds (the scalar fast path would
+    # clamp every dimension to the first one's)
+    for low, high in [
+        ([-1.0, -1.0], [1.0, 0.2]),
+        ([-1.0, -1.0], [0.2, 1.0]),
+        ([0.0, -1.0], [1.0, 1.0]),
+        ([-1.0, 0.0], [1.0, 1.0]),
+    ]:
+        seen = RandomShooting(low, high, 512, seed=0).plan(flat, horizon=2, return_samples=True).samples[0]
+        for d in range(2):
+            assert seen[..., d].min() >= low[d] and seen[..., d].max() <= high[d]
+            assert seen[..., d].min() < low[d] + 0.1 and seen[..., d].max() > high[d] - 0.1
+    # a Box of no axis is refused like a 2-D one: the plan's (1,) action would not fit it
+    with pytest.raises(ValueError, match="only 1-D Box"):
+        CEM.from_space(gym.spaces.Box(-1.0, 1.0, shape=()))
+    # a warm start with a third axis, a too-wide one, or one longer than the horizon asked
+    two = MPPI([-1.0, -1.0], [1.0, 1.0], 8, seed=0)
+    with pytest.raises(ValueError, match=r"warm_start must have shape \(H, nu=2\)"):
+        two.plan(flat, warm_start=torch.zeros(3, 2, 2))
+    with pytest.raises(ValueError, match=r"warm_start must have shape \(H, nu=2\)"):
+        two.plan(flat, warm_start=torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="warm_start has 5 steps but horizon=3"):
+        two.plan(flat, warm_start=torch.zeros(5, 2), horizon=3)
+    # proposals with the right horizon and width but an axis too many, or no batch axis
+    for shape in [(1, 3, 2, 2), (2, 3)]:
+        with pytest.raises(ValueError, match=r"proposals must have shape \(M >= 1, H=3, nu=2\)"):
+            two.plan(flat, horizon=3, proposals=torch.zeros(shape))
+    # samples are kept only when asked
+    res = two.plan(flat, horizon=3)
+    assert res.samples is None and res.sample_costs is None
+    # keep-nominal keeps the warm start only when it costs strictly less: on a tie the new plan stays
+    planner = CEM([-1.0], [1.0], 8, iterations=1, seed=0, keep_nominal=True)
+    warm = torch.full((3, 1), 0.5)
+    tie = planner.plan(lambda a: torch.zeros(a.shape[0]), warm_start=warm)
+    assert not tie.kept_nominal and not torch.equal(tie.actions, warm)
+    # random shooting takes no shared settings (the base class's own_settings, a classmethod)
+    rs = RandomShooting.from_settings(gym.spaces.Box(-1.0, 1.0, shape=(1,)), samples=4, iterations=3)
+    assert isinstance(rs, RandomShooting) and rs.num_samples == 4

@@ -21,12 +21,18 @@ cat > "$work/cosmic-ray.toml" <<TOML
 module-path = "$module"
 timeout = $timeout
 excluded-modules = []
-test-command = "env PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 -m pytest -x -q -n 0 -p no:cacheprovider $tests"
+test-command = "python3 $work/tools/mutation_forkserver.py run $work/forkserver.sock $timeout -- -x -q -n 0 -p no:cacheprovider -p no:hypothesispytest -p no:benchmark $tests"
 
 [cosmic-ray.distributor]
 name = "local"
 TOML
 cd "$work"
+# torch imported once, each mutant's tests in a fork of it (tools/mutation_forkserver.py):
+# ~2 s a mutant of base.py where a fresh pytest took 7-15 s, mostly importing torch
+PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 tools/mutation_forkserver.py serve forkserver.sock &
+server=$!
+trap 'kill $server 2>/dev/null' EXIT
+while [ ! -S forkserver.sock ]; do kill -0 $server || exit 1; sleep 0.5; done
 db=$out/$name.sqlite
 if [ ! -f "$db" ]; then
   cosmic-ray init cosmic-ray.toml "$db"

@@ -1,0 +1,129 @@
+"""A fork server for mutation testing: torch imported once, each mutant's tests in a fork.
+
+    python tools/mutation_forkserver.py serve SOCKET            # in the scratch tree, once
+    python tools/mutation_forkserver.py run SOCKET TIMEOUT -- PYTEST_ARGS...
+
+A mutant's test run spends most of its time starting Python and importing torch (6-7 s
+of a 7 s run of ``tests/planners`` on this machine, one thread), not testing. ``serve``
+imports the heavy third-party modules once (torch, numpy, scipy, gymnasium, MuJoCo,
+matplotlib, pytest) and
+listens on a Unix socket; for each request it forks, and the child imports mbplan and
+the tests afresh from the files as they are now (the mutant cosmic-ray wrote), runs
+``pytest.main`` and exits with its code. ``run`` is the test command cosmic-ray calls: a
+plain Python start without torch, it sends the request, prints the child's output and
+exits with its code (a child past ``TIMEOUT`` seconds is killed and reported as 124).
+
+The server never imports mbplan or the tests (checked at start), so no unmutated copy
+of them can be inherited by a child. Forking is safe here because the server runs no
+torch work: no thread pool has been started when it forks.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import signal
+import socket
+import sys
+import tempfile
+import time
+
+
+def serve(path: str) -> int:
+    import _pytest.config  # noqa: F401
+    import gymnasium  # noqa: F401
+    import matplotlib  # noqa: F401
+    import mujoco  # noqa: F401
+    import numpy  # noqa: F401
+    import pytest  # noqa: F401
+    import scipy  # noqa: F401
+    import torch
+
+    torch.set_num_threads(1)
+    # what is imported now is never collected: a child's gc passes (pytest runs five at its
+    # end, 1.3 s over torch's objects) skip it, and its pages stay shared with the server
+    gc.freeze()
+    leaked = sorted(m for m in sys.modules if m == "mbplan" or m.startswith(("mbplan.", "tests")))
+    if leaked:
+        print(f"the server imported {leaked}: a child would inherit them unmutated", file=sys.stderr)
+        return 2
+    if os.path.exists(path):
+        os.unlink(path)
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(path)
+    server.listen(1)
+    print(f"fork server ready on {path} (pid {os.getpid()})", flush=True)
+    while True:
+        conn, _ = server.accept()
+        with conn:
+            request = json.loads(_read(conn))
+            code, output = _run_child(request["cwd"], request["args"], float(request["timeout"]))
+            conn.sendall(json.dumps({"code": code, "output": output}).encode())
+
+
+def _read(conn: socket.socket) -> bytes:
+    chunks = []
+    while True:
+        chunk = conn.recv(65536)
+        if not chunk:
+            return b"".join(chunks)
+        chunks.append(chunk)
+
+
+def _run_child(cwd: str, args: list[str], timeout: float) -> tuple[int, str]:
+    with tempfile.TemporaryFile(mode="w+") as out:
+        pid = os.fork()
+        if pid == 0:  # the child: the mutated tree's mbplan and tests, pytest in this process
+            try:
+                os.setsid()
+                os.dup2(out.fileno(), 1)
+                os.dup2(out.fileno(), 2)
+                os.chdir(cwd)
+                import pytest
+
+                # a plugin the server imported cannot have its asserts rewritten: said once, harmless
+                code = int(pytest.main(["-W", "ignore::pytest.PytestAssertRewriteWarning", *args]))
+            except BaseException as exc:  # noqa: BLE001 - the child must exit, whatever happened
+                print(f"fork server child: {exc!r}", flush=True)
+                code = 3
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+        deadline = time.monotonic() + timeout
+        while True:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                code = os.waitstatus_to_exitcode(status)
+                break
+            if time.monotonic() > deadline:
+                os.killpg(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                code = 124
+                break
+            time.sleep(0.02)
+        out.seek(0)
+        return (code if code >= 0 else 128 - code), out.read()[-20000:]
+
+
+def run(path: str, timeout: str, args: list[str]) -> int:
+    client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    client.connect(path)
+    client.sendall(json.dumps({"cwd": os.getcwd(), "args": args, "timeout": timeout}).encode())
+    client.shutdown(socket.SHUT_WR)
+    reply = json.loads(_read(client))
+    sys.stdout.write(reply["output"])
+    return int(reply["code"])
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) >= 2 and argv[0] == "serve":
+        return serve(argv[1])
+    if len(argv) >= 4 and argv[0] == "run" and argv[3] == "--":
+        return run(argv[1], argv[2], argv[4:])
+    print(__doc__.strip().splitlines()[2], file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

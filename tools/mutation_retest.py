@@ -21,6 +21,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -61,6 +62,20 @@ def main() -> int:
         (work / f).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / f, work / f)
     env = {**os.environ, "PYTHONPATH": f"{work / 'src'}:{work}", "OMP_NUM_THREADS": "1"}
+    sock = work / "forkserver.sock"  # torch imported once (tools/mutation_forkserver.py)
+    server = subprocess.Popen([sys.executable, "tools/mutation_forkserver.py", "serve", str(sock)], cwd=work,
+                              env=env)  # fmt: skip
+    while not sock.exists():
+        if server.poll() is not None:
+            return 1
+        time.sleep(0.2)
+    try:
+        return retest(session, tests, work)
+    finally:
+        server.kill()
+
+
+def retest(session: Path, tests: str, work: Path) -> int:
     counts = {"annotation (equivalent)": 0, "killed now": 0, "still survives": 0}
     for mutation, _ in survivors(session):
         path = work / mutation["module_path"]
@@ -75,15 +90,19 @@ def main() -> int:
             path.write_text(original)
             counts["annotation (equivalent)"] += 1
             continue
-        # -n 0: one process, no xdist workers to start for each mutant
-        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider",
-               *tests.split()]  # fmt: skip
-        result = subprocess.run(cmd, cwd=work, env=env, capture_output=True, timeout=300)
+        # -n 0: one process, no xdist workers to start for each mutant; in a fork of the server
+        pytest = ["-x", "-q", "-n", "0", "-p", "no:cacheprovider", "-p", "no:hypothesispytest",
+                  "-p", "no:benchmark", *tests.split()]  # fmt: skip
+        sock = str(work / "forkserver.sock")
+        cmd = [sys.executable, "tools/mutation_forkserver.py", "run", sock, "300", "--", *pytest]
+        result = subprocess.run(cmd, cwd=work, capture_output=True)
         path.write_text(original)
         killed = result.returncode != 0
         counts["killed now" if killed else "still survives"] += 1
         lines = diff.splitlines()
-        at = next((ln for ln in lines if ln.startswith("@@")), "@@ ? @@").split()[1].lstrip("-").split(",")[0]
+        before = original.splitlines()
+        pairs = enumerate(zip(before, mutated, strict=False))
+        at = str(next((i + 1 for i, (a, b) in pairs if a != b), len(before)))
         new = [ln[1:].strip() for ln in lines if ln.startswith("+") and not ln.startswith("+++")]
         old = [ln[1:].strip() for ln in lines if ln.startswith("-") and not ln.startswith("---")]
         shown = new[0][:80] if new else f"(removed: {old[0][:60] if old else '?'})"

@@ -243,8 +243,8 @@ def test_from_settings_defaults_and_the_abstract_base():
     assert cem.num_elites == 10  # the shared default elite fraction, 0.1
     mppi = MPPI.from_settings(space, samples=16, temperature=0.5, seed=0)
     assert mppi.temperature == 0.5
-    with pytest.raises(TypeError):
-        Planner([-1.0], [1.0], 8)  # a planner must say how it plans
+    with pytest.raises(TypeError, match="abstract"):
+        Planner([-1.0], [1.0])  # a planner must say how it plans
 
 
 def test_proposals_costs_and_defaults_the_base_py_survivors_left_untested():
@@ -297,7 +297,9 @@ def test_the_last_base_py_survivors_bounds_warm_starts_ties_and_defaults():
         ([0.0, -1.0], [1.0, 1.0]),
         ([-1.0, 0.0], [1.0, 1.0]),
     ]:
-        seen = RandomShooting(low, high, 512, seed=0).plan(flat, horizon=2, return_samples=True).samples[0]
+        # MPPI's Gaussian samples are clipped into the bounds (random shooting draws inside them)
+        planner = MPPI(low, high, 512, noise_std=2.0, seed=0)
+        seen = planner.plan(flat, horizon=2, return_samples=True).samples[0]
         for d in range(2):
             assert seen[..., d].min() >= low[d] and seen[..., d].max() <= high[d]
             assert seen[..., d].min() < low[d] + 0.1 and seen[..., d].max() > high[d] - 0.1
@@ -316,6 +318,14 @@ def test_the_last_base_py_survivors_bounds_warm_starts_ties_and_defaults():
     for shape in [(1, 3, 2, 2), (2, 3)]:
         with pytest.raises(ValueError, match=r"proposals must have shape \(M >= 1, H=3, nu=2\)"):
             two.plan(flat, horizon=3, proposals=torch.zeros(shape))
+    # sizes past CPython's cached small ints: a horizon, a width and a warm start of 300
+    wide = CEM([-1.0] * 300, [1.0] * 300, 8, iterations=1, seed=0)
+    assert wide.plan(flat, warm_start=torch.zeros(300, 300), horizon=300).actions.shape == (300, 300)
+    assert wide.plan(flat, horizon=300, proposals=torch.zeros(1, 300, 300)).actions.shape == (300, 300)
+    # the statistics count a NaN cost as invalid too, as their comment says
+    from mbplan.planners import Planner
+
+    assert Planner.stats(torch.tensor([1.0, float("nan"), 3.0]), 1.0, torch.ones(2)).num_invalid == 1
     # samples are kept only when asked
     res = two.plan(flat, horizon=3)
     assert res.samples is None and res.sample_costs is None

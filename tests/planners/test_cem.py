@@ -170,3 +170,155 @@ def test_the_proposals_share_counts_the_elites_kept_from_them():
         res = planner.plan(quadratic_objective(target), horizon=3, proposals=target.unsqueeze(0))
         shares.append(res.proposal_share)
     assert shares == [0.25, 0.5, 0.75]
+
+
+def test_cem_py_survivors_noise_spectrum_kept_elites_best_and_defaults():
+    """The cem.py mutants the first fresh mutation session let live (docs/testing.md)."""
+    # the refit takes K anywhere in [1, N] and nothing outside
+    samples, costs = torch.arange(4.0).unsqueeze(1), torch.arange(4.0)
+    assert cem_refit(samples, costs, 1)[0].item() == 0.0
+    assert cem_refit(samples, costs, 4)[0].item() == pytest.approx(1.5)
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match="num_elites"):
+            cem_refit(samples, costs, bad)
+
+    # white noise is the generator's own normal stream; any beta > 0 is coloured
+    g = torch.Generator().manual_seed(3)
+    white = colored_noise(0.0, 6, 5, 2, generator=g)
+    assert torch.equal(white, torch.randn(6, 5, 2, generator=torch.Generator().manual_seed(3)))
+    # unit variance at every length, even and odd (the Nyquist bin is real for even H),
+    # and for a shallow spectrum, where each bin's share of the power is large
+    for beta in (0.5, 1.0, 2.5):
+        for h in (2, 3, 4, 5, 8, 9):
+            x = colored_noise(beta, h, 40000, 1, generator=torch.Generator().manual_seed(h))
+            assert x.var().item() == pytest.approx(1.0, rel=0.03), (beta, h)
+    # the power falls as 1 / f^beta: the periodogram's log-log slope over the interior bins
+    for beta in (1.0, 2.5):
+        x = colored_noise(beta, 64, 4000, 1, generator=torch.Generator().manual_seed(1))
+        power = (torch.fft.rfft(x[:, :, 0].double(), dim=0).abs() ** 2).mean(dim=1)[1:-1]
+        f = torch.fft.rfftfreq(64, dtype=torch.float64)[1:-1]
+        design = torch.stack([f.log(), torch.ones_like(f)], 1)
+        slope = torch.linalg.lstsq(design, power.log().unsqueeze(1)).solution
+        assert slope[0].item() == pytest.approx(-beta, abs=0.1), beta
+
+    # the constructor's edges: one sample, no iterations, keep fractions and alphas outside
+    for kwargs, name in [
+        (dict(num_samples=1), "num_samples"),
+        (dict(iterations=0), "iterations"),
+        (dict(keep_elite_fraction=-0.5), "keep_elite_fraction"),
+        (dict(keep_elite_fraction=1.5), "keep_elite_fraction"),
+        (dict(alpha=1.5), "alpha"),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            CEM([-1.0], [1.0], **kwargs)
+    # the defaults: CEM's (PETS's) and iCEM's (Pinneri et al. 2020)
+    cem = CEM([-1.0], [1.0])
+    assert (cem.num_samples, cem.iterations, cem.noise_beta, cem.keep_elite_fraction) == (500, 5, 0.0, 0.0)
+    icem = ICEM([-1.0], [1.0])
+    assert (icem.num_samples, icem.iterations, icem.noise_beta, icem.population_decay) == (300, 4, 2.5, 1.25)
+    assert icem.keep_elite_fraction == 0.3 and icem.add_mean and icem.return_best
+
+    flat = lambda a: (a**2).sum(dim=(1, 2))  # noqa: E731 - any horizon
+    # advance with no kept elites, or by no step, changes nothing
+    fresh = ICEM([-1.0], [1.0], num_samples=20, seed=0)
+    fresh.advance(1)
+    assert fresh._kept is None
+    fresh.plan(flat, horizon=5)
+    kept = fresh._kept.clone()
+    fresh.advance(0)
+    fresh.advance(-1)
+    assert torch.equal(fresh._kept, kept)
+    # the kept elites enter the next plan of the same horizon (one elite kept: 0.3 of 3),
+    # shifted; a plan of another horizon starts without them
+    one = CEM([-1.0], [1.0], num_samples=12, num_elites=3, keep_elite_fraction=0.3, iterations=1, seed=0)
+    one.plan(flat, horizon=5)
+    assert one._kept.shape == (5, 1, 1)
+    one.advance(1)
+    carried = one._kept[:, 0]
+    first = one.plan(flat, horizon=5, return_samples=True).samples[0]
+    assert first.shape[0] == 13 and torch.equal(first[12], carried)
+    assert one.plan(flat, horizon=3, return_samples=True).samples[0].shape[0] == 12
+    assert one.plan(flat, horizon=8).actions.shape == (8, 1)
+    # the mean is a candidate of the last iteration, whatever the number of iterations
+    four = CEM([-1.0], [1.0], num_samples=10, num_elites=2, iterations=4, add_mean=True, seed=0)
+    assert [s.shape[0] for s in four.plan(flat, horizon=5, return_samples=True).samples] == [10, 10, 10, 11]
+
+    # the best sequence seen is returned, not the last iteration's best: an objective
+    # whose costs rise with every call
+    calls = []
+
+    def rising(a):
+        calls.append(a.clone())
+        return quadratic_objective(torch.zeros(5, 1))(a) + 100.0 * len(calls)
+
+    res = CEM([-1.0], [1.0], num_samples=16, iterations=3, return_best=True, seed=0).plan(rising, horizon=5)
+    first_costs = quadratic_objective(torch.zeros(5, 1))(calls[0]) + 100.0
+    assert res.cost == pytest.approx(first_costs.min().item())
+    assert torch.equal(res.actions, calls[0][int(first_costs.argmin())])
+    # on a tie the first best stays
+    calls.clear()
+    tie = CEM([-1.0], [1.0], num_samples=16, iterations=3, return_best=True, seed=0).plan(
+        lambda a: (calls.append(a.clone()), torch.zeros(a.shape[0]))[1], horizon=5
+    )
+    assert torch.equal(tie.actions, calls[0][0])
+
+    # the proposals' share at sizes where a slice written n | k or n ^ k (for n + k), or
+    # S ^ m (for S - m), lands elsewhere: 9 samples, 3 elites all kept, one proposal at
+    # the optimum; a second plan starts from the first one's kept elites, whose origin
+    # it has not recorded (and must not read)
+    target = torch.full((3, 1), 0.3)
+    shares = []
+    for iterations in (1, 2, 3):
+        planner = CEM([-1.0], [1.0], num_samples=9, num_elites=3, keep_elite_fraction=1.0,
+                      iterations=iterations, init_std=0.8, seed=0)  # fmt: skip
+        for _ in range(2):
+            res = planner.plan(quadratic_objective(target), horizon=3, proposals=target.unsqueeze(0))
+            shares.append(res.proposal_share)
+    # first plans: the proposal, then its kept copies too, win 1, 2, 3 of the 3 elites;
+    # second plans: copies kept from the first plan come first on the tie (stable sort)
+    # and count as samples, so only this plan's proposal (or none) is the proposals'
+    assert shares == pytest.approx([1 / 3, 1 / 3, 2 / 3, 1 / 3, 1.0, 0.0])
+
+
+def test_cem_py_survivors_ties_sizes_and_the_std_smoothing():
+    """The rest of cem.py's survivors that a test can tell apart (docs/testing.md)."""
+    # the refit refuses costs of any other shape, and breaks ties by sample order
+    # (a non-stable sort reorders ties from ~100 candidates on this CPU)
+    samples = torch.arange(200.0).unsqueeze(1)
+    for wrong in (torch.zeros(201), torch.zeros(200, 1)):
+        with pytest.raises(ValueError, match="costs must have shape"):
+            cem_refit(samples, wrong, 10)
+    assert cem_refit(samples, torch.zeros(200), 10)[0].item() == pytest.approx(4.5)
+    # so does the planner: on a flat objective the elites are the first K samples
+    cem = CEM([-1.0], [1.0], num_samples=200, num_elites=10, iterations=1, alpha=0.0, seed=0)
+    res = cem.plan(lambda a: torch.zeros(a.shape[0]), horizon=2, return_samples=True)
+    assert torch.allclose(res.mean, res.samples[0][:10].mean(dim=0))
+    # the std is smoothed as alpha * std + (1 - alpha) * elite std
+    cem = CEM([-1.0], [1.0], num_samples=50, num_elites=5, iterations=1, alpha=0.5, init_std=0.4, seed=0)
+    res = cem.plan(quadratic_objective(torch.zeros(2, 1)), horizon=2, return_samples=True)
+    order = torch.argsort(res.sample_costs[0], stable=True)[:5]
+    elite_std = res.samples[0][order].std(dim=0, unbiased=False)
+    assert torch.allclose(res.std, 0.5 * 0.4 + 0.5 * elite_std)
+    # with one step there is no spectrum: the noise is the generator's normal stream
+    one = colored_noise(2.5, 1, 5, 2, generator=torch.Generator().manual_seed(4))
+    assert torch.equal(one, torch.randn(1, 5, 2, generator=torch.Generator().manual_seed(4)))
+    # the constructor's other edges: a negative or too large elite fraction, a negative
+    # alpha, no elites; a small fraction still leaves one elite
+    for kwargs, name in [
+        (dict(elite_fraction=-0.5), "elite_fraction"),
+        (dict(elite_fraction=1.5), "elite_fraction"),
+        (dict(alpha=-0.5), "alpha"),
+        (dict(num_elites=0), "num_elites"),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            CEM([-1.0], [1.0], num_samples=10, **kwargs)
+    assert CEM([-1.0], [1.0], num_samples=10, elite_fraction=0.01).num_elites == 1
+    # sizes past CPython's cached small ints: kept elites reused at a horizon of 300, the
+    # mean added in the 300th iteration
+    flat = lambda a: (a**2).sum(dim=(1, 2))  # noqa: E731
+    long = CEM([-1.0], [1.0], num_samples=10, num_elites=2, keep_elite_fraction=1.0, iterations=1, seed=0)
+    long.plan(flat, horizon=300)
+    assert long.plan(flat, horizon=300, return_samples=True).samples[0].shape[0] == 12
+    many = CEM([-1.0], [1.0], num_samples=4, num_elites=1, iterations=300, add_mean=True, seed=0)
+    sizes = [s.shape[0] for s in many.plan(flat, horizon=1, return_samples=True).samples]
+    assert sizes[-1] == 5 and set(sizes[:-1]) == {4}

@@ -337,3 +337,34 @@ def test_the_last_base_py_survivors_bounds_warm_starts_ties_and_defaults():
     # random shooting takes no shared settings (the base class's own_settings, a classmethod)
     rs = RandomShooting.from_settings(gym.spaces.Box(-1.0, 1.0, shape=(1,)), samples=4, iterations=3)
     assert isinstance(rs, RandomShooting) and rs.num_samples == 4
+
+
+def test_random_shooting_py_survivors_share_spread_defaults_and_discrete_law():
+    """The random_shooting.py mutants the mutation session let live (docs/testing.md)."""
+    target = torch.full((2, 1), 0.25)
+    objective = quadratic_objective(target)
+    # the proposals' share is 1 when a proposal is the best candidate, 0 when a sample is
+    rs = RandomShooting([-1.0], [1.0], num_samples=10, seed=0)
+    assert rs.plan(objective, horizon=2, proposals=target.unsqueeze(0)).proposal_share == 1.0
+    res = rs.plan(objective, horizon=2, proposals=torch.full((1, 2, 1), -1.0), return_samples=True)
+    assert 0 < int(torch.argmin(res.sample_costs[0])) < 10 and res.proposal_share == 0.0
+    assert rs.plan(objective, horizon=2).proposal_share is None
+    # uniform sampling reports the uniform law's std, span / sqrt(12), per step and dimension
+    wide = RandomShooting([-1.0, 0.0], [1.0, 3.0], num_samples=10, seed=0).plan(
+        lambda a: a.sum(dim=(1, 2)), horizon=3
+    )
+    assert torch.allclose(wide.std, torch.tensor([2.0, 3.0]).expand(3, 2) / 12**0.5)
+    # every discrete value is equally likely, the top one too
+    d = RandomShooting([0], [2], num_samples=30000, discrete=True, seed=0)
+    seen = d.plan(lambda a: a.sum(dim=(1, 2)), horizon=1, return_samples=True).samples[0].flatten()
+    for v in (0.0, 1.0, 2.0):
+        assert (seen == v).float().mean().item() == pytest.approx(1 / 3, abs=0.01)
+    # a sampling name built at run time (as from a command line), not an interned literal
+    name = "".join(["gauss", "ian"])
+    g = RandomShooting([-1.0], [1.0], num_samples=200, sampling=name, noise_std=0.01, seed=0)
+    near = g.plan(objective, warm_start=torch.full((2, 1), 0.5), return_samples=True).samples[0]
+    assert (near - 0.5).abs().max().item() < 0.1
+    # the defaults and the smallest population
+    assert RandomShooting([-1.0], [1.0]).num_samples == 1000
+    with pytest.raises(ValueError, match="num_samples"):
+        RandomShooting([-1.0], [1.0], num_samples=0)

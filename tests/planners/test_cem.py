@@ -322,3 +322,43 @@ def test_cem_py_survivors_ties_sizes_and_the_std_smoothing():
     many = CEM([-1.0], [1.0], num_samples=4, num_elites=1, iterations=300, add_mean=True, seed=0)
     sizes = [s.shape[0] for s in many.plan(flat, horizon=1, return_samples=True).samples]
     assert sizes[-1] == 5 and set(sizes[:-1]) == {4}
+
+
+def test_cem_py_last_survivors_default_spread_single_kept_elite_and_best_tracking():
+    """The cem.py mutants the second round of tests still let live (docs/testing.md)."""
+    for kwargs, name in [(dict(min_std=-0.5), "min_std"), (dict(noise_beta=-0.5), "noise_beta")]:
+        with pytest.raises(ValueError, match=name):
+            CEM([-1.0], [1.0], **kwargs)
+    # the default initial std is a quarter of the range: sigma 0.5 on [-1, 1], clipped at
+    # 2 sigma, where the clipped law's std is 0.94 sigma = 0.47
+    cem = CEM([-1.0], [1.0], num_samples=4000, iterations=1, seed=0)
+    first = cem.plan(lambda a: (a**2).sum(dim=(1, 2)), horizon=2, return_samples=True).samples[0]
+    assert first.std().item() == pytest.approx(0.47, abs=0.02)
+    # advance() shifts by one step by default
+    planner = ICEM([-1.0], [1.0], num_samples=20, seed=0)
+    planner.plan(lambda a: (a**2).sum(dim=(1, 2)), horizon=4)
+    kept = planner._kept.clone()
+    planner.advance()
+    assert torch.equal(planner._kept[:-1], kept[1:])
+    # one kept elite (0.3 of 3) still carries its origin: the proposal's kept copy counts
+    target = torch.full((3, 1), 0.3)
+    shares = []
+    for iterations in (1, 2):
+        one = CEM([-1.0], [1.0], num_samples=9, num_elites=3, keep_elite_fraction=0.3, iterations=iterations,
+                  init_std=0.8, seed=0)  # fmt: skip
+        shares.append(
+            one.plan(quadratic_objective(target), horizon=3, proposals=target.unsqueeze(0)).proposal_share
+        )
+    assert shares == pytest.approx([1 / 3, 2 / 3])
+    # the best so far is replaced by an iteration whose best beats it, whatever its other
+    # elites cost
+    calls = []
+
+    def stepped(a):
+        calls.append(None)
+        return torch.arange(a.shape[0], dtype=a.dtype) - 0.5 * (len(calls) - 1)
+
+    res = CEM([-1.0], [1.0], num_samples=10, num_elites=3, iterations=2, return_best=True, seed=0).plan(
+        stepped, horizon=2
+    )
+    assert res.cost == pytest.approx(-0.5)

@@ -368,3 +368,21 @@ def test_random_shooting_py_survivors_share_spread_defaults_and_discrete_law():
     assert RandomShooting([-1.0], [1.0]).num_samples == 1000
     with pytest.raises(ValueError, match="num_samples"):
         RandomShooting([-1.0], [1.0], num_samples=0)
+    # one sample is a population; a run-time "gaussian" is refused for discrete actions too
+    assert RandomShooting([-1.0], [1.0], num_samples=1, seed=0).plan(objective, horizon=2).actions.shape == (
+        2,
+        1,
+    )
+    with pytest.raises(ValueError, match="gaussian"):
+        RandomShooting([0], [2], discrete=True, sampling=name)
+    # the second of two proposals wins, past CPython's cached small ints (300 samples)
+    many = RandomShooting([-1.0], [1.0], num_samples=300, seed=0)
+    two = torch.stack([torch.full((2, 1), -1.0), target])
+    assert many.plan(objective, horizon=2, proposals=two).proposal_share == 1.0
+    # and at 10 samples, where 12 ^ 2 is not 12 - 2
+    assert rs.plan(objective, horizon=2, proposals=two).proposal_share == 1.0
+    # gaussian sampling's default std is a quarter of the range (0.5 on [-1, 1], clipped
+    # at 2 sigma: the clipped law's std is 0.47)
+    spread = RandomShooting([-1.0], [1.0], num_samples=4000, sampling="gaussian", seed=0)
+    drawn = spread.plan(objective, horizon=2, return_samples=True).samples[0]
+    assert drawn.std().item() == pytest.approx(0.47, abs=0.02)

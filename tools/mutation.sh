@@ -32,6 +32,7 @@ cd "$work"
 PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 tools/mutation_forkserver.py serve forkserver.sock &
 server=$!
 trap 'kill $server 2>/dev/null' EXIT
+trap 'exit 130' INT TERM  # so that a stopped run takes its server with it
 while [ ! -S forkserver.sock ]; do kill -0 $server || exit 1; sleep 0.5; done
 db=$out/$name.sqlite
 if [ ! -f "$db" ]; then

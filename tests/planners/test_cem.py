@@ -330,10 +330,10 @@ def test_cem_py_last_survivors_default_spread_single_kept_elite_and_best_trackin
         with pytest.raises(ValueError, match=name):
             CEM([-1.0], [1.0], **kwargs)
     # the default initial std is a quarter of the range: sigma 0.5 on [-1, 1], clipped at
-    # 2 sigma, where the clipped law's std is 0.94 sigma = 0.47
+    # 2 sigma, where the clipped law's std is 0.959 sigma = 0.480
     cem = CEM([-1.0], [1.0], num_samples=4000, iterations=1, seed=0)
     first = cem.plan(lambda a: (a**2).sum(dim=(1, 2)), horizon=2, return_samples=True).samples[0]
-    assert first.std().item() == pytest.approx(0.47, abs=0.02)
+    assert first.std().item() == pytest.approx(0.480, abs=0.01)
     # advance() shifts by one step by default
     planner = ICEM([-1.0], [1.0], num_samples=20, seed=0)
     planner.plan(lambda a: (a**2).sum(dim=(1, 2)), horizon=4)

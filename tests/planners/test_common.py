@@ -382,7 +382,7 @@ def test_random_shooting_py_survivors_share_spread_defaults_and_discrete_law():
     # and at 10 samples, where 12 ^ 2 is not 12 - 2
     assert rs.plan(objective, horizon=2, proposals=two).proposal_share == 1.0
     # gaussian sampling's default std is a quarter of the range (0.5 on [-1, 1], clipped
-    # at 2 sigma: the clipped law's std is 0.47)
+    # at 2 sigma: the clipped law's std is 0.959 sigma = 0.480)
     spread = RandomShooting([-1.0], [1.0], num_samples=4000, sampling="gaussian", seed=0)
     drawn = spread.plan(objective, horizon=2, return_samples=True).samples[0]
-    assert drawn.std().item() == pytest.approx(0.47, abs=0.02)
+    assert drawn.std().item() == pytest.approx(0.480, abs=0.01)

@@ -154,3 +154,26 @@ def test_member_groups_gather_each_members_rows_and_put_them_back():
     out[idx[valid]] = (rows[idx] + member.unsqueeze(1)[idx] * 0)[valid]  # a member-wise map, then back
     assert torch.equal(out, rows)
     assert bool((member[idx[valid]] == torch.arange(4).unsqueeze(1).expand(4, 4)[valid]).all())
+
+
+def test_rollout_py_survivors_the_seed_and_a_single_sequence():
+    """The rollout.py mutants its mutation session let live so far (docs/testing.md)."""
+    # the sampler's own generator takes the seed it is given (member draws and noise)
+    noisy = [[0.0, 0.0], [1.0, 1.0]]
+
+    def costs(**kw):
+        return sampler(noisy[0], noisy[1], "ts1", particles=8, **kw).particle_costs(torch.zeros(1), ACTIONS)
+
+    assert torch.equal(costs(seed=1), costs(seed=1)) and not torch.equal(costs(seed=1), costs(seed=2))
+    # no seed is the default seed
+    assert torch.equal(costs(seed=None), costs())
+    # rollout_states takes one (H, nu) sequence as well as a batch, the start state first
+    from mbplan.rollout import rollout_states
+
+    def integrator(x, u):
+        return x + u
+
+    one = rollout_states(integrator, torch.tensor([1.0]), torch.ones(4, 1))
+    assert one.shape == (5, 1) and one[:, 0].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
+    batch = rollout_states(integrator, torch.tensor([1.0]), torch.ones(1, 4, 1))
+    assert torch.equal(batch[0], one)

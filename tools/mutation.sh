@@ -21,7 +21,7 @@ cat > "$work/cosmic-ray.toml" <<TOML
 module-path = "$module"
 timeout = $timeout
 excluded-modules = []
-test-command = "python3 $work/tools/mutation_forkserver.py run $work/forkserver.sock $timeout -- -x -q -n 0 -p no:cacheprovider -p no:hypothesispytest -p no:benchmark $tests"
+test-command = "python3 $work/tools/mutation_forkserver.py run $work/forkserver.sock $timeout -- $tests"
 
 [cosmic-ray.distributor]
 name = "local"

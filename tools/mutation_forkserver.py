@@ -1,15 +1,15 @@
 """A fork server for mutation testing: torch imported once, each mutant's tests in a fork.
 
     python tools/mutation_forkserver.py serve SOCKET            # in the scratch tree, once
-    python tools/mutation_forkserver.py run SOCKET TIMEOUT -- PYTEST_ARGS...
+    python tools/mutation_forkserver.py run SOCKET TIMEOUT -- TESTS...
 
 A mutant's test run spends most of its time starting Python and importing torch (6-7 s
 of a 7 s run of ``tests/planners`` on this machine, one thread), not testing. ``serve``
 imports the heavy third-party modules once (torch, numpy, scipy, gymnasium, MuJoCo,
-matplotlib, pytest) and
-listens on a Unix socket; for each request it forks, and the child imports mbplan and
-the tests afresh from the files as they are now (the mutant cosmic-ray wrote), runs
-``pytest.main`` and exits with its code. ``run`` is the test command cosmic-ray calls: a
+matplotlib, pytest) and listens on a Unix socket; for each request it forks, and the
+child imports mbplan and the tests afresh from the files as they are now (the mutant
+cosmic-ray wrote), runs ``pytest.main`` with :data:`MUTANT_ARGS` before the tests named
+and exits with its code. ``run`` is the test command cosmic-ray calls: a
 plain Python start without torch, it sends the request, prints the child's output and
 exits with its code (a child past ``TIMEOUT`` seconds is killed and reported as 124).
 
@@ -28,6 +28,15 @@ import socket
 import sys
 import tempfile
 import time
+
+#: How every mutant's tests run: stop at the first failure, one process (no xdist
+#: workers to start per mutant), no cache, without the two installed plugins the suite
+#: does not use (loading them was a second of each run), and quiet about a plugin the
+#: server imported, whose asserts cannot be rewritten (harmless).
+MUTANT_ARGS = [
+    "-x", "-q", "-n", "0", "-p", "no:cacheprovider", "-p", "no:hypothesispytest", "-p", "no:benchmark",
+    "-W", "ignore::pytest.PytestAssertRewriteWarning",
+]  # fmt: skip
 
 
 def serve(path: str) -> int:
@@ -63,7 +72,7 @@ def serve(path: str) -> int:
 
 
 def _read(conn: socket.socket) -> bytes:
-    chunks = []
+    chunks: list[bytes] = []
     while True:
         chunk = conn.recv(65536)
         if not chunk:
@@ -82,8 +91,7 @@ def _run_child(cwd: str, args: list[str], timeout: float) -> tuple[int, str]:
                 os.chdir(cwd)
                 import pytest
 
-                # a plugin the server imported cannot have its asserts rewritten: said once, harmless
-                code = int(pytest.main(["-W", "ignore::pytest.PytestAssertRewriteWarning", *args]))
+                code = int(pytest.main([*MUTANT_ARGS, *args]))
             except BaseException as exc:  # noqa: BLE001 - the child must exit, whatever happened
                 print(f"fork server child: {exc!r}", flush=True)
                 code = 3

@@ -27,13 +27,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def survivors(session: Path) -> list[tuple[dict, str]]:
+def survivors(session: Path) -> list[dict]:
+    """The session's surviving mutations (operator, occurrence, module), in its order."""
     out = subprocess.run(["cosmic-ray", "dump", str(session)], capture_output=True, text=True, check=True)
     items = []
     for line in out.stdout.splitlines():
         item, result = json.loads(line)
         if result and result.get("test_outcome") == "survived":
-            items.append((item["mutations"][0], result.get("diff", "")))
+            items.append(item["mutations"][0])
     return items
 
 
@@ -77,30 +78,27 @@ def main() -> int:
 
 def retest(session: Path, tests: str, work: Path) -> int:
     counts = {"annotation (equivalent)": 0, "killed now": 0, "still survives": 0}
-    for mutation, _ in survivors(session):
+    sock = str(work / "forkserver.sock")
+    for mutation in survivors(session):
         path = work / mutation["module_path"]
         original = path.read_text()
         subprocess.run(["cosmic-ray", "apply", mutation["module_path"], mutation["operator_name"],
                         str(mutation["occurrence"])], cwd=work, check=True, capture_output=True)  # fmt: skip
         # the mutant as applied to today's file: the session's diff was taken on the file of
         # its day, and an occurrence lands elsewhere once lines of its kind are added or cut
-        mutated = path.read_text().splitlines()
-        diff = "\n".join(difflib.unified_diff(original.splitlines(), mutated, lineterm=""))
+        before, mutated = original.splitlines(), path.read_text().splitlines()
+        diff = "\n".join(difflib.unified_diff(before, mutated, lineterm=""))
         if is_annotation(diff):
             path.write_text(original)
             counts["annotation (equivalent)"] += 1
             continue
-        # -n 0: one process, no xdist workers to start for each mutant; in a fork of the server
-        pytest = ["-x", "-q", "-n", "0", "-p", "no:cacheprovider", "-p", "no:hypothesispytest",
-                  "-p", "no:benchmark", *tests.split()]  # fmt: skip
-        sock = str(work / "forkserver.sock")
-        cmd = [sys.executable, "tools/mutation_forkserver.py", "run", sock, "300", "--", *pytest]
+        # in a fork of the server, with the flags every mutant's tests run with (MUTANT_ARGS)
+        cmd = [sys.executable, "tools/mutation_forkserver.py", "run", sock, "300", "--", *tests.split()]
         result = subprocess.run(cmd, cwd=work, capture_output=True)
         path.write_text(original)
         killed = result.returncode != 0
         counts["killed now" if killed else "still survives"] += 1
         lines = diff.splitlines()
-        before = original.splitlines()
         pairs = enumerate(zip(before, mutated, strict=False))
         at = str(next((i + 1 for i, (a, b) in pairs if a != b), len(before)))
         new = [ln[1:].strip() for ln in lines if ln.startswith("+") and not ln.startswith("+++")]

@@ -172,6 +172,11 @@ def test_the_proposals_share_counts_the_elites_kept_from_them():
     assert shares == [0.25, 0.5, 0.75]
 
 
+def squares(actions: torch.Tensor) -> torch.Tensor:
+    """``sum_t ||u_t||^2`` for actions ``(N, H, nu)`` of any horizon."""
+    return (actions**2).sum(dim=(1, 2))
+
+
 def test_cem_py_survivors_noise_spectrum_kept_elites_best_and_defaults():
     """The cem.py mutants the first fresh mutation session let live (docs/testing.md)."""
     # the refit takes K anywhere in [1, N] and nothing outside
@@ -218,12 +223,11 @@ def test_cem_py_survivors_noise_spectrum_kept_elites_best_and_defaults():
     assert (icem.num_samples, icem.iterations, icem.noise_beta, icem.population_decay) == (300, 4, 2.5, 1.25)
     assert icem.keep_elite_fraction == 0.3 and icem.add_mean and icem.return_best
 
-    flat = lambda a: (a**2).sum(dim=(1, 2))  # noqa: E731 - any horizon
     # advance with no kept elites, or by no step, changes nothing
     fresh = ICEM([-1.0], [1.0], num_samples=20, seed=0)
     fresh.advance(1)
     assert fresh._kept is None
-    fresh.plan(flat, horizon=5)
+    fresh.plan(squares, horizon=5)
     kept = fresh._kept.clone()
     fresh.advance(0)
     fresh.advance(-1)
@@ -231,17 +235,18 @@ def test_cem_py_survivors_noise_spectrum_kept_elites_best_and_defaults():
     # the kept elites enter the next plan of the same horizon (one elite kept: 0.3 of 3),
     # shifted; a plan of another horizon starts without them
     one = CEM([-1.0], [1.0], num_samples=12, num_elites=3, keep_elite_fraction=0.3, iterations=1, seed=0)
-    one.plan(flat, horizon=5)
+    one.plan(squares, horizon=5)
     assert one._kept.shape == (5, 1, 1)
     one.advance(1)
     carried = one._kept[:, 0]
-    first = one.plan(flat, horizon=5, return_samples=True).samples[0]
+    first = one.plan(squares, horizon=5, return_samples=True).samples[0]
     assert first.shape[0] == 13 and torch.equal(first[12], carried)
-    assert one.plan(flat, horizon=3, return_samples=True).samples[0].shape[0] == 12
-    assert one.plan(flat, horizon=8).actions.shape == (8, 1)
+    assert one.plan(squares, horizon=3, return_samples=True).samples[0].shape[0] == 12
+    assert one.plan(squares, horizon=8).actions.shape == (8, 1)
     # the mean is a candidate of the last iteration, whatever the number of iterations
     four = CEM([-1.0], [1.0], num_samples=10, num_elites=2, iterations=4, add_mean=True, seed=0)
-    assert [s.shape[0] for s in four.plan(flat, horizon=5, return_samples=True).samples] == [10, 10, 10, 11]
+    sizes = [s.shape[0] for s in four.plan(squares, horizon=5, return_samples=True).samples]
+    assert sizes == [10, 10, 10, 11]
 
     # the best sequence seen is returned, not the last iteration's best: an objective
     # whose costs rise with every call
@@ -315,12 +320,11 @@ def test_cem_py_survivors_ties_sizes_and_the_std_smoothing():
     assert CEM([-1.0], [1.0], num_samples=10, elite_fraction=0.01).num_elites == 1
     # sizes past CPython's cached small ints: kept elites reused at a horizon of 300, the
     # mean added in the 300th iteration
-    flat = lambda a: (a**2).sum(dim=(1, 2))  # noqa: E731
     long = CEM([-1.0], [1.0], num_samples=10, num_elites=2, keep_elite_fraction=1.0, iterations=1, seed=0)
-    long.plan(flat, horizon=300)
-    assert long.plan(flat, horizon=300, return_samples=True).samples[0].shape[0] == 12
+    long.plan(squares, horizon=300)
+    assert long.plan(squares, horizon=300, return_samples=True).samples[0].shape[0] == 12
     many = CEM([-1.0], [1.0], num_samples=4, num_elites=1, iterations=300, add_mean=True, seed=0)
-    sizes = [s.shape[0] for s in many.plan(flat, horizon=1, return_samples=True).samples]
+    sizes = [s.shape[0] for s in many.plan(squares, horizon=1, return_samples=True).samples]
     assert sizes[-1] == 5 and set(sizes[:-1]) == {4}
 
 
@@ -332,11 +336,11 @@ def test_cem_py_last_survivors_default_spread_single_kept_elite_and_best_trackin
     # the default initial std is a quarter of the range: sigma 0.5 on [-1, 1], clipped at
     # 2 sigma, where the clipped law's std is 0.959 sigma = 0.480
     cem = CEM([-1.0], [1.0], num_samples=4000, iterations=1, seed=0)
-    first = cem.plan(lambda a: (a**2).sum(dim=(1, 2)), horizon=2, return_samples=True).samples[0]
+    first = cem.plan(squares, horizon=2, return_samples=True).samples[0]
     assert first.std().item() == pytest.approx(0.480, abs=0.01)
     # advance() shifts by one step by default
     planner = ICEM([-1.0], [1.0], num_samples=20, seed=0)
-    planner.plan(lambda a: (a**2).sum(dim=(1, 2)), horizon=4)
+    planner.plan(squares, horizon=4)
     kept = planner._kept.clone()
     planner.advance()
     assert torch.equal(planner._kept[:-1], kept[1:])

@@ -107,6 +107,19 @@ def test_the_refits_watch_the_score_the_config_names(tmp_path, monkeypatch, stop
     assert seen == [stop_on]  # one refit, after the random episode
 
 
+def test_the_risk_setting_reaches_the_planners_costs(tmp_path):
+    # mean + risk * std of the particles' costs: optimism (< 0) changes the plans, not the random episode
+    calm = PETS(tiny_config(episodes=2), tmp_path / "calm", quiet=True).train()
+    agent = PETS(tiny_config(episodes=2, risk=-1.0), tmp_path / "bold", quiet=True)
+    assert agent.sampler.risk == -1.0
+    bold = agent.train()
+    assert bold["episode_returns"][0] == calm["episode_returns"][0]
+    assert bold["episode_returns"][1] != calm["episode_returns"][1]
+    assert json.loads((tmp_path / "bold" / "config.json").read_text())["risk"] == -1.0
+    with pytest.raises(ValueError, match=r"differ from the checkpoint's: \['risk'\]"):
+        PETS(tiny_config(episodes=3), tmp_path / "bold", quiet=True).train(resume=True)
+
+
 def _launch(out: Path, episodes: int, max_steps: int = 40) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "mbplan.cli", "train", "pets", "--env", "Pendulum-v1",
            "--episodes", str(episodes), "--population", "40", "--iterations", "2", "--particles", "4",

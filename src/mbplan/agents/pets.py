@@ -96,6 +96,9 @@ class PETSConfig:
         depth: number of hidden layers.
         planner: ``"cem"``, ``"icem"`` or ``"mppi"``.
         propagation: ``"tsinf"``, ``"ts1"``, ``"expectation"`` or ``"mean"``.
+        risk: weight of the particles' cost std in a sequence's cost (mean + risk * std):
+            > 0 is pessimistic (keeps plans where the members agree), < 0 optimistic
+            (steers them to where the members disagree: exploration), 0 PETS's own.
         epochs: the most epochs per refit (holdout early stopping ends most sooner).
         patience: early-stopping patience.
         stop_on: the holdout score early stopping watches, ``"nll"`` or ``"mse"``.
@@ -128,6 +131,7 @@ class PETSConfig:
     depth: int = setting(3, low=1)
     planner: str = setting("icem", choices=lambda: sorted(PLANNERS))
     propagation: str = setting("tsinf", choices=PROPAGATIONS)
+    risk: float = 0.0
     epochs: int = setting(300, low=1)
     patience: int = setting(25, low=1)
     stop_on: str = setting("nll", choices=STOP_ON)
@@ -168,7 +172,7 @@ class PETS:
     """
 
     #: Settings added after checkpoints were written, with the value their code had.
-    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll", "reward": "task"}
+    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll", "reward": "task", "risk": 0.0}
     #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
     command = "train pets"
 
@@ -212,6 +216,7 @@ class PETS:
             self.task.cost,
             num_particles=config.particles,
             propagation=config.propagation,
+            risk=config.risk,
             terminated=self.task.terminated if self.task.can_terminate else None,
             seed=config.seed,
         )

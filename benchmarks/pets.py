@@ -140,6 +140,7 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=None, help="hidden layers of each member")
     parser.add_argument("--ensemble-size", type=int, default=None, help="members of the ensemble")
     parser.add_argument("--propagation", default=None, help="tsinf, ts1, expectation, mean")
+    parser.add_argument("--holdout-ratio", type=float, default=None, help="refits' holdout share (0: none)")
     parser.add_argument("--risk", type=float, default=None, help="particles' cost-std weight, < 0 optimistic")
     parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate the final controller")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_pets"))
@@ -155,7 +156,8 @@ def main() -> None:
                                 epochs=args.epochs, max_steps=args.max_steps, stop_on=args.stop_on,
                                 particles=args.particles, seed_episodes=args.seed_episodes,
                                 hidden=args.hidden, depth=args.depth, ensemble_size=args.ensemble_size,
-                                propagation=args.propagation, risk=args.risk))  # fmt: skip
+                                propagation=args.propagation, risk=args.risk,
+                                holdout_ratio=args.holdout_ratio))  # fmt: skip
         print(json.dumps(results[-1]), flush=True)
     has_bar = args.env in SOLVE_BARS
     if has_bar:

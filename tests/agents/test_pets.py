@@ -97,14 +97,16 @@ def test_the_refits_watch_the_score_the_config_names(tmp_path, monkeypatch, stop
 
     seen = []
     real = training.train_ensemble
-    monkeypatch.setattr(
-        training, "train_ensemble", lambda m, x, y, c: seen.append(c.stop_on) or real(m, x, y, c)
-    )
+    def spy(m, x, y, c):
+        seen.append((c.stop_on, c.holdout_ratio))
+        return real(m, x, y, c)
+
+    monkeypatch.setattr(training, "train_ensemble", spy)
     cfg = PETSConfig.for_env("HalfCheetah-v5", episodes=2, max_steps=5, population=20, iterations=1,
                              particles=2, horizon=3, ensemble_size=2, hidden=8, depth=1, epochs=2,
-                             stop_on=stop_on)  # fmt: skip
+                             stop_on=stop_on, holdout_ratio=0.25)  # fmt: skip
     PETS(cfg, tmp_path / "run", quiet=True).train()
-    assert seen == [stop_on]  # one refit, after the random episode
+    assert seen == [(stop_on, 0.25)]  # one refit, after the random episode
 
 
 def test_the_risk_setting_reaches_the_planners_costs(tmp_path):

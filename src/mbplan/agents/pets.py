@@ -102,6 +102,9 @@ class PETSConfig:
         epochs: the most epochs per refit (holdout early stopping ends most sooner).
         patience: early-stopping patience.
         stop_on: the holdout score early stopping watches, ``"nll"`` or ``"mse"``.
+        holdout_ratio: share of the transitions each refit holds out for early stopping and
+            the elites; 0 trains on all of them, stopping on the training MSE (with patience
+            at least the epochs: a fixed number of epochs, as the PETS paper's refits).
         max_steps: steps per episode (the env's limit if None).
         device: ``"cpu"`` or ``"cuda"``.
         bfloat16: run the ensemble's planning forward in bfloat16; unset (auto; None from Python): where
@@ -135,6 +138,7 @@ class PETSConfig:
     epochs: int = setting(300, low=1)
     patience: int = setting(25, low=1)
     stop_on: str = setting("nll", choices=STOP_ON)
+    holdout_ratio: float = setting(0.1, low=0.0, high=0.9)
     max_steps: int | None = setting(None, low=1)
     device: str = device_setting()
     bfloat16: bool | None = None
@@ -172,7 +176,7 @@ class PETS:
     """
 
     #: Settings added after checkpoints were written, with the value their code had.
-    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll", "reward": "task", "risk": 0.0}
+    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll", "reward": "task", "risk": 0.0, "holdout_ratio": 0.1}
     #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
     command = "train pets"
 
@@ -313,6 +317,7 @@ class PETS:
                 epochs=cfg.epochs,
                 patience=cfg.patience,
                 stop_on=cfg.stop_on,
+                holdout_ratio=cfg.holdout_ratio,
                 seed=cfg.seed + episode,
             )
             holdout_nll = metrics.holdout_nll[metrics.best_epoch]

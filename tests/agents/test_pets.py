@@ -97,6 +97,7 @@ def test_the_refits_watch_the_score_the_config_names(tmp_path, monkeypatch, stop
 
     seen = []
     real = training.train_ensemble
+
     def spy(m, x, y, c):
         seen.append((c.stop_on, c.holdout_ratio))
         return real(m, x, y, c)

@@ -186,3 +186,74 @@ def test_rollout_py_survivors_the_seed_and_a_single_sequence():
     risky = sampler(noisy[0], noisy[1], "ts1", particles=2, seed=3, risk=1.0)
     pc = two.particle_costs(torch.zeros(1), ACTIONS)
     assert torch.allclose(risky(torch.zeros(1), ACTIONS), pc.mean(dim=1) + pc.std(dim=1, unbiased=False))
+
+
+def test_rollout_py_survivors_optimism_names_shapes_and_termination():
+    """More of rollout.py's surviving mutants (docs/testing.md): each assertion kills one."""
+    from mbplan.rollout import Rollout, RolloutCost, SequenceRolloutCost, rollout_states
+
+    with pytest.raises(TypeError):
+        Rollout()  # abstract: a rollout must say how it costs sequences
+
+    x0 = torch.zeros(1)
+    # an optimistic (negative) risk subtracts the particles' spread: PETS's exploration setting
+    two = sampler([1.0, -1.0], [1.0, 1.0], "tsinf", seed=3)
+    pc = two.particle_costs(x0, ACTIONS)
+    for risk in (-0.5, -1.0):
+        bold = sampler([1.0, -1.0], [1.0, 1.0], "tsinf", seed=3, risk=risk)
+        assert torch.allclose(bold(x0, ACTIONS), pc.mean(dim=1) + risk * pc.std(dim=1, unbiased=False))
+    # one sequence alone gets its risk term and its spread reported; two particles are a spread
+    for n, particles in ((1, 4), (3, 2)):
+        acts = torch.zeros(n, 5, 1)
+        plain = sampler([1.0, -1.0], [0.0, 0.0], "tsinf", particles=particles, seed=3)
+        risky = sampler([1.0, -1.0], [0.0, 0.0], "tsinf", particles=particles, seed=3, risk=1.0)
+        pcs = plain.particle_costs(x0, acts)  # +-5 on the two members' particles: std 5
+        assert torch.allclose(risky(x0, acts), pcs.mean(dim=1) + 5.0)
+        assert risky.last_particle_std == pytest.approx(5.0)
+    # TS-1 redraws each particle's member every step, each sequence's particles still spread evenly
+    one_step = sampler([1.0, -1.0], [0.0, 0.0], "ts1", particles=4, seed=0).particle_costs(
+        x0, torch.zeros(50, 1, 1)
+    )
+    assert torch.all((one_step == 1.0).sum(dim=1) == 2)
+    with pytest.raises(ValueError, match="num_particles"):
+        sampler([1.0], [0.0], "ts1", particles=0)
+    # with no risk, infinite particle costs stay infinite (0 * the NaN spread must not be added)
+    inf = sampler([float("inf")] * 2, [0.0, 0.0], "tsinf")(x0, ACTIONS)
+    assert torch.all(torch.isposinf(inf))
+    # a propagation named at run time (from a command line) is the same propagation
+    for name in ("mean", "tsinf"):
+        built = "".join(list(name))
+        a = sampler([1.0, -1.0], [1.0, 1.0], name, seed=5).particle_costs(x0, ACTIONS)
+        b = sampler([1.0, -1.0], [1.0, 1.0], built, seed=5).particle_costs(x0, ACTIONS)
+        assert built is not name and torch.equal(a, b)
+
+    def step(x, u):
+        return x + u
+
+    def cost(x, u, nxt):
+        return nxt[:, 0]
+
+    class Sequences:
+        def rollout_sequences(self, state, actions):
+            return state.reshape(1, 1, -1).to(torch.float64) + actions.cumsum(dim=1).to(torch.float64)
+
+    # actions must be (N, H, nu): a single sequence or a 4-d batch is named, not broadcast
+    for rollout in (RolloutCost(step, cost), SequenceRolloutCost(Sequences(), cost), two.particle_costs):
+        for bad in (torch.zeros(5, 1), torch.zeros(2, 3, 5, 1)):
+            with pytest.raises(ValueError, match=r"\(N, H, nu\)"):
+                rollout(x0, bad)
+    # a dynamics that returns a bigger state than it took is named
+    with pytest.raises(ValueError, match="a state must come out as it went in"):
+        RolloutCost(lambda x, u: torch.cat([x, u], dim=1), cost)(x0, torch.zeros(2, 3, 1))
+    # the options are keyword-only: a third positional argument is an error, not a terminal cost
+    with pytest.raises(TypeError):
+        RolloutCost(step, cost, lambda x: x[:, 0])  # type: ignore[misc]
+    # rollout_states from a state of two entries
+    states = rollout_states(lambda x, u: x + u, torch.tensor([1.0, 2.0]), torch.ones(3, 1))
+    assert states.shape == (4, 2) and states[-1].tolist() == [4.0, 5.0]
+    # a sequence model's terminal cost counts only where no step terminated
+    seq = SequenceRolloutCost(
+        Sequences(), cost, terminal_cost=lambda x: 100.0 + 0 * x[:, 0], terminated=lambda x: x[:, 0] > 1.5
+    )
+    acts = torch.tensor([[[1.0], [1.0], [1.0]], [[0.1], [0.1], [0.1]]])  # the first passes 1.5 at step 2
+    torch.testing.assert_close(seq(x0, acts), torch.tensor([1.0 + 2.0, 0.1 + 0.2 + 0.3 + 100.0]))

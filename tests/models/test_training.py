@@ -1,0 +1,111 @@
+"""`train_ensemble`'s edges, as its mutation session found them untested (docs/testing.md)."""
+
+import math
+
+import pytest
+import torch
+
+from mbplan.models import ProbabilisticEnsemble
+from mbplan.training import TrainConfig, TrainingMetrics, _holdout_scores
+
+
+def data(n=40, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g) * 2 - 1
+    return x, torch.sin(3 * x) + 0.05 * torch.randn(n, 1, generator=g)
+
+
+def test_the_holdout_nll_is_the_gaussian_negative_log_likelihood_per_entry():
+    class Fixed:
+        num_members, probabilistic = 2, True
+
+        def __call__(self, xe):
+            mean = torch.stack([xe[0] * 0.5, xe[1] - 1.0])
+            logvar = torch.stack([torch.full_like(xe[0], -1.0), torch.full_like(xe[1], 0.7)])
+            return mean, logvar
+
+    x = torch.linspace(-1, 1, 7).reshape(7, 1)
+    y = torch.cos(x)
+    mse, nll = _holdout_scores(Fixed(), x, y)
+    for e, (mean, logvar) in enumerate([(x * 0.5, -1.0), (x - 1.0, 0.7)]):
+        law = torch.distributions.Normal(mean, math.exp(logvar / 2))
+        assert float(nll[e]) == pytest.approx(float(-law.log_prob(y).mean()), rel=1e-5)
+        assert float(mse[e]) == pytest.approx(float(((mean - y) ** 2).mean()), rel=1e-6)
+
+
+def test_the_training_figures_are_the_fits_own():
+    # one batch, every row, no holdout, deterministic members: the first epoch's training
+    # MSE is the initial weights' own, and the loss (the MSE summed over members) per member
+    x, y = data(n=40)
+    ens = ProbabilisticEnsemble(1, 1, 3, hidden=8, depth=1, probabilistic=False, seed=0)
+    ens.set_normalizers(x, y)
+    with torch.no_grad():
+        xn, yn = (x - ens.x_mean) / ens.x_std, (y - ens.y_mean) / ens.y_std
+        first = float(((ens(xn.expand(3, -1, -1))[0] - yn) ** 2).mean())
+    m = ens.fit(x, y, epochs=3, patience=10, holdout_ratio=0.0, bootstrap=False, seed=0)
+    assert m.train_mse[0] == pytest.approx(first, rel=1e-5)
+    assert m.train_loss == pytest.approx(m.train_mse, rel=1e-6)
+    # with no holdout the watched score is the training MSE, per member, and no NLL
+    assert m.holdout_mse == pytest.approx(m.train_mse, rel=1e-6) and all(math.isnan(v) for v in m.holdout_nll)
+    assert m.member_holdout_mse == pytest.approx([m.train_mse[m.best_epoch]] * 3, rel=1e-6)
+
+
+def test_a_holdout_needs_ten_rows():
+    x, y = data(n=10)
+    ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
+    assert math.isfinite(ens.fit(x, y, epochs=2, holdout_ratio=0.1).holdout_nll[0])  # one row held out
+    ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
+    assert math.isnan(ens.fit(x[:9], y[:9], epochs=2, holdout_ratio=0.1).holdout_nll[0])
+
+
+@pytest.mark.parametrize("improvement", ["mean", "member"])
+def test_a_fit_that_does_not_move_stops_after_its_patience(improvement):
+    # a learning rate too small to change a float32 weight: the first epoch is the only
+    # improvement, then `patience` epochs count for nothing and the fit stops
+    x, y = data(n=100)
+    ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
+    m = ens.fit(x, y, epochs=50, patience=3, lr=1e-30, stop_on="mse", improvement=improvement, seed=0)
+    assert m.epochs_run == 4 and m.best_epoch == 0
+
+
+def test_an_improvement_below_a_millionth_does_not_reset_the_patience(monkeypatch):
+    # scripted holdout scores creeping down by 1e-7 an epoch: never an improvement after the first
+    import mbplan.training as training
+
+    scores = iter(1.0 - 1e-7 * torch.arange(50, dtype=torch.float64))
+
+    def scripted(model, x, y):
+        s = float(next(scores))
+        return torch.full((model.num_members,), s), torch.full((model.num_members,), s)
+
+    monkeypatch.setattr(training, "_holdout_scores", scripted)
+    x, y = data(n=100)
+    m = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0).fit(x, y, epochs=50, patience=3, seed=0)
+    assert m.epochs_run == 4 and m.best_epoch == 0
+
+
+def test_two_members_train_on_their_own_bootstraps_and_every_row_is_drawn():
+    x, y = data(n=30)
+
+    def fit(bootstrap, members=2, n=30):
+        ens = ProbabilisticEnsemble(1, 1, members, hidden=8, depth=1, seed=0)
+        ens.fit(x[:n], y[:n], epochs=5, holdout_ratio=0.0, bootstrap=bootstrap, seed=1)
+        return ens.predict(x)[0]
+
+    assert not torch.allclose(fit(True), fit(False))
+    # with two rows, each of 16 members' bootstraps holds both or one of them twice: every
+    # row is fitted by the members that drew it and missed by those that drew the other alone
+    x, y = torch.tensor([[0.0], [1.0]]), torch.tensor([[-1.0], [1.0]])
+    ens = ProbabilisticEnsemble(1, 1, 16, hidden=16, depth=1, seed=0)
+    ens.fit(x, y, epochs=300, lr=1e-2, holdout_ratio=0.0, seed=3)
+    errors = (ens.predict(x)[0] - y).abs().squeeze(-1)  # (members, rows)
+    assert torch.all(errors.min(dim=0).values < 0.1) and torch.all(errors.max(dim=0).values > 0.5)
+
+
+def test_the_settings_are_checked_one_by_one():
+    TrainConfig(patience=1, epochs=1, batch_size=1, max_holdout=1)
+    assert TrainConfig().batch_size == 256 and TrainConfig().seed == 0
+    assert TrainingMetrics().best_epoch == -1 and TrainingMetrics().epochs_run == 0  # no epoch yet
+    for bad in (dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(lr=-1e-3), dict(patience=0)):
+        with pytest.raises(ValueError, match="invalid training settings"):
+            TrainConfig(**bad)

@@ -1,0 +1,90 @@
+"""MBPO on Hopper-v5 against the paper's official curve, every seed in one figure (issue 27).
+
+The official curve is issue 27's reading of the MBPO authors' released results (as
+plotted in ``Xingyu-Lin/mbpo_pytorch``'s ``results/hopper.png``, +-150): ~575 at 20 000
+env steps, ~1 700 at 50 000, ~3 300 at 100 000, ~3 375 at 120 000, drawn as a band
+through those points. The issue's targets are on the seeds' mean: >= 450 at 20 000,
+>= 1 500 at 50 000, >= 3 000 at 100 000. Each run is a run directory (its
+``progress.csv``) or a CSV with ``env_steps`` and ``eval_return`` columns (the seed whose
+folder was lost: ``benchmarks/data/mbpo_hopper_paper_s0.csv``).
+
+Run: ``python benchmarks/hopper_curve.py --run "seed 0=benchmarks/data/mbpo_hopper_paper_s0.csv"
+--run "seed 1=runs/mbpo_hopper_paper_s1" --out docs/gallery/mbpo_hopper_vs_paper.png``.
+Prints each run's return at the three points (the evaluation at that step) and the mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+#: (env steps, return): issue 27's reading of the official curve, +-150 (only these four points).
+OFFICIAL = [(20_000, 575.0), (50_000, 1_700.0), (100_000, 3_300.0), (120_000, 3_375.0)]
+BAND = 150.0
+TARGETS = {20_000: 450.0, 50_000: 1_500.0, 100_000: 3_000.0}
+
+
+def read(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Evaluation steps and returns of a run directory or a CSV file."""
+    f = path / "progress.csv" if path.is_dir() else path
+    with f.open() as fh:
+        rows = [r for r in csv.DictReader(line for line in fh if not line.startswith("#"))]
+    rows = [r for r in rows if r.get("eval_return") not in (None, "")]
+    return np.array([int(float(r["env_steps"])) for r in rows]), np.array(
+        [float(r["eval_return"]) for r in rows]
+    )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", action="append", required=True, metavar="LABEL=PATH", help="a run, repeatable")
+    p.add_argument("--out", type=Path, default=Path("docs/gallery/mbpo_hopper_vs_paper.png"))
+    args = p.parse_args()
+    runs = {}
+    for item in args.run:
+        label, _, path = item.partition("=")
+        if not path:
+            p.error(f"--run takes LABEL=PATH, got {item!r}")
+        runs[label] = read(Path(path))
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    xs, ys = np.array([s for s, _ in OFFICIAL]), np.array([r for _, r in OFFICIAL])
+    ax.fill_between(xs, ys - BAND, ys + BAND, color="0.85", label="official MBPO (read off its plot, ±150)")
+    ax.plot(xs, ys, color="0.4", lw=1)
+    for step, level in TARGETS.items():
+        ax.plot([step], [level], marker="v", color="k", ls="none")
+    ax.plot([], [], marker="v", color="k", ls="none", label="issue 27's targets (seeds' mean)")
+    print("| run | " + " | ".join(f"{s // 1000}k" for s in TARGETS) + " | last evaluation |")
+    print("|---|" + "---:|" * (len(TARGETS) + 1))
+    at: dict[int, list[float]] = {s: [] for s in TARGETS}
+    for label, (steps, returns) in runs.items():
+        ax.plot(steps, returns, lw=1.2, label=f"mbplan, {label}")
+        cells = []
+        for s in TARGETS:
+            hit = returns[steps == s]
+            cells.append(f"{hit[0]:.0f}" if hit.size else "—")
+            if hit.size:
+                at[s].append(float(hit[0]))
+        print(f"| {label} | " + " | ".join(cells) + f" | {returns[-1]:.0f} at {steps[-1]} |")
+    means = [f"{np.mean(v):.0f} ({len(v)})" if v else "—" for v in at.values()]
+    print("| mean (seeds) | " + " | ".join(means) + " | |")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation return (5 deterministic episodes)")
+    ax.set_title("MBPO on Hopper-v5: mbplan's seeds against the paper's curve")
+    ax.set_xlim(0, 120_000)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -24,7 +24,7 @@ def test_the_holdout_nll_is_the_gaussian_negative_log_likelihood_per_entry():
             logvar = torch.stack([torch.full_like(xe[0], -1.0), torch.full_like(xe[1], 0.7)])
             return mean, logvar
 
-    x = torch.linspace(-1, 1, 7).reshape(7, 1)
+    x = torch.linspace(-1, 1, 14).reshape(7, 2)  # two features: every member sees every row
     y = torch.cos(x)
     mse, nll = _holdout_scores(Fixed(), x, y)
     for e, (mean, logvar) in enumerate([(x * 0.5, -1.0), (x - 1.0, 0.7)]):
@@ -68,20 +68,46 @@ def test_a_fit_that_does_not_move_stops_after_its_patience(improvement):
     assert m.epochs_run == 4 and m.best_epoch == 0
 
 
-def test_an_improvement_below_a_millionth_does_not_reset_the_patience(monkeypatch):
-    # scripted holdout scores creeping down by 1e-7 an epoch: never an improvement after the first
+def scripted(monkeypatch, scores):
+    """Make every epoch's holdout scores (each member's MSE and NLL) the next of ``scores``."""
     import mbplan.training as training
 
-    scores = iter(1.0 - 1e-7 * torch.arange(50, dtype=torch.float64))
+    it = iter(scores)
 
-    def scripted(model, x, y):
-        s = float(next(scores))
+    def fake(model, x, y):
+        s = float(next(it))
         return torch.full((model.num_members,), s), torch.full((model.num_members,), s)
 
-    monkeypatch.setattr(training, "_holdout_scores", scripted)
+    monkeypatch.setattr(training, "_holdout_scores", fake)
+
+
+def test_an_improvement_below_a_millionth_does_not_reset_the_patience(monkeypatch):
+    scripted(monkeypatch, 1.0 - 1e-7 * torch.arange(50, dtype=torch.float64))  # creeping down
     x, y = data(n=100)
     m = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0).fit(x, y, epochs=50, patience=3, seed=0)
     assert m.epochs_run == 4 and m.best_epoch == 0
+
+
+def test_the_member_rule_counts_only_a_relative_gain_above_its_threshold(monkeypatch):
+    # each member's holdout MSE falls by 0.5% once, then stays: below a 1% threshold
+    scripted(monkeypatch, [0.1] + [0.0995] * 49)
+    x, y = data(n=100)
+    ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
+    m = ens.fit(
+        x, y, epochs=50, patience=3, stop_on="mse", improvement="member", min_improvement=0.01, seed=0
+    )
+    assert m.epochs_run == 4 and m.best_epoch == 0
+
+
+@pytest.mark.parametrize("score", [float("nan"), 0.5])
+def test_scores_that_never_improve_stop_a_long_patience(monkeypatch, score):
+    # NaN scores never improve (the fit stops after `patience` epochs, not one sooner); a
+    # patience past CPython's cached small integers still ends the fit
+    patience = 3 if score != score else 300
+    scripted(monkeypatch, [score] * 400 if score != score else [1.0] + [score] * 399)
+    x, y = data(n=20)
+    m = ProbabilisticEnsemble(1, 1, 2, hidden=4, depth=1, seed=0).fit(x, y, epochs=400, patience=patience)
+    assert m.epochs_run == (patience if score != score else patience + 2)
 
 
 def test_two_members_train_on_their_own_bootstraps_and_every_row_is_drawn():
@@ -100,6 +126,13 @@ def test_two_members_train_on_their_own_bootstraps_and_every_row_is_drawn():
     ens.fit(x, y, epochs=300, lr=1e-2, holdout_ratio=0.0, seed=3)
     errors = (ens.predict(x)[0] - y).abs().squeeze(-1)  # (members, rows)
     assert torch.all(errors.min(dim=0).values < 0.1) and torch.all(errors.max(dim=0).values > 0.5)
+    # without bootstraps every member trains on both rows
+    ens = ProbabilisticEnsemble(1, 1, 16, hidden=16, depth=1, seed=0)
+    ens.fit(x, y, epochs=300, lr=1e-2, holdout_ratio=0.0, bootstrap=False, seed=3)
+    assert float((ens.predict(x)[0] - y).abs().max()) < 0.1
+    # one member alone trains on every row, bootstrap or not
+    x, y = data(n=30)
+    assert torch.equal(fit(True, members=1), fit(False, members=1))
 
 
 def test_the_settings_are_checked_one_by_one():
@@ -109,3 +142,8 @@ def test_the_settings_are_checked_one_by_one():
     for bad in (dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(lr=-1e-3), dict(patience=0)):
         with pytest.raises(ValueError, match="invalid training settings"):
             TrainConfig(**bad)
+    with pytest.raises(ValueError, match="min_improvement must be in"):
+        TrainConfig(min_improvement=1.0)
+    for ratio in (-0.5, 1.0, 1.5):
+        with pytest.raises(ValueError, match="holdout_ratio must be in"):
+            TrainConfig(holdout_ratio=ratio)

@@ -75,8 +75,9 @@ def scripted(monkeypatch, scores):
     it = iter(scores)
 
     def fake(model, x, y):
-        s = float(next(it))
-        return torch.full((model.num_members,), s), torch.full((model.num_members,), s)
+        s = float(next(it))  # float64: a score is exactly the value scripted
+        full = torch.full((model.num_members,), s, dtype=torch.float64)
+        return full, full.clone()
 
     monkeypatch.setattr(training, "_holdout_scores", fake)
 
@@ -86,6 +87,13 @@ def test_an_improvement_below_a_millionth_does_not_reset_the_patience(monkeypatc
     x, y = data(n=100)
     m = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0).fit(x, y, epochs=50, patience=3, seed=0)
     assert m.epochs_run == 4 and m.best_epoch == 0
+
+
+def test_a_score_exactly_a_millionth_lower_is_not_an_improvement(monkeypatch):
+    scripted(monkeypatch, [1.0] + [1.0 - 1e-6] * 49)
+    x, y = data(n=100)
+    m = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0).fit(x, y, epochs=50, patience=3, seed=0)
+    assert m.epochs_run == 4
 
 
 def test_the_member_rule_counts_only_a_relative_gain_above_its_threshold(monkeypatch):
@@ -137,7 +145,7 @@ def test_two_members_train_on_their_own_bootstraps_and_every_row_is_drawn():
 
 def test_the_settings_are_checked_one_by_one():
     TrainConfig(patience=1, epochs=1, batch_size=1, max_holdout=1)
-    assert TrainConfig().batch_size == 256 and TrainConfig().seed == 0
+    assert (TrainConfig().epochs, TrainConfig().batch_size, TrainConfig().seed) == (200, 256, 0)
     assert TrainingMetrics().best_epoch == -1 and TrainingMetrics().epochs_run == 0  # no epoch yet
     for bad in (dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(lr=-1e-3), dict(patience=0)):
         with pytest.raises(ValueError, match="invalid training settings"):

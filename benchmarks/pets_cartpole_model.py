@@ -88,7 +88,6 @@ def one(run: Path, config: dict[str, Any], k: int, variant: dict[str, Any]) -> d
     )  # fmt: skip
     fit_s = time.perf_counter() - t0
     horizon = int(cfg["horizon"])
-    low, high = env.action_space.low, env.action_space.high
 
     def planner() -> Any:
         return make_planner(
@@ -136,7 +135,6 @@ def one(run: Path, config: dict[str, Any], k: int, variant: dict[str, Any]) -> d
         k=k, transitions=n, fit_s=fit_s, best_epoch=int(metrics.best_epoch), ref_return=-float(np.sum(costs)),
         ref_solved=ref_solved, j_model_ref=float(j_model[0]), j_model_plan=float(j_model[1]),
         j_true_ref=float(j_true[0]), j_true_plan=float(j_true[1]), tip_error=errors,
-        low=float(low[0]), high=float(high[0]),
     )  # fmt: skip
 
 

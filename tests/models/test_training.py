@@ -50,6 +50,40 @@ def test_the_training_figures_are_the_fits_own():
     assert m.member_holdout_mse == pytest.approx([m.train_mse[m.best_epoch]] * 3, rel=1e-6)
 
 
+def test_several_batches_an_epoch_and_a_second_fit_continuing_adam(capsys):
+    # 600 rows in batches of 256 (the last one short): every batch trains, the epoch's
+    # figures are the batches' means; the next fit continues the optimiser's state
+    x, y = data(n=600)
+    ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, probabilistic=False, seed=0)
+    m = ens.fit(x, y, epochs=5, patience=10, holdout_ratio=0.0, seed=0)
+    assert all(math.isfinite(v) for v in m.train_loss) and m.train_mse[-1] < m.train_mse[0] < 10
+    assert m.train_loss == pytest.approx(m.train_mse, rel=1e-6)
+    steps = int(next(iter(ens.optimizer_state["state"].values()))["step"])
+    assert steps == 5 * 3
+    ens.fit(x, y, epochs=2, patience=10, holdout_ratio=0.0, seed=0)
+    assert int(next(iter(ens.optimizer_state["state"].values()))["step"]) == steps + 2 * 3
+    assert capsys.readouterr().err == ""  # no progress bar unless asked for
+
+
+def test_names_built_at_run_time_choose_the_same_rules():
+    # settings read from a command line are equal strings, not the literals themselves
+    x, y = data(n=120)
+
+    def fit(stop_on, improvement):
+        ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
+        return ens.fit(x, y, epochs=40, patience=3, stop_on=stop_on, improvement=improvement, seed=0)
+
+    for stop_on, improvement in (("nll", "mean"), ("mse", "member")):
+        built = ("".join(list(stop_on)), "".join(list(improvement)))
+        assert built[0] is not stop_on and built[1] is not improvement
+        a, b = fit(stop_on, improvement), fit(*built)
+        assert (a.best_epoch, a.epochs_run, a.member_holdout_mse) == (
+            b.best_epoch,
+            b.epochs_run,
+            b.member_holdout_mse,
+        )
+
+
 def test_a_holdout_needs_ten_rows():
     x, y = data(n=10)
     ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
@@ -93,7 +127,7 @@ def test_a_score_exactly_a_millionth_lower_is_not_an_improvement(monkeypatch):
     scripted(monkeypatch, [1.0] + [1.0 - 1e-6] * 49)
     x, y = data(n=100)
     m = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0).fit(x, y, epochs=50, patience=3, seed=0)
-    assert m.epochs_run == 4
+    assert m.epochs_run == 4 and m.best_epoch == 0
 
 
 def test_the_member_rule_counts_only_a_relative_gain_above_its_threshold(monkeypatch):

@@ -66,22 +66,24 @@ def test_several_batches_an_epoch_and_a_second_fit_continuing_adam(capsys):
 
 
 def test_names_built_at_run_time_choose_the_same_rules():
-    # settings read from a command line are equal strings, not the literals themselves
-    x, y = data(n=120)
+    # settings read from a command line are equal strings, not the literals themselves; on
+    # this small noisy set each rule restores another epoch or other members than its rival
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(120, 1, generator=g) * 2 - 1
+    y = torch.sin(3 * x) + 0.3 * torch.randn(120, 1, generator=g)
 
     def fit(stop_on, improvement):
-        ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
-        return ens.fit(x, y, epochs=40, patience=3, stop_on=stop_on, improvement=improvement, seed=0)
-
-    for stop_on, improvement in (("nll", "mean"), ("mse", "member")):
-        built = ("".join(list(stop_on)), "".join(list(improvement)))
-        assert built[0] is not stop_on and built[1] is not improvement
-        a, b = fit(stop_on, improvement), fit(*built)
-        assert (a.best_epoch, a.epochs_run, a.member_holdout_mse) == (
-            b.best_epoch,
-            b.epochs_run,
-            b.member_holdout_mse,
+        ens = ProbabilisticEnsemble(1, 1, 3, hidden=64, depth=2, seed=1)
+        m = ens.fit(
+            x, y, epochs=150, patience=150, batch_size=16, stop_on=stop_on, improvement=improvement, seed=2
         )
+        return m.best_epoch, m.member_holdout_mse
+
+    nll, mse, member = fit("nll", "mean"), fit("mse", "mean"), fit("mse", "member")
+    assert nll != mse and member != mse
+    for name, want in (("nll", nll), ("mse", mse)):
+        assert fit("".join(list(name)), "mean") == want
+    assert fit("mse", "".join(list("member"))) == member
 
 
 def test_a_holdout_needs_ten_rows():

@@ -121,6 +121,13 @@ def _no_python_left_running(monkeypatch):
             proc.wait()
 
 
+def interval_data(n=300, low=-1.0, high=1.0, noise=0.05, seed=0):
+    """``n`` inputs uniform on ``[low, high]`` and targets ``sin(3 x)`` plus Gaussian noise, seeded."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g) * (high - low) + low
+    return x, torch.sin(3 * x) + noise * torch.randn(n, 1, generator=g)
+
+
 def quadratic_objective(target: torch.Tensor):
     """Cost sum_t ||u_t - target_t||^2 for actions (N, H, nu)."""
 

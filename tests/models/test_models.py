@@ -12,12 +12,7 @@ from mbplan.models import (
     ProbabilisticEnsemble,
     decompose_uncertainty,
 )
-
-
-def interval_data(n=300, low=-1.0, high=1.0, noise=0.05, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    x = torch.rand(n, 1, generator=g) * (high - low) + low
-    return x, torch.sin(3 * x) + noise * torch.randn(n, 1, generator=g)
+from tests.conftest import interval_data
 
 
 def test_decompose_uncertainty():

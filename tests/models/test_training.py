@@ -7,12 +7,7 @@ import torch
 
 from mbplan.models import ProbabilisticEnsemble
 from mbplan.training import TrainConfig, TrainingMetrics, _holdout_scores
-
-
-def data(n=40, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    x = torch.rand(n, 1, generator=g) * 2 - 1
-    return x, torch.sin(3 * x) + 0.05 * torch.randn(n, 1, generator=g)
+from tests.conftest import interval_data
 
 
 def test_the_holdout_nll_is_the_gaussian_negative_log_likelihood_per_entry():
@@ -36,7 +31,7 @@ def test_the_holdout_nll_is_the_gaussian_negative_log_likelihood_per_entry():
 def test_the_training_figures_are_the_fits_own():
     # one batch, every row, no holdout, deterministic members: the first epoch's training
     # MSE is the initial weights' own, and the loss (the MSE summed over members) per member
-    x, y = data(n=40)
+    x, y = interval_data(n=40)
     ens = ProbabilisticEnsemble(1, 1, 3, hidden=8, depth=1, probabilistic=False, seed=0)
     ens.set_normalizers(x, y)
     with torch.no_grad():
@@ -53,7 +48,7 @@ def test_the_training_figures_are_the_fits_own():
 def test_several_batches_an_epoch_and_a_second_fit_continuing_adam(capsys):
     # 600 rows in batches of 256 (the last one short): every batch trains, the epoch's
     # figures are the batches' means; the next fit continues the optimiser's state
-    x, y = data(n=600)
+    x, y = interval_data(n=600)
     ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, probabilistic=False, seed=0)
     m = ens.fit(x, y, epochs=5, patience=10, holdout_ratio=0.0, seed=0)
     assert all(math.isfinite(v) for v in m.train_loss) and m.train_mse[-1] < m.train_mse[0] < 10
@@ -68,9 +63,7 @@ def test_several_batches_an_epoch_and_a_second_fit_continuing_adam(capsys):
 def test_names_built_at_run_time_choose_the_same_rules():
     # settings read from a command line are equal strings, not the literals themselves; on
     # this small noisy set each rule restores another epoch or other members than its rival
-    g = torch.Generator().manual_seed(0)
-    x = torch.rand(120, 1, generator=g) * 2 - 1
-    y = torch.sin(3 * x) + 0.3 * torch.randn(120, 1, generator=g)
+    x, y = interval_data(n=120, noise=0.3)
 
     def fit(stop_on, improvement):
         ens = ProbabilisticEnsemble(1, 1, 3, hidden=64, depth=2, seed=1)
@@ -87,7 +80,7 @@ def test_names_built_at_run_time_choose_the_same_rules():
 
 
 def test_a_holdout_needs_ten_rows():
-    x, y = data(n=10)
+    x, y = interval_data(n=10)
     ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
     assert math.isfinite(ens.fit(x, y, epochs=2, holdout_ratio=0.1).holdout_nll[0])  # one row held out
     ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
@@ -98,7 +91,7 @@ def test_a_holdout_needs_ten_rows():
 def test_a_fit_that_does_not_move_stops_after_its_patience(improvement):
     # a learning rate too small to change a float32 weight: the first epoch is the only
     # improvement, then `patience` epochs count for nothing and the fit stops
-    x, y = data(n=100)
+    x, y = interval_data(n=100)
     ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
     m = ens.fit(x, y, epochs=50, patience=3, lr=1e-30, stop_on="mse", improvement=improvement, seed=0)
     assert m.epochs_run == 4 and m.best_epoch == 0
@@ -120,14 +113,14 @@ def scripted(monkeypatch, scores):
 
 def test_an_improvement_below_a_millionth_does_not_reset_the_patience(monkeypatch):
     scripted(monkeypatch, 1.0 - 1e-7 * torch.arange(50, dtype=torch.float64))  # creeping down
-    x, y = data(n=100)
+    x, y = interval_data(n=100)
     m = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0).fit(x, y, epochs=50, patience=3, seed=0)
     assert m.epochs_run == 4 and m.best_epoch == 0
 
 
 def test_a_score_exactly_a_millionth_lower_is_not_an_improvement(monkeypatch):
     scripted(monkeypatch, [1.0] + [1.0 - 1e-6] * 49)
-    x, y = data(n=100)
+    x, y = interval_data(n=100)
     m = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0).fit(x, y, epochs=50, patience=3, seed=0)
     assert m.epochs_run == 4 and m.best_epoch == 0
 
@@ -135,7 +128,7 @@ def test_a_score_exactly_a_millionth_lower_is_not_an_improvement(monkeypatch):
 def test_the_member_rule_counts_only_a_relative_gain_above_its_threshold(monkeypatch):
     # each member's holdout MSE falls by 0.5% once, then stays: below a 1% threshold
     scripted(monkeypatch, [0.1] + [0.0995] * 49)
-    x, y = data(n=100)
+    x, y = interval_data(n=100)
     ens = ProbabilisticEnsemble(1, 1, 2, hidden=8, depth=1, seed=0)
     m = ens.fit(
         x, y, epochs=50, patience=3, stop_on="mse", improvement="member", min_improvement=0.01, seed=0
@@ -149,13 +142,13 @@ def test_scores_that_never_improve_stop_a_long_patience(monkeypatch, score):
     # patience past CPython's cached small integers still ends the fit
     patience = 3 if score != score else 300
     scripted(monkeypatch, [score] * 400 if score != score else [1.0] + [score] * 399)
-    x, y = data(n=20)
+    x, y = interval_data(n=20)
     m = ProbabilisticEnsemble(1, 1, 2, hidden=4, depth=1, seed=0).fit(x, y, epochs=400, patience=patience)
     assert m.epochs_run == (patience if score != score else patience + 2)
 
 
 def test_two_members_train_on_their_own_bootstraps_and_every_row_is_drawn():
-    x, y = data(n=30)
+    x, y = interval_data(n=30)
 
     def fit(bootstrap, members=2, n=30):
         ens = ProbabilisticEnsemble(1, 1, members, hidden=8, depth=1, seed=0)
@@ -175,7 +168,7 @@ def test_two_members_train_on_their_own_bootstraps_and_every_row_is_drawn():
     ens.fit(x, y, epochs=300, lr=1e-2, holdout_ratio=0.0, bootstrap=False, seed=3)
     assert float((ens.predict(x)[0] - y).abs().max()) < 0.1
     # one member alone trains on every row, bootstrap or not
-    x, y = data(n=30)
+    x, y = interval_data(n=30)
     assert torch.equal(fit(True, members=1), fit(False, members=1))
 
 

@@ -53,6 +53,11 @@ def sampler(offsets, variances, propagation, particles=4, **kw):
 ACTIONS = torch.zeros(3, 5, 1)  # N = 3 sequences, H = 5
 
 
+def integrator(x, u):
+    """``x' = x + u``: a known model for the rollouts' own tests."""
+    return x + u
+
+
 def test_tsinf_binds_each_particle_to_one_member():
     pc = sampler([1.0, -1.0], [0.0, 0.0], "tsinf").particle_costs(torch.zeros(1), ACTIONS)
     assert pc.shape == (3, 4)
@@ -170,9 +175,6 @@ def test_rollout_py_survivors_the_seed_and_a_single_sequence():
     # rollout_states takes one (H, nu) sequence as well as a batch, the start state first
     from mbplan.rollout import rollout_states
 
-    def integrator(x, u):
-        return x + u
-
     one = rollout_states(integrator, torch.tensor([1.0]), torch.ones(4, 1))
     assert one.shape == (5, 1) and one[:, 0].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
     batch = rollout_states(integrator, torch.tensor([1.0]), torch.ones(1, 4, 1))
@@ -227,9 +229,6 @@ def test_rollout_py_survivors_optimism_names_shapes_and_termination():
         b = sampler([1.0, -1.0], [1.0, 1.0], built, seed=5).particle_costs(x0, ACTIONS)
         assert built is not name and torch.equal(a, b)
 
-    def step(x, u):
-        return x + u
-
     def cost(x, u, nxt):
         return nxt[:, 0]
 
@@ -238,7 +237,8 @@ def test_rollout_py_survivors_optimism_names_shapes_and_termination():
             return state.reshape(1, 1, -1).to(torch.float64) + actions.cumsum(dim=1).to(torch.float64)
 
     # actions must be (N, H, nu): a single sequence or a 4-d batch is named, not broadcast
-    for rollout in (RolloutCost(step, cost), SequenceRolloutCost(Sequences(), cost), two.particle_costs):
+    rollouts = (RolloutCost(integrator, cost), SequenceRolloutCost(Sequences(), cost), two.particle_costs)
+    for rollout in rollouts:
         for bad in (torch.zeros(5, 1), torch.zeros(2, 3, 5, 1)):
             with pytest.raises(ValueError, match=r"\(N, H, nu\)"):
                 rollout(x0, bad)
@@ -247,9 +247,9 @@ def test_rollout_py_survivors_optimism_names_shapes_and_termination():
         RolloutCost(lambda x, u: torch.cat([x, u], dim=1), cost)(x0, torch.zeros(2, 3, 1))
     # the options are keyword-only: a third positional argument is an error, not a terminal cost
     with pytest.raises(TypeError):
-        RolloutCost(step, cost, lambda x: x[:, 0])  # type: ignore[misc]
+        RolloutCost(integrator, cost, lambda x: x[:, 0])  # type: ignore[misc]
     # rollout_states from a state of two entries
-    states = rollout_states(lambda x, u: x + u, torch.tensor([1.0, 2.0]), torch.ones(3, 1))
+    states = rollout_states(integrator, torch.tensor([1.0, 2.0]), torch.ones(3, 1))
     assert states.shape == (4, 2) and states[-1].tolist() == [4.0, 5.0]
     # a sequence model's terminal cost counts only where no step terminated
     seq = SequenceRolloutCost(

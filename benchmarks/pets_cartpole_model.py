@@ -66,13 +66,12 @@ def tip(state: torch.Tensor, length: float) -> torch.Tensor:
     return torch.stack([state[..., 0] + length * torch.sin(th), -length * torch.cos(th)], -1)
 
 
-def one(run: Path, config: dict[str, Any], k: int, variant: dict[str, Any]) -> dict[str, Any]:
-    """Fit on ``k`` episodes of ``run``'s data, plan from episode ``k``'s start; the figures."""
+def one(run: Path, data: Any, config: dict[str, Any], k: int, variant: dict[str, Any]) -> dict[str, Any]:
+    """Fit on ``k`` episodes of ``run``'s transitions ``data``, plan from episode ``k``'s start."""
     cfg = {**config, **variant}
     seed = int(config["seed"])
     task = make_task(ENV)
     env = task.make_env()
-    data = ReplayBuffer.load(run / "checkpoint" / "buffer.npz").get()
     n = EPISODE * k
     if len(data.obs) < n:
         raise SystemExit(f"{run} holds {len(data.obs)} transitions, fewer than {k} episodes of {EPISODE}")
@@ -162,10 +161,11 @@ def main() -> None:
         config = json.loads((run / "config.json").read_text())
         if config["env"] != ENV:
             p.error(f"{run} is a {config['env']} run, not {ENV}")
+        data = ReplayBuffer.load(run / "checkpoint" / "buffer.npz").get()  # every transition, in order
         for name in args.variant:
             for k in args.after:
                 torch.manual_seed(int(config["seed"]) + k)
-                r = {"run": str(run), "variant": name, **one(run, config, k, VARIANTS[name])}
+                r = {"run": str(run), "variant": name, **one(run, data, config, k, VARIANTS[name])}
                 out.append(r)
                 e = r["tip_error"]
                 print(

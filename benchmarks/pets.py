@@ -9,7 +9,8 @@ issue asks that their returns trend upward, so every seed's returns are also pri
 as means of consecutive blocks of five episodes.
 
 Run: ``python benchmarks/pets.py --env mbplan/CartPoleSwingUp-v0 --seeds 0 1 2 3 4
-[--episodes 10] [--bfloat16] [--out runs/bench_pets]``.
+[--episodes 10] [--bfloat16] [--out runs/bench_pets] [--resume]``. ``--resume`` continues
+seeds stopped part-way (their folders hold a checkpoint), judging their earlier episodes again.
 
 ``--speed`` instead times one planning step at mbrl-lib's cart-pole PETS settings
 (5 x 200 x 3 ensemble, population 500, 5 CEM iterations, 20 particles, horizon 15), in
@@ -21,6 +22,7 @@ with a per-op breakdown from ``torch.profiler``.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 from pathlib import Path
 from typing import Any
@@ -53,19 +55,49 @@ def means_of_five(returns: list[float]) -> list[float]:
     return [float(np.mean(returns[i : i + 5])) for i in range(0, len(returns), 5)]
 
 
-def run_seed(env: str, seed: int, episodes: int, out: Path, eval_episodes: int = 0,
+def episodes_done(folder: Path) -> int:
+    """How many episodes a stopped seed's run folder holds (its ``progress.csv`` rows; 0 if none)."""
+    progress = folder / "progress.csv"
+    if not (folder / "checkpoint").exists() or not progress.exists():
+        return 0
+    with progress.open() as f:
+        return max(sum(1 for _ in f) - 1, 0)
+
+
+def episode_solved(env: str, agent: PETS, folder: Path, ep: int) -> bool | None:
+    """:func:`solved` for episode ``ep`` of a run. The cart-pole's bar reads the episode's last
+    10 steps, found by where ``progress.csv``'s cumulative ``env_steps`` says it ended (an episode
+    cut by a signal keeps its transitions in the buffer, so episodes do not start at fixed rows)."""
+    if env != "mbplan/CartPoleSwingUp-v0":
+        return solved(env, agent, agent.returns[ep])
+    with (folder / "progress.csv").open() as f:
+        end = [int(row["env_steps"]) for row in csv.DictReader(f)][ep]
+    return swing_up_held(-agent.buffer.get(np.arange(end - 10, end)).reward)
+
+
+def run_seed(env: str, seed: int, episodes: int, out: Path, eval_episodes: int = 0, resume: bool = False,
              **overrides: Any) -> dict[str, Any]:  # fmt: skip
-    config = PETSConfig.for_env(env, episodes=1, seed=seed, **overrides)
-    agent = PETS(config, out / f"seed{seed}", quiet=True)
+    """Train one seed episode by episode, judging each; ``resume`` continues a stopped seed's folder
+    (its earlier episodes judged again from the checkpointed buffer) instead of starting over."""
+    folder = out / f"seed{seed}"
+    done = episodes_done(folder) if resume else 0
+    config = PETSConfig.for_env(env, episodes=max(done, 1), seed=seed, **overrides)
+    agent = PETS(config, folder, quiet=True)
     solved_at = None
-    for ep in range(episodes):
-        agent.config.episodes = ep + 1
-        summary = agent.train(resume=ep > 0)
-        ok = solved(env, agent, summary["final_return"])
-        print(f"  seed {seed} episode {ep}: return {summary['final_return']:.1f}{' (solved)' if ok else ''}",
-              flush=True)  # fmt: skip
-        if ok and solved_at is None:
-            solved_at = ep + 1
+    judged = 0
+    agent.train(resume=done > 0)  # the first episode, or the checkpoint of a stopped seed
+    while True:
+        for ep in range(judged, min(agent.episodes_done, episodes)):
+            ok = episode_solved(env, agent, folder, ep)
+            print(f"  seed {seed} episode {ep}: return {agent.returns[ep]:.1f}{' (solved)' if ok else ''}",
+                  flush=True)  # fmt: skip
+            if ok and solved_at is None:
+                solved_at = ep + 1
+        judged = agent.episodes_done
+        if judged >= episodes:
+            break
+        agent.config.episodes = judged + 1
+        agent.train(resume=True)
     # the final controller on fixed starts, as benchmarks/sac.py evaluates SAC (seeds 10000 + 100 s + i)
     evals = agent.evaluate(eval_episodes, seed=10_000 + seed * 100) if eval_episodes else []
     if evals:
@@ -144,13 +176,14 @@ def main() -> None:
     parser.add_argument("--risk", type=float, default=None, help="particles' cost-std weight, < 0 optimistic")
     parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate the final controller")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_pets"))
+    parser.add_argument("--resume", action="store_true", help="continue seeds stopped part-way")
     args = parser.parse_args()
     if args.speed:
         plan_step_speed()
         return
     results = []
     for seed in args.seeds:
-        results.append(run_seed(args.env, seed, args.episodes, args.out, args.eval_episodes,
+        results.append(run_seed(args.env, seed, args.episodes, args.out, args.eval_episodes, args.resume,
                                 bfloat16=args.bfloat16, planner=args.planner, population=args.population,
                                 iterations=args.iterations, horizon=args.horizon, patience=args.patience,
                                 epochs=args.epochs, max_steps=args.max_steps, stop_on=args.stop_on,

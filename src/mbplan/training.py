@@ -10,9 +10,9 @@ creeps down by hundredths of a percent per epoch stops; the weights restored are
 the lowest-scoring ones seen. With ``improvement="member"`` the rule is MBPO's code's
 instead: each member keeps its own best holdout MSE and its own weights at it, an epoch
 counts as an improvement when any member beats its own best by ``min_improvement``, and
-each member's best weights are restored (the shared log-variance bounds stay as
-trained). ``max_holdout`` caps the holdout rows (MBPO's code: 5 000). The members with
-the lowest holdout MSE become the elites.
+each member's best weights are restored (the log-variance bounds, shared by the
+members, stay as trained unless there is one member). ``max_holdout`` caps the holdout
+rows (MBPO's code: 5 000). The members with the lowest holdout MSE become the elites.
 """
 
 from __future__ import annotations
@@ -127,8 +127,11 @@ def _holdout_scores(model: Any, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _stacked(t: Tensor, e: int) -> bool:
-    """Whether a state entry holds one slice per member along its first dimension."""
-    return t.ndim >= 2 and t.shape[0] == e and e > 1
+    """Whether a state entry holds one slice per member along its first dimension.
+
+    With one member, every entry of that shape is the member's (the shared log-variance
+    bounds included, ``(1, 1, out)``), so it too restores its best under the member rule."""
+    return t.ndim >= 2 and t.shape[0] == e
 
 
 def _copy_members(model: Any, state: dict[str, Tensor], members: Tensor) -> None:

@@ -167,20 +167,44 @@ def test_two_members_train_on_their_own_bootstraps_and_every_row_is_drawn():
     ens = ProbabilisticEnsemble(1, 1, 16, hidden=16, depth=1, seed=0)
     ens.fit(x, y, epochs=300, lr=1e-2, holdout_ratio=0.0, bootstrap=False, seed=3)
     assert float((ens.predict(x)[0] - y).abs().max()) < 0.1
+    # each row is left out by about a quarter of 256 members (a bootstrap of two rows misses
+    # a given row w.p. 1/4: 64 +- 7; a draw that favoured the last row, 1/9 and 4/9, is 28 and 114)
+    ens = ProbabilisticEnsemble(1, 1, 256, hidden=16, depth=1, seed=0)
+    ens.fit(x, y, epochs=300, lr=1e-2, holdout_ratio=0.0, seed=4)
+    missed = ((ens.predict(x)[0] - y).abs().squeeze(-1) > 0.5).sum(dim=0)  # (rows,)
+    assert torch.all((missed > 43) & (missed < 85)), missed
     # one member alone trains on every row, bootstrap or not
     x, y = interval_data(n=30)
     assert torch.equal(fit(True, members=1), fit(False, members=1))
 
 
+@pytest.mark.parametrize("members", [1, 2])
+def test_the_member_rule_restores_the_best_weights_of_one_or_two_members(members):
+    # each member's weights at its recorded best, read back on the holdout split as
+    # train_ensemble draws it; one member was left at its last epoch's weights before
+    x, y = interval_data(n=200, noise=0.2)
+    ens = ProbabilisticEnsemble(1, 1, members, hidden=16, depth=1, seed=1)
+    m = ens.fit(x, y, epochs=300, patience=6, stop_on="mse", min_improvement=0.01,
+                improvement="member", holdout_ratio=0.25, seed=2)  # fmt: skip
+    assert m.epochs_run == m.best_epoch + 1 + 6 < 300
+    hold = torch.randperm(200, generator=torch.Generator().manual_seed(2))[:50]
+    with torch.no_grad():
+        per_member = (((ens.predict(x[hold])[0] - y[hold]) / ens.y_std) ** 2).mean(dim=(1, 2))
+    assert per_member.tolist() == pytest.approx(m.member_holdout_mse, rel=1e-5)
+    assert per_member.tolist() != pytest.approx([m.holdout_mse[-1]] * members, rel=1e-4)  # not the last
+
+
 def test_the_settings_are_checked_one_by_one():
     TrainConfig(patience=1, epochs=1, batch_size=1, max_holdout=1)
-    assert (TrainConfig().epochs, TrainConfig().batch_size, TrainConfig().seed) == (200, 256, 0)
+    defaults = TrainConfig()
+    assert (defaults.epochs, defaults.batch_size, defaults.seed, defaults.patience) == (200, 256, 0, 10)
     assert TrainingMetrics().best_epoch == -1 and TrainingMetrics().epochs_run == 0  # no epoch yet
     for bad in (dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(lr=-1e-3), dict(patience=0)):
         with pytest.raises(ValueError, match="invalid training settings"):
             TrainConfig(**bad)
-    with pytest.raises(ValueError, match="min_improvement must be in"):
-        TrainConfig(min_improvement=1.0)
+    for bad_gain in (-0.5, 1.0):
+        with pytest.raises(ValueError, match="min_improvement must be in"):
+            TrainConfig(min_improvement=bad_gain)
     for ratio in (-0.5, 1.0, 1.5):
         with pytest.raises(ValueError, match="holdout_ratio must be in"):
             TrainConfig(holdout_ratio=ratio)

@@ -1,0 +1,118 @@
+"""The probabilistic ensemble's own arithmetic: its initialisation, shapes, buffers, loss and
+the model a task builds from it (models/ensemble.py; the learning claims are in test_models.py)."""
+
+import math
+import warnings
+
+import pytest
+import torch
+
+import mbplan
+from mbplan.models import MLPModel, ProbabilisticEnsemble
+from mbplan.models.ensemble import ensemble_dynamics
+
+
+def test_the_defaults_and_the_pets_initialisation():
+    ens = ProbabilisticEnsemble(3, 2)
+    assert (ens.num_members, len(ens.weights), ens.weights[1].shape) == (5, 4, (5, 200, 200))
+    assert ens.weights[-1].shape == (5, 200, 4)  # a mean and a log-variance per output
+    # PETS's truncated normal: std 1 / (2 sqrt(d_in)) cut at +-1 / sqrt(d_in) (two stds),
+    # whose std is 0.8796 of the untruncated one; 200 000 draws per hidden layer
+    for w in (w.detach() for w in ens.weights[1:3]):
+        bound = 1.0 / math.sqrt(200)
+        assert float(w.abs().max()) <= bound
+        assert float(w.std()) == pytest.approx(0.8796 * bound / 2, rel=0.01)
+        assert float(w.abs().max()) > 0.99 * bound  # the tails reach the cut
+    assert all(torch.equal(b, torch.zeros_like(b)) for b in ens.biases)
+    assert float(ens.max_logvar.mean()) == 0.5 and float(ens.min_logvar.mean()) == -10.0
+    mlp = MLPModel(3, 2, hidden=8, depth=1)
+    assert mlp.weights[-1].shape == (1, 8, 2)  # a deterministic member predicts means only
+
+
+def test_sizes_that_cannot_make_a_network_are_refused():
+    for sizes in ((0, 1, 1, 1, 1), (1, 0, 1, 1, 1), (1, 1, 0, 1, 1), (1, 1, 1, 0, 1), (1, 1, 1, 1, -1)):
+        with pytest.raises(ValueError, match="need in_dim, out_dim, num_members, hidden >= 1"):
+            ProbabilisticEnsemble(*sizes)
+    ProbabilisticEnsemble(1, 1, 1, 1, 0)  # no hidden layer: a linear member
+    for elites in (0, 4):
+        with pytest.raises(ValueError, match=r"num_elites must be in \[1, 3\]"):
+            ProbabilisticEnsemble(1, 1, 3, num_elites=elites)
+    ProbabilisticEnsemble(1, 1, 3, num_elites=1)
+    ProbabilisticEnsemble(1, 1, 3, num_elites=3)
+
+
+def test_inputs_must_be_rows_or_one_batch_per_member():
+    ens = ProbabilisticEnsemble(2, 1, num_members=3, hidden=4, depth=1)
+    assert ens.predict(torch.zeros(5, 2))[0].shape == (3, 5, 1)
+    assert ens.predict(torch.zeros(3, 5, 2))[0].shape == (3, 5, 1)
+    for shape in ((4, 5, 2), (2, 5, 2), (3, 1, 5, 2), (2,)):
+        with pytest.raises(ValueError, match=r"inputs must be \(B, 2\) or \(3, B, 2\)"):
+            ens.predict(torch.zeros(shape))
+    for features in (1, 3):
+        with pytest.raises(ValueError, match="inputs must have 2 features, got"):
+            ens.predict(torch.zeros(5, features))
+
+
+def test_predictions_denormalise_the_forward_and_never_alias_its_buffers():
+    torch.manual_seed(0)
+    x, y = torch.randn(50, 2) * 3 + 1, torch.randn(50, 2) * torch.tensor([5.0, 0.2]) - 4
+    ens = ProbabilisticEnsemble(2, 2, num_members=3, hidden=6, depth=2, seed=0)
+    ens.set_normalizers(x, y)
+    q = torch.randn(7, 2)
+    with torch.no_grad():
+        mean_n, logvar_n = ens(((q - ens.x_mean) / ens.x_std).expand(3, -1, -1))  # autograd forward
+    mean, var = ens.predict(q)
+    assert torch.allclose(mean, mean_n * ens.y_std + ens.y_mean, atol=1e-5)
+    assert torch.allclose(var, torch.exp(logvar_n) * ens.y_std**2, rtol=1e-5)
+    # the inference buffers are reused across calls, reshaped when the batch or the dtype
+    # changes (no resize warning), and what predict returned is not overwritten later
+    first = mean.clone(), var.clone()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        bigger = ens.predict(torch.randn(20, 2))
+        ens.predict(torch.randn(3, 7, 2))
+        ens.set_inference_dtype(torch.bfloat16)
+        low = ens.predict(q)
+        ens.set_inference_dtype(None)
+        again = ens.predict(q)
+    assert torch.equal(mean, first[0]) and torch.equal(var, first[1])
+    assert bigger[0].shape == (3, 20, 2) and torch.equal(again[0], first[0])
+    assert torch.allclose(low[0], first[0], atol=0.1) and not torch.equal(low[0], first[0])
+
+
+def test_one_layer_deep_shapes_where_the_input_and_hidden_widths_differ():
+    # the buffers take each layer's output width, not its input width or the member count
+    ens = ProbabilisticEnsemble(1, 3, num_members=2, hidden=5, depth=1, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mean, var = ens.predict(torch.randn(4, 1))
+    assert mean.shape == var.shape == (2, 4, 3)
+    with torch.no_grad():
+        ref, _ = ens(torch.randn(4, 1).expand(2, -1, -1) * 0)  # zero inputs: the biases' path
+    assert torch.allclose(ens.predict(torch.zeros(4, 1))[0], ref)
+
+
+def test_the_loss_is_the_gaussian_nll_summed_over_members_plus_the_bounds_penalty():
+    torch.manual_seed(1)
+    ens = ProbabilisticEnsemble(2, 2, num_members=3, hidden=6, depth=1, seed=0)
+    with torch.no_grad():
+        ens.max_logvar.fill_(0.3)
+        ens.min_logvar.fill_(-2.0)
+    xb, yb = torch.randn(3, 8, 2), torch.randn(3, 8, 2)
+    loss, mse = ens.loss(xb, yb)
+    mean, logvar = ens(xb)
+    sq = (mean - yb) ** 2
+    nll = (sq * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
+    assert float(loss) == pytest.approx(float(nll) + 0.01 * (0.3 * 2 + 2.0 * 2), rel=1e-6)
+    assert mse.tolist() == pytest.approx(sq.mean(dim=(1, 2)).tolist(), rel=1e-6)
+    mlp = MLPModel(2, 2, hidden=6, depth=1)
+    loss, mse = mlp.loss(xb[:1], yb[:1])
+    assert float(loss) == pytest.approx(float(((mlp(xb[:1])[0] - yb[:1]) ** 2).mean()), rel=1e-6)
+
+
+def test_a_tasks_ensemble_reads_its_features_and_the_action():
+    task = mbplan.make_task("mbplan/CartPoleSwingUp-v0")  # 4 states -> 5 features (sin, cos)
+    ens, model = ensemble_dynamics(task, 4, 1, members=2, hidden=8, depth=1, seed=0, device="cpu")
+    assert (ens.in_dim, ens.out_dim, ens.num_members) == (5 + 1, 4, 2)
+    mean, var = model.predict(torch.zeros(3, 4), torch.zeros(3, 1))
+    assert mean.shape[-1] == 4 and var.shape == mean.shape

@@ -24,9 +24,23 @@ def test_the_defaults_and_the_pets_initialisation():
         assert float(w.std()) == pytest.approx(0.8796 * bound / 2, rel=0.01)
         assert float(w.abs().max()) > 0.99 * bound  # the tails reach the cut
     assert all(torch.equal(b, torch.zeros_like(b)) for b in ens.biases)
-    assert float(ens.max_logvar.mean()) == 0.5 and float(ens.min_logvar.mean()) == -10.0
+    assert (float(ens.max_logvar.detach().mean()), float(ens.min_logvar.detach().mean())) == (0.5, -10.0)
     mlp = MLPModel(3, 2, hidden=8, depth=1)
     assert mlp.weights[-1].shape == (1, 8, 2)  # a deterministic member predicts means only
+    mlp = MLPModel(3, 2)
+    assert (len(mlp.weights), mlp.weights[1].shape) == (4, (1, 200, 200))
+
+
+def test_the_normalisers_are_the_datas_and_a_constant_feature_keeps_unit_scale():
+    # population std (not Bessel's); a column whose std is below 1e-6 is left unscaled
+    # (dividing by ~0 would blow it up); one of 1e-6 exactly is scaled
+    x = torch.tensor([[1.0, 5.0, -1e-6, 0.0, 0.0], [3.0, 5.0, 1e-6, 2e-6, 1.9e-6]], dtype=torch.float64)
+    y = torch.tensor([[0.0], [4.0]], dtype=torch.float64)
+    ens = ProbabilisticEnsemble(5, 1, num_members=2, hidden=4, depth=1, dtype=torch.float64)
+    ens.set_normalizers(x, y)
+    assert ens.x_mean.tolist() == pytest.approx([2.0, 5.0, 0.0, 1e-6, 0.95e-6])
+    assert ens.y_mean.tolist() == [2.0]
+    assert ens.x_std.tolist() == [1.0, 1.0, 1e-6, 1e-6, 1.0] and ens.y_std.tolist() == [2.0]
 
 
 def test_sizes_that_cannot_make_a_network_are_refused():
@@ -49,7 +63,7 @@ def test_inputs_must_be_rows_or_one_batch_per_member():
         with pytest.raises(ValueError, match=r"inputs must be \(B, 2\) or \(3, B, 2\)"):
             ens.predict(torch.zeros(shape))
     for features in (1, 3):
-        with pytest.raises(ValueError, match="inputs must have 2 features, got"):
+        with pytest.raises(ValueError, match=f"inputs must have 2 features, got {features}$"):
             ens.predict(torch.zeros(5, features))
 
 
@@ -103,11 +117,12 @@ def test_the_loss_is_the_gaussian_nll_summed_over_members_plus_the_bounds_penalt
     mean, logvar = ens(xb)
     sq = (mean - yb) ** 2
     nll = (sq * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
-    assert float(loss) == pytest.approx(float(nll) + 0.01 * (0.3 * 2 + 2.0 * 2), rel=1e-6)
+    assert float(loss.detach()) == pytest.approx(float(nll.detach()) + 0.01 * (0.3 * 2 + 2.0 * 2), rel=1e-6)
     assert mse.tolist() == pytest.approx(sq.mean(dim=(1, 2)).tolist(), rel=1e-6)
     mlp = MLPModel(2, 2, hidden=6, depth=1)
     loss, mse = mlp.loss(xb[:1], yb[:1])
-    assert float(loss) == pytest.approx(float(((mlp(xb[:1])[0] - yb[:1]) ** 2).mean()), rel=1e-6)
+    ref = ((mlp(xb[:1])[0] - yb[:1]) ** 2).mean()
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-6)
 
 
 def test_a_tasks_ensemble_reads_its_features_and_the_action():

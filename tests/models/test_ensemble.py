@@ -59,7 +59,7 @@ def test_inputs_must_be_rows_or_one_batch_per_member():
     ens = ProbabilisticEnsemble(2, 1, num_members=3, hidden=4, depth=1)
     assert ens.predict(torch.zeros(5, 2))[0].shape == (3, 5, 1)
     assert ens.predict(torch.zeros(3, 5, 2))[0].shape == (3, 5, 1)
-    for shape in ((4, 5, 2), (2, 5, 2), (3, 1, 5, 2), (2,)):
+    for shape in ((4, 5, 2), (2, 5, 2), (3, 1, 5, 2), (2,), (3,)):
         with pytest.raises(ValueError, match=r"inputs must be \(B, 2\) or \(3, B, 2\)"):
             ens.predict(torch.zeros(shape))
     for features in (1, 3):
@@ -131,3 +131,82 @@ def test_a_tasks_ensemble_reads_its_features_and_the_action():
     assert (ens.in_dim, ens.out_dim, ens.num_members) == (5 + 1, 4, 2)
     mean, var = model.predict(torch.zeros(3, 4), torch.zeros(3, 1))
     assert mean.shape[-1] == 4 and var.shape == mean.shape
+
+
+def _reference_forward(ens, x_norm):
+    """The members' networks written out layer by layer, (E, B, in) -> mean, log-variance."""
+    act = {"silu": torch.nn.functional.silu, "relu": torch.relu, "tanh": torch.tanh,
+           "elu": torch.nn.functional.elu}[ens.activation]  # fmt: skip
+    h = x_norm
+    for i, (w, b) in enumerate(zip(ens.weights, ens.biases, strict=True)):
+        h = h @ w + b
+        if i < len(ens.weights) - 1:
+            h = act(h)
+    if not ens.probabilistic:
+        return h, None
+    mean, raw = h[..., : ens.out_dim], h[..., ens.out_dim :]
+    upper = ens.max_logvar - torch.nn.functional.softplus(ens.max_logvar - raw)
+    return mean, ens.min_logvar + torch.nn.functional.softplus(upper - ens.min_logvar)
+
+
+@pytest.mark.parametrize("activation", ["silu", "relu", "tanh", "elu"])
+@pytest.mark.parametrize("depth", [1, 2])
+def test_the_forward_and_the_inference_path_are_the_members_networks(activation, depth):
+    # an even and an odd number of layers, every activation (the inference path applies
+    # its in-place twin into the reused buffers); random biases so no layer is trivial
+    ens = ProbabilisticEnsemble(2, 2, num_members=3, hidden=5, depth=depth, activation=activation, seed=3)
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for b in ens.biases:
+            b.copy_(torch.randn(b.shape, generator=g))
+        x = torch.randn(3, 6, 2, generator=g) * 2
+        mean, logvar = ens(x)
+        ref_mean, ref_logvar = _reference_forward(ens, x)
+        assert torch.allclose(mean, ref_mean, atol=1e-6) and torch.allclose(logvar, ref_logvar, atol=1e-6)
+        pred_mean, pred_var = ens.predict(x)  # unit normalisers: predict is the forward
+        assert torch.allclose(pred_mean, ref_mean, atol=1e-6)
+        assert torch.allclose(pred_var, torch.exp(ref_logvar), rtol=1e-5)
+    mlp = MLPModel(2, 2, hidden=5, depth=depth, activation=activation)
+    with torch.no_grad():
+        mean, logvar = mlp(x[:1])
+        assert torch.allclose(mean, _reference_forward(mlp, x[:1])[0], atol=1e-6)
+        assert torch.all(logvar == -math.inf)  # zero variance: exp(-inf)
+        assert torch.all(mlp.predict(x[0])[1] == 0)
+
+
+def test_the_seed_sets_the_weights_and_none_is_zero():
+    def first(**kw):
+        return ProbabilisticEnsemble(2, 1, num_members=2, hidden=4, depth=1, **kw).weights[0].detach()
+
+    assert torch.equal(first(), first(seed=0)) and torch.equal(first(seed=None), first(seed=0))
+    assert torch.equal(first(seed=7), first(seed=7)) and not torch.equal(first(seed=7), first(seed=0))
+
+
+def test_predict_reuses_its_buffers_yet_reads_the_current_weights():
+    ens = ProbabilisticEnsemble(2, 1, num_members=2, hidden=4, depth=1, seed=0)
+    x = torch.randn(5, 2)
+    before = ens.predict(x)[0]
+    ptrs = [ens._buffers_by_layer[i].data_ptr() for i in range(2)]
+    with torch.no_grad():
+        ens.biases[-1] += 1.0  # an edit in place, outside fit: no cache may hide it
+    after = ens.predict(x)[0]
+    assert [ens._buffers_by_layer[i].data_ptr() for i in range(2)] == ptrs  # the same memory
+    assert torch.allclose(after, before + 1.0, atol=1e-6)
+
+
+def test_the_ensembles_builder_takes_its_sizes_by_name():
+    task = mbplan.make_task("mbplan/CartPoleSwingUp-v0")
+    with pytest.raises(TypeError):
+        ensemble_dynamics(task, 4, 1, 2, 8, 1, 0, "cpu")  # the sizes are keyword-only
+
+
+def test_member_groups_keep_the_row_order_within_each_member_at_scale():
+    # 10 000 rows: torch's unstable sort reorders equal keys at this size
+    from mbplan.models.ensemble import member_groups
+
+    member = torch.randint(0, 3, (10_000,), generator=torch.Generator().manual_seed(0))
+    idx, valid = member_groups(member, 3)
+    for m in range(3):
+        rows = idx[m][valid[m]]
+        assert torch.all(rows[1:] > rows[:-1]) and torch.all(member[rows] == m)
+    assert int(valid.sum()) == 10_000

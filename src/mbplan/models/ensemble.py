@@ -50,7 +50,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
             members are deterministic, trained by MSE, and report zero variance.
         num_elites: members kept for prediction after fitting, ranked on the holdout
             set (default: all).
-        seed: seed for the weight initialisation.
+        seed: seed for the weight initialisation (None: 0).
         device: parameter device.
         dtype: parameter dtype.
         inference_dtype: dtype of :meth:`predict`'s forward (default: ``dtype``);

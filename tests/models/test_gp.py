@@ -113,3 +113,125 @@ def test_hyperparameters_stay_within_the_penalty():
     assert torch.all(ell < 100 * 1.5 * x.std(0))  # ls_max, with the soft penalty's give
     snr = torch.exp(gp.log_sf - gp.log_sn)
     assert torch.all(snr < 500 * 1.5)
+
+
+def test_the_se_kernel_is_the_ard_formula_per_output():
+    g = torch.Generator().manual_seed(4)
+    a, b = (
+        torch.randn(4, 3, generator=g, dtype=torch.float64),
+        torch.randn(5, 3, generator=g, dtype=torch.float64),
+    )
+    ell = torch.tensor([[0.5, 1.0, 2.0], [3.0, 0.7, 1.1]], dtype=torch.float64)
+    sf2 = torch.tensor([1.5, 0.2], dtype=torch.float64)
+    from mbplan.models.gp import se_kernel
+
+    k = se_kernel(a, b, ell, sf2)
+    assert k.shape == (2, 4, 5)
+    for e in range(2):
+        for i in range(4):
+            for j in range(5):
+                d2 = (((a[i] - b[j]) / ell[e]) ** 2).sum()
+                assert float(k[e, i, j]) == pytest.approx(float(sf2[e] * torch.exp(-0.5 * d2)), rel=1e-12)
+    assert torch.all(se_kernel(a, a, ell, sf2).diagonal(dim1=-2, dim2=-1) == sf2.unsqueeze(-1))
+
+
+def test_the_fit_maximises_the_penalised_marginal_likelihood_it_reports():
+    gp, x, y = random_gp(n=30, seed=2)
+    log_ell, log_sf, log_sn = gp.log_ell, gp.log_sf, gp.log_sn
+    nll = gp._neg_log_lik(x, y, log_ell, log_sf, log_sn)
+    for e in range(2):  # the Gaussian log marginal likelihood, written with torch's own law
+        cov = torch.exp(2 * log_sf[e]) * torch.exp(
+            -0.5 * (((x.unsqueeze(1) - x.unsqueeze(0)) / torch.exp(log_ell[e])) ** 2).sum(-1)
+        ) + torch.exp(2 * log_sn[e]) * torch.eye(30, dtype=torch.float64)
+        law = torch.distributions.MultivariateNormal(torch.zeros(30, dtype=torch.float64), cov)
+        assert float(nll[e]) == pytest.approx(-float(law.log_prob(y[:, e])), rel=1e-9)
+    # PILCO's soft limits: ((log ell - log std x) / log ls_max)^p + ((log sf - log sn) / log snr_max)^p
+    x_std = x.std(0).expand(2, 3)
+    pen = gp._penalty(x_std, log_ell, log_sf, log_sn)
+    ref = (((log_ell - torch.log(x_std)) / np.log(100.0)) ** 30).sum(-1) + (
+        (log_sf - log_sn) / np.log(500.0)
+    ) ** 30
+    assert torch.allclose(pen, ref, rtol=1e-12)
+    # the optimum: a nudge of any hyperparameter raises the penalised objective
+    base = float((nll + pen).sum())
+    for which in range(3):
+        for step in (-0.05, 0.05):
+            params = [log_ell.clone(), log_sf.clone(), log_sn.clone()]
+            params[which] = params[which] + step
+            moved = float((gp._neg_log_lik(x, y, *params) + gp._penalty(x_std, *params)).sum())
+            assert moved > base
+    report = gp.fit(x, y)  # a refit warm-starts at the optimum and stays there
+    assert report.neg_log_likelihood == pytest.approx(nll.tolist(), rel=1e-6)
+    assert (report.num_points, report.sparse, report.num_inducing) == (30, False, 30)
+    assert torch.allclose(torch.tensor(report.lengthscales, dtype=torch.float64), gp.lengthscales)
+    assert report.signal_std == pytest.approx(torch.exp(gp.log_sf).tolist())
+    assert report.noise_std == pytest.approx(torch.exp(gp.log_sn).tolist())
+
+
+def test_the_exact_posterior_is_the_textbook_one():
+    gp, x, y = random_gp(n=25, seed=3)
+    q = torch.randn(6, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    mean, var = gp.predict(q)
+    from mbplan.models.gp import se_kernel
+
+    k_xx = se_kernel(x, x, gp.lengthscales, gp.signal_var) + gp.noise_var.view(-1, 1, 1) * torch.eye(25)
+    k_xq = se_kernel(x, q, gp.lengthscales, gp.signal_var)
+    for e in range(2):
+        sol = torch.linalg.solve(k_xx[e], k_xq[e])  # (n, B)
+        assert torch.allclose(mean[:, e], sol.T @ y[:, e], atol=1e-9)
+        assert torch.allclose(var[:, e], gp.signal_var[e] - (k_xq[e] * sol).sum(0), atol=1e-9)
+
+
+def test_fitc_with_every_point_inducing_is_the_exact_gp_and_its_subsets_are_seeded():
+    # FITC's diagonal correction vanishes where every training input is an inducing one
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(61, 2, generator=g, dtype=torch.float64)
+    y = torch.sin(x[:, :1]) + 0.05 * torch.randn(61, 1, generator=g, dtype=torch.float64)
+    fitc = GaussianProcess(sparse_threshold=60, num_inducing=60, seed=1)
+    report = fitc.fit(x, y)
+    assert report.sparse and report.num_inducing == 60 and report.num_points == 61
+    assert all(any(torch.equal(u, r) for r in x) for u in fitc.support)  # inducing = data rows
+    exact = GaussianProcess(sparse_threshold=1000)
+    exact.load_state_dict({**exact.state_dict(), "log_ell": fitc.log_ell, "log_sf": fitc.log_sf,
+                           "log_sn": fitc.log_sn})  # fmt: skip
+    exact._precompute(x, y, torch.Generator())
+    q = torch.randn(8, 2, generator=g, dtype=torch.float64)
+    (m_f, v_f), (m_e, v_e) = fitc.predict(q), exact.predict(q)
+    assert torch.allclose(m_f, m_e, atol=1e-4) and torch.allclose(v_f, v_e, atol=1e-5)  # 61 vs 60 rows
+    twin = GaussianProcess(sparse_threshold=60, num_inducing=60, seed=1)
+    twin.fit(x, y)
+    assert torch.equal(twin.support, fitc.support) and torch.equal(twin.beta, fitc.beta)
+    other = GaussianProcess(sparse_threshold=60, num_inducing=30, seed=2)
+    other.fit(x, y)
+    assert other.support.shape == (30, 2) and not torch.equal(other.support, fitc.support[:30])
+
+
+def test_settings_inputs_and_a_saved_gp_are_checked_and_restored():
+    for kwargs in (dict(num_inducing=0), dict(sparse_threshold=10, num_inducing=11)):
+        with pytest.raises(ValueError, match=r"need 1 <= num_inducing"):
+            GaussianProcess(**kwargs)
+    GaussianProcess(sparse_threshold=10, num_inducing=10)
+    GaussianProcess(num_inducing=1)
+    gp = GaussianProcess()
+    with pytest.raises(GPError, match="at least 2 training points, got 1"):
+        gp.fit(np.zeros((1, 2)), np.zeros((1, 1)))
+    gp.fit(np.zeros((2, 2)) + [[0.0, 1.0], [1.0, 0.0]], np.array([[0.0], [1.0]]))  # two suffice
+    x = np.zeros((5, 2))
+    x[3, 1] = np.inf
+    with pytest.raises(GPError, match=r"inputs hold NaN or inf \(rows \[3\]"):
+        GaussianProcess().fit(x, np.zeros((5, 1)))
+    for bad_x, bad_y in ((np.zeros(3), np.zeros((3, 1))), (np.zeros((5, 2, 1)), np.zeros((5, 1))),
+                         (np.zeros((5, 2)), np.zeros(5)), (np.zeros((5, 2)), np.zeros((4, 1)))):  # fmt: skip
+        with pytest.raises(GPError, match=r"inputs \(n, D\) and targets \(n, E\)"):
+            GaussianProcess().fit(bad_x, bad_y)
+    with pytest.raises(RuntimeError, match="before moment matching"):
+        GaussianProcess().moment_match(torch.zeros(2), torch.eye(2))
+    fitted, xs, _ = random_gp(n=20)
+    for shape in ((4,), (4, 2), (4, 4)):
+        with pytest.raises(ValueError, match=r"inputs must have shape \(B, D=3\)"):
+            fitted.predict(np.zeros(shape))
+    copy = GaussianProcess()
+    copy.load_state_dict(fitted.state_dict())
+    assert copy.fitted and copy.sparse == fitted.sparse
+    for a, b in zip(copy.predict(xs), fitted.predict(xs), strict=True):
+        assert torch.equal(a, b)

@@ -212,3 +212,39 @@ def test_specs_cost_is_the_env_cost_for_the_cart_pole():
     task = make_task(spec.env)
     x = torch.randn(100, 4, dtype=F64) * torch.tensor([1.0, 1.0, 3.0, 3.0], dtype=F64)
     assert torch.allclose(spec.cost(x), task.cost(x, torch.zeros(100, 1, dtype=F64), x), atol=1e-12)
+
+
+def test_the_rbf_network_is_the_posterior_mean_of_its_pseudo_data():
+    # weights (K_cc + 0.01^2 I)^-1 t, and at its centres it nearly returns the pseudo-targets
+    centre_mean, centre_std = torch.tensor([1.0, -2.0], dtype=F64), torch.tensor([0.5, 3.0], dtype=F64)
+    policy = RBFPolicy(2, 2, 6, center_mean=centre_mean, center_std=centre_std,
+                       lengthscales=torch.tensor([0.7, 2.0]), seed=4)  # fmt: skip
+    c, t, ell = policy.centers.detach(), policy.targets.detach(), torch.exp(policy.log_ell.detach())
+    assert ell.shape == (2, 2) and torch.allclose(ell, torch.tensor([[0.7, 2.0]] * 2, dtype=F64))
+    g = torch.Generator().manual_seed(4)  # the initial draws: centres, then 0.1 N(0, 1) targets
+    assert torch.equal(c, centre_mean + centre_std * torch.randn(6, 2, generator=g, dtype=F64))
+    assert torch.equal(t, 0.1 * torch.randn(2, 6, generator=g, dtype=F64))
+    y = torch.randn(5, 2, dtype=F64)
+    for a in range(2):
+        k = torch.exp(-0.5 * (((c.unsqueeze(1) - c.unsqueeze(0)) / ell[a]) ** 2).sum(-1))
+        w = torch.linalg.solve(k + 1e-4 * torch.eye(6, dtype=F64), t[a])
+        assert torch.allclose(policy.weights[a].detach(), w, atol=1e-10)
+        ky = torch.exp(-0.5 * (((y.unsqueeze(1) - c.unsqueeze(0)) / ell[a]) ** 2).sum(-1))  # (5, 6)
+        assert torch.allclose(policy(y)[:, a].detach(), ky @ w, atol=1e-10)
+    assert torch.allclose(policy(c)[:, 0].detach(), t[0], atol=1e-3)
+    linear = LinearPolicy(3, 2, seed=5)
+    g = torch.Generator().manual_seed(5)
+    assert torch.equal(linear.weight.detach(), 0.1 * torch.randn(2, 3, generator=g, dtype=F64))
+    assert torch.equal(linear.bias.detach(), torch.zeros(2, dtype=F64))
+    z = torch.randn(4, 3, dtype=F64)
+    assert torch.allclose(linear(z).detach(), z @ linear.weight.detach().T)
+
+
+def test_no_angles_leave_the_state_as_it_is_and_the_squash_is_its_formula():
+    m, s = gaussian(3, 7)
+    ma, sa = augment_trig(m, s, [])
+    assert ma is m and sa is s
+    x = torch.linspace(-4, 4, 9, dtype=F64).unsqueeze(1)
+    u_max = torch.tensor([2.5], dtype=F64)
+    assert torch.allclose(squash(x, u_max), 2.5 * (9 * torch.sin(x) + torch.sin(3 * x)) / 8)
+    assert float(squash(torch.tensor([[math.pi / 2]], dtype=F64), u_max)) == pytest.approx(2.5)

@@ -77,11 +77,11 @@ def _pets_pendulum(r: list[dict[str, Any]], full: bool) -> tuple[str, bool]:
 
 
 def _pets_cartpole(r: list[dict[str, Any]], full: bool) -> tuple[str, bool]:
-    """Holds when the seeds the README counts as solved at this thread count are solved
-    and the others are not (at two threads: seeds 1 and 2 of 0-4; quick: seeds 1 and 2)."""
+    """Holds when at least 4 of the 5 seeds are solved within 10 episodes (full), or both
+    quick seeds (2 and 4, solved at episodes 6 and 5 in the README's run) within 7."""
     solved = {s["seed"]: s["solved_at_episode"] for s in r}
     text = ", ".join(f"seed {k}: {'episode ' + str(v) if v else 'not solved'}" for k, v in solved.items())
-    return text, all((v is not None) == (k in (1, 2)) for k, v in solved.items())
+    return text, (sum(v is not None for v in solved.values()) >= 4 if full else all(solved.values()))
 
 
 def _pilco(r: dict[str, Any], full: bool) -> tuple[str, bool]:
@@ -111,7 +111,7 @@ def _sac_update(text: str, full: bool) -> tuple[str, bool]:
 
 
 PETS_PEND = "pets.py --env Pendulum-v1 --episodes 8 --bfloat16 --planner icem --population 200 --horizon 20"
-PETS_CART = "pets.py --env mbplan/CartPoleSwingUp-v0 --bfloat16 --planner icem --population 200"
+PETS_CART = "pets.py --env mbplan/CartPoleSwingUp-v0"  # its defaults: CEM 200 x 5, full-data refits
 MBPO_IP = "mbpo.py --env InvertedPendulum-v5 --level 1000 --gradient-steps 20"
 
 FIGURES = [
@@ -149,8 +149,8 @@ FIGURES = [
     ),
     Figure(
         "pets-cartpole",
-        "PETS cart-pole swing-up, iCEM 200: 2 of 5 seeds (1 and 2) solved within 10 episodes at two threads",
-        f"{PETS_CART} --seeds 1 2 --out {{out}}".split(),
+        "PETS cart-pole swing-up, its defaults: 4 of 5 seeds solved within 10 episodes (0, 1, 2, 4)",
+        f"{PETS_CART} --seeds 2 4 --episodes 7 --out {{out}}".split(),
         f"{PETS_CART} --seeds 0 1 2 3 4 --out {{out}}".split(),
         "results_mbplan_CartPoleSwingUp-v0.json",
         _pets_cartpole,

@@ -67,7 +67,9 @@ from mbplan.video import EpisodeVideos, env_fps, recording_env
 #: 40-step episodes the data are few, and a holdout patience of 5 epochs stopped the
 #: refits long before the model was good (the cart-pole never rose in 10 episodes);
 #: patience 25 with up to 300 epochs solved it in 2 of 5 seeds, patience 100 with up
-#: to 2 000 epochs in 3 of 5 (BENCHMARKS.md), so the cart-pole uses the latter.
+#: to 2 000 epochs in 3 of 5, and, with CEM 200 x 5 as the planner (iCEM is the weaker
+#: one there, through the true dynamics too), refits on all the transitions for 1 000
+#: epochs without a holdout in 4 of 5 (BENCHMARKS.md), so the cart-pole uses the last.
 #: The MuJoCo envs take the PETS paper's horizons (HalfCheetah 30, Reacher 25) and its
 #: 200-unit members (4 layers for HalfCheetah). HalfCheetah's refits stop on the holdout
 #: MSE, not the NLL: on a saved 5 000-transition HalfCheetah buffer the holdout NLL was

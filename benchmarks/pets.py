@@ -41,12 +41,17 @@ def swing_up_held(step_costs: Any) -> bool:
     return bool(np.mean(np.asarray(step_costs)[-10:]) < 0.1)
 
 
-def solved(env: str, agent: PETS, episode_return: float) -> bool | None:
-    """The issue's success criterion for one episode (None: the env has none)."""
+def solved(env: str, agent: PETS, ends: list[int], ep: int) -> bool | None:
+    """The issue's success criterion for episode ``ep`` of ``agent``'s run (None: the env has none).
+
+    The cart-pole's bar reads the episode's last 10 steps, found by ``ends`` (each episode's
+    cumulative ``env_steps``, :func:`episode_ends`): an episode cut by a signal keeps its
+    transitions in the buffer, so episodes do not start at fixed rows.
+    """
     if env == "mbplan/CartPoleSwingUp-v0":
-        return swing_up_held(-agent.buffer.get().reward)  # the episode just played ends the buffer
+        return swing_up_held(-agent.buffer.get(np.arange(ends[ep] - 10, ends[ep])).reward)
     if env == "Pendulum-v1":
-        return episode_return >= -200.0
+        return agent.returns[ep] >= -200.0
     return None
 
 
@@ -55,24 +60,13 @@ def means_of_five(returns: list[float]) -> list[float]:
     return [float(np.mean(returns[i : i + 5])) for i in range(0, len(returns), 5)]
 
 
-def episodes_done(folder: Path) -> int:
-    """How many episodes a stopped seed's run folder holds (its ``progress.csv`` rows; 0 if none)."""
+def episode_ends(folder: Path) -> list[int]:
+    """Each played episode's cumulative ``env_steps``, from a run folder's ``progress.csv`` ([] if none)."""
     progress = folder / "progress.csv"
-    if not (folder / "checkpoint").exists() or not progress.exists():
-        return 0
+    if not progress.exists():
+        return []
     with progress.open() as f:
-        return max(sum(1 for _ in f) - 1, 0)
-
-
-def episode_solved(env: str, agent: PETS, folder: Path, ep: int) -> bool | None:
-    """:func:`solved` for episode ``ep`` of a run. The cart-pole's bar reads the episode's last
-    10 steps, found by where ``progress.csv``'s cumulative ``env_steps`` says it ended (an episode
-    cut by a signal keeps its transitions in the buffer, so episodes do not start at fixed rows)."""
-    if env != "mbplan/CartPoleSwingUp-v0":
-        return solved(env, agent, agent.returns[ep])
-    with (folder / "progress.csv").open() as f:
-        end = [int(row["env_steps"]) for row in csv.DictReader(f)][ep]
-    return swing_up_held(-agent.buffer.get(np.arange(end - 10, end)).reward)
+        return [int(row["env_steps"]) for row in csv.DictReader(f)]
 
 
 def run_seed(env: str, seed: int, episodes: int, out: Path, eval_episodes: int = 0, resume: bool = False,
@@ -80,15 +74,16 @@ def run_seed(env: str, seed: int, episodes: int, out: Path, eval_episodes: int =
     """Train one seed episode by episode, judging each; ``resume`` continues a stopped seed's folder
     (its earlier episodes judged again from the checkpointed buffer) instead of starting over."""
     folder = out / f"seed{seed}"
-    done = episodes_done(folder) if resume else 0
+    done = len(episode_ends(folder)) if resume and (folder / "checkpoint").exists() else 0
     config = PETSConfig.for_env(env, episodes=max(done, 1), seed=seed, **overrides)
     agent = PETS(config, folder, quiet=True)
     solved_at = None
     judged = 0
     agent.train(resume=done > 0)  # the first episode, or the checkpoint of a stopped seed
     while True:
+        ends = episode_ends(folder)
         for ep in range(judged, min(agent.episodes_done, episodes)):
-            ok = episode_solved(env, agent, folder, ep)
+            ok = solved(env, agent, ends, ep)
             print(f"  seed {seed} episode {ep}: return {agent.returns[ep]:.1f}{' (solved)' if ok else ''}",
                   flush=True)  # fmt: skip
             if ok and solved_at is None:

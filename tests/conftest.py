@@ -128,6 +128,15 @@ def interval_data(n=300, low=-1.0, high=1.0, noise=0.05, seed=0):
     return x, torch.sin(3 * x) + noise * torch.randn(n, 1, generator=g)
 
 
+def holdout_member_mse(ens, x, y, seed, n_hold):
+    """Each member's normalised MSE ``(E,)`` on the holdout rows ``train_ensemble`` draws with
+    ``seed`` (the first ``n_hold`` of ``randperm(n)``), read back from the fitted ensemble."""
+    hold = torch.randperm(x.shape[0], generator=torch.Generator().manual_seed(seed))[:n_hold]
+    with torch.no_grad():
+        mean, _ = ens.predict(x[hold])
+        return (((mean - y[hold]) / ens.y_std) ** 2).mean(dim=(1, 2))
+
+
 def quadratic_objective(target: torch.Tensor):
     """Cost sum_t ||u_t - target_t||^2 for actions (N, H, nu)."""
 

@@ -12,7 +12,7 @@ from mbplan.models import (
     ProbabilisticEnsemble,
     decompose_uncertainty,
 )
-from tests.conftest import interval_data
+from tests.conftest import holdout_member_mse, interval_data
 
 
 def test_decompose_uncertainty():
@@ -225,10 +225,7 @@ def test_the_per_member_rule_restores_each_members_own_best_weights_and_stops_as
                 improvement="member", holdout_ratio=0.25, max_holdout=50, seed=2)  # fmt: skip
     assert m.epochs_run < 300 and m.epochs_run == m.best_epoch + 1 + 6
     # the holdout split as train_ensemble draws it: 100 rows by the ratio, capped at 50
-    hold = torch.randperm(400, generator=torch.Generator().manual_seed(2))[:50]
-    with torch.no_grad():
-        mean, _ = ens.predict(x[hold])
-        per_member = (((mean - y[hold]) / ens.y_std) ** 2).mean(dim=(1, 2))
+    per_member = holdout_member_mse(ens, x, y, seed=2, n_hold=50)
     assert per_member.tolist() == pytest.approx(m.member_holdout_mse, rel=1e-5)
     # restored members score lower than the last epoch's mean: they are not the final weights
     assert float(per_member.mean()) < m.holdout_mse[-1]

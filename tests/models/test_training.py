@@ -7,7 +7,7 @@ import torch
 
 from mbplan.models import ProbabilisticEnsemble
 from mbplan.training import TrainConfig, TrainingMetrics, _holdout_scores
-from tests.conftest import interval_data
+from tests.conftest import holdout_member_mse, interval_data
 
 
 def test_the_holdout_nll_is_the_gaussian_negative_log_likelihood_per_entry():
@@ -187,9 +187,7 @@ def test_the_member_rule_restores_the_best_weights_of_one_or_two_members(members
     m = ens.fit(x, y, epochs=300, patience=6, stop_on="mse", min_improvement=0.01,
                 improvement="member", holdout_ratio=0.25, seed=2)  # fmt: skip
     assert m.epochs_run == m.best_epoch + 1 + 6 < 300
-    hold = torch.randperm(200, generator=torch.Generator().manual_seed(2))[:50]
-    with torch.no_grad():
-        per_member = (((ens.predict(x[hold])[0] - y[hold]) / ens.y_std) ** 2).mean(dim=(1, 2))
+    per_member = holdout_member_mse(ens, x, y, seed=2, n_hold=50)
     assert per_member.tolist() == pytest.approx(m.member_holdout_mse, rel=1e-5)
     assert per_member.tolist() != pytest.approx([m.holdout_mse[-1]] * members, rel=1e-4)  # not the last
 

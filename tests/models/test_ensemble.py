@@ -9,7 +9,7 @@ import torch
 
 import mbplan
 from mbplan.models import MLPModel, ProbabilisticEnsemble
-from mbplan.models.ensemble import ensemble_dynamics
+from mbplan.models.ensemble import ensemble_dynamics, member_groups
 
 
 def test_the_defaults_and_the_pets_initialisation():
@@ -102,7 +102,7 @@ def test_one_layer_deep_shapes_where_the_input_and_hidden_widths_differ():
         mean, var = ens.predict(torch.randn(4, 1))
     assert mean.shape == var.shape == (2, 4, 3)
     with torch.no_grad():
-        ref, _ = ens(torch.randn(4, 1).expand(2, -1, -1) * 0)  # zero inputs: the biases' path
+        ref, _ = ens(torch.zeros(2, 4, 1))  # zero inputs: the biases' path
     assert torch.allclose(ens.predict(torch.zeros(4, 1))[0], ref)
 
 
@@ -125,12 +125,14 @@ def test_the_loss_is_the_gaussian_nll_summed_over_members_plus_the_bounds_penalt
     assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-6)
 
 
-def test_a_tasks_ensemble_reads_its_features_and_the_action():
+def test_a_tasks_ensemble_reads_its_features_and_the_action_and_takes_its_sizes_by_name():
     task = mbplan.make_task("mbplan/CartPoleSwingUp-v0")  # 4 states -> 5 features (sin, cos)
     ens, model = ensemble_dynamics(task, 4, 1, members=2, hidden=8, depth=1, seed=0, device="cpu")
     assert (ens.in_dim, ens.out_dim, ens.num_members) == (5 + 1, 4, 2)
     mean, var = model.predict(torch.zeros(3, 4), torch.zeros(3, 1))
     assert mean.shape[-1] == 4 and var.shape == mean.shape
+    with pytest.raises(TypeError):
+        ensemble_dynamics(task, 4, 1, 2, 8, 1, 0, "cpu")  # the sizes are keyword-only
 
 
 def _reference_forward(ens, x_norm):
@@ -194,16 +196,8 @@ def test_predict_reuses_its_buffers_yet_reads_the_current_weights():
     assert torch.allclose(after, before + 1.0, atol=1e-6)
 
 
-def test_the_ensembles_builder_takes_its_sizes_by_name():
-    task = mbplan.make_task("mbplan/CartPoleSwingUp-v0")
-    with pytest.raises(TypeError):
-        ensemble_dynamics(task, 4, 1, 2, 8, 1, 0, "cpu")  # the sizes are keyword-only
-
-
 def test_member_groups_keep_the_row_order_within_each_member_at_scale():
     # 10 000 rows: torch's unstable sort reorders equal keys at this size
-    from mbplan.models.ensemble import member_groups
-
     member = torch.randint(0, 3, (10_000,), generator=torch.Generator().manual_seed(0))
     idx, valid = member_groups(member, 3)
     for m in range(3):

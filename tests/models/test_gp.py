@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from mbplan.models.gp import GaussianProcess, GPError, se_moment_match
+from mbplan.models.gp import GaussianProcess, GPError, se_kernel, se_moment_match
 
 N_MC = 200_000
 
@@ -123,8 +123,6 @@ def test_the_se_kernel_is_the_ard_formula_per_output():
     )
     ell = torch.tensor([[0.5, 1.0, 2.0], [3.0, 0.7, 1.1]], dtype=torch.float64)
     sf2 = torch.tensor([1.5, 0.2], dtype=torch.float64)
-    from mbplan.models.gp import se_kernel
-
     k = se_kernel(a, b, ell, sf2)
     assert k.shape == (2, 4, 5)
     for e in range(2):
@@ -139,10 +137,9 @@ def test_the_fit_maximises_the_penalised_marginal_likelihood_it_reports():
     gp, x, y = random_gp(n=30, seed=2)
     log_ell, log_sf, log_sn = gp.log_ell, gp.log_sf, gp.log_sn
     nll = gp._neg_log_lik(x, y, log_ell, log_sf, log_sn)
+    k = se_kernel(x, x, gp.lengthscales, gp.signal_var) + gp.noise_var.view(-1, 1, 1) * torch.eye(30)
     for e in range(2):  # the Gaussian log marginal likelihood, written with torch's own law
-        cov = torch.exp(2 * log_sf[e]) * torch.exp(
-            -0.5 * (((x.unsqueeze(1) - x.unsqueeze(0)) / torch.exp(log_ell[e])) ** 2).sum(-1)
-        ) + torch.exp(2 * log_sn[e]) * torch.eye(30, dtype=torch.float64)
+        cov = k[e]
         law = torch.distributions.MultivariateNormal(torch.zeros(30, dtype=torch.float64), cov)
         assert float(nll[e]) == pytest.approx(-float(law.log_prob(y[:, e])), rel=1e-9)
     # PILCO's soft limits: ((log ell - log std x) / log ls_max)^p + ((log sf - log sn) / log snr_max)^p
@@ -172,8 +169,6 @@ def test_the_exact_posterior_is_the_textbook_one():
     gp, x, y = random_gp(n=25, seed=3)
     q = torch.randn(6, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
     mean, var = gp.predict(q)
-    from mbplan.models.gp import se_kernel
-
     k_xx = se_kernel(x, x, gp.lengthscales, gp.signal_var) + gp.noise_var.view(-1, 1, 1) * torch.eye(25)
     k_xq = se_kernel(x, q, gp.lengthscales, gp.signal_var)
     for e in range(2):

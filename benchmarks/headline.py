@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from mbplan.speed import bfloat16_hardware
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -59,15 +61,14 @@ def _planners(r: dict[str, Any], full: bool) -> tuple[str, bool]:
 
 
 def _simulator(r: dict[str, Any], full: bool) -> tuple[str, bool]:
-    """Holds when HalfCheetah's large budget returns >= 90% of 7000 over 1000 steps (full)
-    or of 1225 over 200 (quick: the same pace), and Hopper falls within 200 steps at both
-    budgets."""
+    """Holds when HalfCheetah's large budget returns >= 90% of 7000 over its 1000 steps and
+    Hopper falls within 200 steps at both budgets (quick mode runs the same episodes)."""
     by = {(m["env"], m["budget"]): m for m in r["mpc"]}
-    cheetah = by[("HalfCheetah-v5", "large")]["episode_return"]
+    cheetah = by[("HalfCheetah-v5", "large")]
     falls = [by[("Hopper-v5", b)] for b in ("small", "large")]
-    bar = 0.9 * (7000.4 if full else 7000.4 * 200 / 1000)
-    text = f"HalfCheetah {cheetah:.0f}; Hopper falls at steps {[m['steps'] for m in falls]}"
-    return text, cheetah >= bar and all(m["fell"] and m["steps"] < 200 for m in falls)
+    text = f"HalfCheetah {cheetah['episode_return']:.0f}; Hopper falls at steps {[m['steps'] for m in falls]}"
+    held = cheetah["steps"] == 1000 and cheetah["episode_return"] >= 0.9 * 7000.4
+    return text, held and all(m["fell"] and m["steps"] < 200 for m in falls)
 
 
 def _pets_pendulum(r: list[dict[str, Any]], full: bool) -> tuple[str, bool]:
@@ -110,7 +111,12 @@ def _sac_update(text: str, full: bool) -> tuple[str, bool]:
     return f"SB3 / mbplan {float(m.group(1)):.2f}x", float(m.group(1)) >= 1.8
 
 
-PETS_PEND = "pets.py --env Pendulum-v1 --episodes 8 --bfloat16 --planner icem --population 200 --horizon 20"
+# The README's Pendulum figure ran its ensemble in bfloat16 on a CPU with AMX. Where bfloat16
+# is emulated (14x slower than float32 on the AMD EPYC of 2026-12-17, BENCHMARKS.md) a
+# 200-step episode took over 18 minutes, so there the figure runs in float32, as
+# `mbplan train pets` chooses by default; the rule judges the returns either way.
+PETS_BF16 = "--bfloat16" if bfloat16_hardware() is not None else ""
+PETS_PEND = f"pets.py --env Pendulum-v1 --episodes 8 {PETS_BF16} --planner icem --population 200 --horizon 20"
 PETS_CART = "pets.py --env mbplan/CartPoleSwingUp-v0"  # its defaults: CEM 200 x 5, full-data refits
 MBPO_IP = "mbpo.py --env InvertedPendulum-v5 --level 1000 --gradient-steps 20"
 
@@ -126,7 +132,10 @@ FIGURES = [
     Figure(
         "simulator",
         "MuJoCo as the model: HalfCheetah 7 000 in 1 000 steps (CEM 128 x 20 x 3); Hopper falls at step ~139",
-        "simulator.py --quick --seed 0 --out {out}/result.json".split(),
+        # the whole 1000-step episodes in quick mode too (~4 minutes): their first 200 steps,
+        # judged at the 1000-step pace, returned 1327 on the Xeon and 1224 on the AMD EPYC
+        # (the same code), whose 1000 steps returned 7243
+        "simulator.py --seed 0 --out {out}/result.json".split(),
         "simulator.py --seed 0 --out {out}/result.json".split(),
         "result.json",
         _simulator,

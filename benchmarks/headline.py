@@ -5,7 +5,8 @@ gives for it), in a fresh process, into ``--out``; its JSON (or its printout) is
 back and checked against the README's claim by an explicit rule, printed beside it.
 Quick mode runs fewer seeds and shorter runs (tens of minutes on 2 CPU cores); ``--full``
 runs each figure's own configuration (hours). Finished parts are not rerun: a part whose
-result file is already in ``--out`` is read back, so a stopped run continues.
+result file is already in ``--out`` is read back, so a stopped run continues (and a PETS
+part stopped part-way continues from its checkpoints).
 
 Run: ``python benchmarks/headline.py [--full] [--only NAME ...] --out runs/headline``;
 ``--list`` shows the figures and their commands.
@@ -116,8 +117,11 @@ def _sac_update(text: str, full: bool) -> tuple[str, bool]:
 # 200-step episode took over 18 minutes, so there the figure runs in float32, as
 # `mbplan train pets` chooses by default; the rule judges the returns either way.
 PETS_BF16 = "--bfloat16" if bfloat16_hardware() is not None else ""
-PETS_PEND = f"pets.py --env Pendulum-v1 --episodes 8 {PETS_BF16} --planner icem --population 200 --horizon 20"
-PETS_CART = "pets.py --env mbplan/CartPoleSwingUp-v0"  # its defaults: CEM 200 x 5, full-data refits
+# --resume: a PETS part stopped part-way (a session's end, the longest parts of --full)
+# continues from its checkpoints when the script runs again; on an empty folder it starts
+PETS_PEND = f"pets.py --resume --env Pendulum-v1 --episodes 8 {PETS_BF16} --planner icem --population 200 "
+PETS_PEND += "--horizon 20"
+PETS_CART = "pets.py --resume --env mbplan/CartPoleSwingUp-v0"  # its defaults: CEM 200 x 5, full-data refits
 MBPO_IP = "mbpo.py --env InvertedPendulum-v5 --level 1000 --gradient-steps 20"
 
 FIGURES = [

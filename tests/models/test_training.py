@@ -192,6 +192,19 @@ def test_the_member_rule_restores_the_best_weights_of_one_or_two_members(members
     assert per_member.tolist() != pytest.approx([m.holdout_mse[-1]] * members, rel=1e-4)  # not the last
 
 
+def test_the_member_rule_restores_the_best_weights_of_more_members_than_cpython_caches():
+    # 300 members: a member count past CPython's cached small integers (-5..256), so that
+    # telling a member's stacked tensor by identity (`shape[0] is e`) instead of equality
+    # would leave every member at its last epoch's weights
+    x, y = interval_data(n=200, noise=0.2)
+    members = 300
+    ens = ProbabilisticEnsemble(1, 1, members, hidden=8, depth=1, seed=1)
+    m = ens.fit(x, y, epochs=40, patience=40, stop_on="mse", min_improvement=0.01,
+                improvement="member", holdout_ratio=0.25, seed=2)  # fmt: skip
+    per_member = holdout_member_mse(ens, x, y, seed=2, n_hold=50)
+    assert per_member.tolist() == pytest.approx(m.member_holdout_mse, rel=1e-5)
+
+
 def test_the_settings_are_checked_one_by_one():
     TrainConfig(patience=1, epochs=1, batch_size=1, max_holdout=1)
     defaults = TrainConfig()

@@ -236,8 +236,43 @@ def test_the_rbf_network_is_the_posterior_mean_of_its_pseudo_data():
     g = torch.Generator().manual_seed(5)
     assert torch.equal(linear.weight.detach(), 0.1 * torch.randn(2, 3, generator=g, dtype=F64))
     assert torch.equal(linear.bias.detach(), torch.zeros(2, dtype=F64))
-    z = torch.randn(4, 3, dtype=F64)
-    assert torch.allclose(linear(z).detach(), z @ linear.weight.detach().T)
+    assert torch.equal(LinearPolicy(3, 2).weight, LinearPolicy(3, 2, seed=0).weight)  # the default seed
+    with torch.no_grad():
+        linear.bias.copy_(torch.tensor([0.5, -2.0], dtype=F64))  # a trained policy's bias is not zero
+        z = torch.randn(4, 3, dtype=F64)
+        a, b = linear.weight, linear.bias
+        assert torch.allclose(linear(z), z @ a.T + b)
+        m, s = gaussian(3, 8)
+        mean, cov, v = linear.moments(m, s)
+        assert torch.allclose(mean, a @ m + b) and torch.allclose(cov, a @ s @ a.T) and torch.equal(v, a.T)
+
+
+def test_three_angles_get_their_own_rows_and_the_exact_trig_moments():
+    # E[sin x] = exp(-v/2) sin m and E[cos x] = exp(-v/2) cos m for x ~ N(m, v), each angle
+    # once; three angles, where an index built as idx | a or idx ^ a would repeat rows
+    m, s = gaussian(5, 9, scale=0.5)
+    angles = [0, 2, 3]
+    ma, sa = augment_trig(m, s, angles)
+    assert ma.shape == (5 + 6,) and sa.shape == (11, 11)
+    v = torch.diagonal(s)[angles]
+    shrink = torch.exp(-v / 2)
+    assert torch.allclose(ma, torch.cat([m, shrink * torch.sin(m[angles]), shrink * torch.cos(m[angles])]))
+    assert torch.equal(sa[:5, :5], s)
+    # Var[sin x] = (1 - exp(-2v) cos 2m) / 2 - E[sin x]^2, per angle
+    var_sin = (1 - torch.exp(-2 * v) * torch.cos(2 * m[angles])) / 2 - (shrink * torch.sin(m[angles])) ** 2
+    assert torch.allclose(torch.diagonal(sa)[5:8], var_sin)
+
+
+def test_the_saturating_costs_variance_is_never_negative_at_a_known_state():
+    # at zero covariance the variance is 0 in exact arithmetic and a few 1e-17 either way
+    # in floating point (a quarter of these points round below 0): it is clamped at 0
+    g = torch.Generator().manual_seed(3)
+    s, target = torch.zeros(2, 2, dtype=F64), torch.zeros(2, dtype=F64)
+    for _ in range(40):
+        m = 2 * torch.randn(2, generator=g, dtype=F64)
+        w = torch.diag(torch.rand(2, generator=g, dtype=F64) + 0.1)
+        _, var = saturating_cost_moments(m, s, target, w)
+        assert 0.0 <= float(var) < 1e-12
 
 
 def test_no_angles_leave_the_state_as_it_is_and_the_squash_is_its_formula():

@@ -136,7 +136,7 @@ FIGURES = [
     Figure(
         "simulator",
         "MuJoCo as the model: HalfCheetah 7 000 in 1 000 steps (CEM 128 x 20 x 3); Hopper falls at step ~139",
-        # the whole 1000-step episodes in quick mode too (~4 minutes): their first 200 steps,
+        # the whole 1000-step episodes in quick mode too (~7 minutes): their first 200 steps,
         # judged at the 1000-step pace, returned 1327 on the Xeon and 1224 on the AMD EPYC
         # (the same code), whose 1000 steps returned 7243
         "simulator.py --seed 0 --out {out}/result.json".split(),

@@ -12,6 +12,8 @@ cosmic-ray wrote), runs ``pytest.main`` with :data:`MUTANT_ARGS` before the test
 and exits with its code. ``run`` is the test command cosmic-ray calls: a
 plain Python start without torch, it sends the request, prints the child's output and
 exits with its code (a child past ``TIMEOUT`` seconds is killed and reported as 124).
+A ``run`` that gets no answer (the server gone) stops the cosmic-ray session rather
+than exit nonzero, which cosmic-ray would count as a kill.
 
 The server never imports mbplan or the tests (checked at start), so no unmutated copy
 of them can be inherited by a child. Forking is safe here because the server runs no
@@ -66,9 +68,16 @@ def serve(path: str) -> int:
     while True:
         conn, _ = server.accept()
         with conn:
-            request = json.loads(_read(conn))
-            code, output = _run_child(request["cwd"], request["args"], float(request["timeout"]))
-            conn.sendall(json.dumps({"code": code, "output": output}).encode())
+            try:
+                request = json.loads(_read(conn))
+                code, output = _run_child(request["cwd"], request["args"], float(request["timeout"]))
+                conn.sendall(json.dumps({"code": code, "output": output}).encode())
+            except (OSError, ValueError) as exc:
+                # a client that has gone (cosmic-ray's own timeout killed it) or sent a
+                # broken request: its answer is lost, and the server must live on. Dying
+                # here once made every later client fail to connect, which cosmic-ray
+                # counts as a kill: 1 595 of gp.py's mutants and 235 of rollout.py's.
+                print(f"fork server: a request was lost ({exc!r}); serving on", file=sys.stderr, flush=True)
 
 
 def _read(conn: socket.socket) -> bytes:
@@ -114,14 +123,36 @@ def _run_child(cwd: str, args: list[str], timeout: float) -> tuple[int, str]:
         return (code if code >= 0 else 128 - code), out.read()[-20000:]
 
 
+#: The exit status of a ``run`` that got no answer from the server. Not a test's verdict:
+#: the caller (``tools/mutation.sh``) stops the session on it, so that a server that
+#: has died cannot be read as every later mutant killed.
+NO_SERVER = 86
+
+
 def run(path: str, timeout: str, args: list[str]) -> int:
-    client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    client.connect(path)
-    client.sendall(json.dumps({"cwd": os.getcwd(), "args": args, "timeout": timeout}).encode())
-    client.shutdown(socket.SHUT_WR)
-    reply = json.loads(_read(client))
+    try:
+        client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        client.connect(path)
+        client.sendall(json.dumps({"cwd": os.getcwd(), "args": args, "timeout": timeout}).encode())
+        client.shutdown(socket.SHUT_WR)
+        reply = json.loads(_read(client))
+    except (OSError, ValueError) as exc:
+        print(f"fork server unreachable or silent ({exc!r}): no verdict", file=sys.stderr)
+        _stop_the_session()
+        return NO_SERVER
     sys.stdout.write(reply["output"])
     return int(reply["code"])
+
+
+def _stop_the_session() -> None:
+    """End the ``cosmic-ray exec`` that called us before it records this mutant as killed.
+
+    cosmic-ray counts any nonzero exit as a kill, so a missing verdict must stop the
+    session instead: the parent (``cosmic-ray exec``, or its worker) is sent SIGTERM and
+    the mutant stays pending, to run again when the session is resumed.
+    """
+    os.kill(os.getppid(), signal.SIGTERM)
+    time.sleep(5)  # the session ends before this exit status can be recorded
 
 
 def main(argv: list[str]) -> int:

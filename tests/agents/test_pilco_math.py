@@ -237,6 +237,11 @@ def test_the_rbf_network_is_the_posterior_mean_of_its_pseudo_data():
     assert torch.equal(linear.weight.detach(), 0.1 * torch.randn(2, 3, generator=g, dtype=F64))
     assert torch.equal(linear.bias.detach(), torch.zeros(2, dtype=F64))
     assert torch.equal(LinearPolicy(3, 2).weight, LinearPolicy(3, 2, seed=0).weight)  # the default seed
+    assert torch.equal(RBFPolicy(3, 2, 5).centers, RBFPolicy(3, 2, 5, seed=0).centers)
+    with pytest.raises(TypeError):  # the seed is keyword-only: a positional 5 is refused, not taken as it
+        LinearPolicy(3, 2, 5)
+    with pytest.raises(TypeError):
+        RBFPolicy(3, 2, 5, None)
     with torch.no_grad():
         linear.bias.copy_(torch.tensor([0.5, -2.0], dtype=F64))  # a trained policy's bias is not zero
         z = torch.randn(4, 3, dtype=F64)

@@ -16,10 +16,13 @@ work=/tmp/mbplan-mutation-$name
 out=$root/runs/mutation; mkdir -p "$out"
 rm -rf "$work" && mkdir -p "$work"
 (cd "$root" && git ls-files -co --exclude-standard | tar cf - -T - | tar xf - -C "$work")
+# cosmic-ray's own timeout is 30 s past the server's, which kills a mutant's tests at
+# TIMEOUT and answers 124 (killed): otherwise cosmic-ray killed the waiting client first
+# and the server, replying to it, died (tools/mutation_forkserver.py)
 cat > "$work/cosmic-ray.toml" <<TOML
 [cosmic-ray]
 module-path = "$module"
-timeout = $timeout
+timeout = $((timeout + 30))
 excluded-modules = []
 test-command = "python3 $work/tools/mutation_forkserver.py run $work/forkserver.sock $timeout -- $tests"
 

@@ -70,10 +70,35 @@ def make_ours(kind: str, n: int, h: int, device: str, compiled: bool, seed: int 
     return MPC.for_model(TASK.dynamics, TASK.cost, planner, h, compile=compiled)
 
 
+def callables_alone(n: int, h: int, device: str) -> Callable[[], Any]:
+    """H eager calls of the dynamics and the cost on N states, and nothing else.
+
+    Every contender calls these same two callables H times per plan, so in eager mode this
+    is the floor of any planner's time, and the peer's time over it bounds how much faster
+    than the peer an eager planner can be, whatever it does with its own operations.
+    """
+    x0 = torch.tensor(STATE, device=device).expand(n, 3).T.contiguous().T  # column-major, as the rollout's
+    u = torch.zeros(h, n, 1, device=device)
+
+    @torch.inference_mode()
+    def run() -> torch.Tensor:
+        x, total = x0, torch.zeros(n, device=device)
+        for t in range(h):
+            nxt = TASK.dynamics(x, u[t])
+            total += TASK.cost(x, u[t], nxt)
+            x = nxt
+        return total
+
+    return run
+
+
 def contenders(n: int, h: int, device: str, with_cem: bool = True) -> dict[str, Callable[[], Any]]:
     x = torch.tensor(STATE, device=device)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     out: dict[str, Callable[[], Any]] = {}
+    if with_cem:  # the main comparison: the floor every eager contender pays
+        floor = callables_alone(n, h, device)
+        out["dynamics and cost alone (eager)"] = lambda: (floor(), sync())
     for compiled in (False, True):
         tag = " (compiled)" if compiled else ""
         peer = make_peer(n, h, device, compiled)

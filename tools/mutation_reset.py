@@ -19,9 +19,8 @@ import sys
 def reset(db: str) -> int:
     """Delete the silent kills' results in ``db``; returns how many."""
     with sqlite3.connect(db) as con:
-        cur = con.execute(
-            "DELETE FROM work_results WHERE upper(test_outcome) = 'KILLED' AND trim(coalesce(output, '')) = ''"
-        )
+        silent = "upper(test_outcome) = 'KILLED' AND trim(coalesce(output, '')) = ''"
+        cur = con.execute(f"DELETE FROM work_results WHERE {silent}")
         return cur.rowcount
 
 

@@ -119,8 +119,10 @@ def _sac_update(text: str, full: bool) -> tuple[str, bool]:
 PETS_BF16 = "--bfloat16" if bfloat16_hardware() is not None else ""
 # --resume: a PETS part stopped part-way (a session's end, the longest parts of --full)
 # continues from its checkpoints when the script runs again; on an empty folder it starts
-PETS_PEND = f"pets.py --resume --env Pendulum-v1 --episodes 8 {PETS_BF16} --planner icem --population 200 "
-PETS_PEND += "--horizon 20"
+PETS_PEND = (
+    f"pets.py --resume --env Pendulum-v1 --episodes 8 {PETS_BF16} "
+    "--planner icem --population 200 --horizon 20"
+)
 PETS_CART = "pets.py --resume --env mbplan/CartPoleSwingUp-v0"  # its defaults: CEM 200 x 5, full-data refits
 MBPO_IP = "mbpo.py --env InvertedPendulum-v5 --level 1000 --gradient-steps 20"
 

@@ -92,11 +92,11 @@ def callables_alone(n: int, h: int, device: str) -> Callable[[], Any]:
     return run
 
 
-def contenders(n: int, h: int, device: str, with_cem: bool = True) -> dict[str, Callable[[], Any]]:
+def contenders(n: int, h: int, device: str, main_table: bool = True) -> dict[str, Callable[[], Any]]:
     x = torch.tensor(STATE, device=device)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     out: dict[str, Callable[[], Any]] = {}
-    if with_cem:  # the main comparison: the floor every eager contender pays
+    if main_table:  # the main comparison has the floor every eager contender pays, and CEM
         floor = callables_alone(n, h, device)
         out["dynamics and cost alone (eager)"] = lambda: (floor(), sync())
     for compiled in (False, True):
@@ -105,7 +105,7 @@ def contenders(n: int, h: int, device: str, with_cem: bool = True) -> dict[str, 
         out[f"pytorch_mppi{tag}"] = lambda p=peer: (p.command(x), sync())
         mpc = make_ours("mppi", n, h, device, compiled)
         out[f"mbplan MPPI{tag}"] = lambda m=mpc: (m.act(x), sync())
-        if with_cem:
+        if main_table:
             cem = make_ours("cem", n, h, device, compiled)
             out[f"mbplan CEM 1 iter{tag}"] = lambda m=cem: (m.act(x), sync())
     return out
@@ -193,11 +193,11 @@ def main() -> None:
         scaling: dict[str, dict[str, dict[str, float]]] = {"N": {}, "H": {}}
         for n_i in (1024, 4096, 8192, 16384, 32768):
             scaling["N"][str(n_i)] = time_interleaved(
-                contenders(n_i, h, dev, with_cem=False), max(5, reps // 3)
+                contenders(n_i, h, dev, main_table=False), max(5, reps // 3)
             )
         for h_i in (10, 20, 40, 80):
             scaling["H"][str(h_i)] = time_interleaved(
-                contenders(n, h_i, dev, with_cem=False), max(5, reps // 3)
+                contenders(n, h_i, dev, main_table=False), max(5, reps // 3)
             )
         results["scaling"] = scaling
         for axis, rows in scaling.items():

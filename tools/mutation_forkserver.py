@@ -123,9 +123,8 @@ def _run_child(cwd: str, args: list[str], timeout: float) -> tuple[int, str]:
         return (code if code >= 0 else 128 - code), out.read()[-20000:]
 
 
-#: The exit status of a ``run`` that got no answer from the server. Not a test's verdict:
-#: the caller (``tools/mutation.sh``) stops the session on it, so that a server that
-#: has died cannot be read as every later mutant killed.
+#: The exit status of a ``run`` that got no answer from the server, should its caller
+#: outlive the SIGTERM :func:`_stop_the_session` sends it. Not a test's verdict.
 NO_SERVER = 86
 
 
@@ -148,8 +147,9 @@ def _stop_the_session() -> None:
     """End the ``cosmic-ray exec`` that called us before it records this mutant as killed.
 
     cosmic-ray counts any nonzero exit as a kill, so a missing verdict must stop the
-    session instead: the parent (``cosmic-ray exec``, or its worker) is sent SIGTERM and
-    the mutant stays pending, to run again when the session is resumed.
+    session instead: the parent (``cosmic-ray exec``, or ``tools/mutation_retest.py``,
+    which runs this client itself) is sent SIGTERM and the mutant stays pending, to run
+    again when the session is resumed.
     """
     os.kill(os.getppid(), signal.SIGTERM)
     time.sleep(5)  # the session ends before this exit status can be recorded

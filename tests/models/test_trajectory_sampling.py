@@ -257,3 +257,35 @@ def test_rollout_py_survivors_optimism_names_shapes_and_termination():
     )
     acts = torch.tensor([[[1.0], [1.0], [1.0]], [[0.1], [0.1], [0.1]]])  # the first passes 1.5 at step 2
     torch.testing.assert_close(seq(x0, acts), torch.tensor([1.0 + 2.0, 0.1 + 0.2 + 0.3 + 100.0]))
+
+
+def test_rollout_py_survivors_of_the_rerun_defaults_keywords_one_particle_and_the_offset():
+    """The rollout.py mutants the 2026-12-18 rerun let live (docs/testing.md): each assertion kills one."""
+    from mbplan.rollout import SequenceRolloutCost
+
+    x0 = torch.zeros(1)
+    model = DynamicsModel(OffsetEnsemble([1.0, -1.0], [0.0, 0.0]), 1, 1)
+    # PETS's default: 20 particles a sequence
+    assert TrajectorySampler(model, final_state_cost).num_particles == 20
+
+    class Sequences:
+        def rollout_sequences(self, state, actions):
+            return state.reshape(1, 1, -1).to(torch.float64) + actions.cumsum(dim=1).to(torch.float64)
+
+    # the options of the sequence and the ensemble rollouts are keyword-only too
+    with pytest.raises(TypeError):
+        SequenceRolloutCost(Sequences(), final_state_cost, lambda x: x[:, 0])  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        TrajectorySampler(model, final_state_cost, 20)  # type: ignore[misc]
+    # one particle has no spread: with a risk, an infinite cost stays infinite (not inf + NaN),
+    # and the reported spread is 0 even where every sequence's cost is infinite
+    for propagation, particles in (("mean", 4), ("tsinf", 1), ("ts1", 1)):
+        s = sampler([float("inf")] * 2, [0.0, 0.0], propagation, particles=particles, risk=1.0)
+        assert torch.all(torch.isposinf(s(x0, ACTIONS))), propagation
+        assert s.last_particle_std == 0.0, propagation
+    # TS-inf's offset is uniform over the elites: one particle's member, drawn afresh per plan
+    one = sampler([0.0, 1.0, 2.0], [0.0, 0.0, 0.0], "tsinf", particles=1, seed=0)
+    members = [int(one.particle_costs(x0, torch.zeros(1, 1, 1))[0, 0]) for _ in range(600)]
+    counts = np.bincount(members, minlength=3)
+    # within 5 sigma of 200 each; an offset drawn from -1 would give member 2 half the draws
+    assert counts.sum() == 600 and np.all(np.abs(counts - 200) < 60), counts

@@ -6,7 +6,10 @@
 #   tools/mutation.sh src/mbplan/mpc.py "tests/test_mpc.py tests/test_mpc_simulator.py"
 #
 # Prints cosmic-ray's report (each surviving mutant's diff) and the kill count; the
-# session database is kept in runs/mutation/ so a stopped run continues where it was.
+# session database is kept in runs/mutation/ so a stopped run continues where it was,
+# and its finished mutants are written to docs/mutation/NAME.csv.gz whenever it stops
+# (tools/mutation_carry.py): committed, that file carries a long session to a new
+# machine, where a fresh session of the same file starts from it.
 # Long (a test run per mutant): not part of CI.
 set -euo pipefail
 module=$1; tests=$2; timeout=${3:-120}
@@ -34,13 +37,20 @@ cd "$work"
 # ~2 s a mutant of base.py where a fresh pytest took 7-15 s, mostly importing torch
 PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 tools/mutation_forkserver.py serve forkserver.sock &
 server=$!
-trap 'kill $server 2>/dev/null' EXIT
+db=$out/$name.sqlite
+carried=$root/docs/mutation/$name.csv.gz
+carry_out() {
+  kill $server 2>/dev/null || true
+  [ -f "$db" ] && (cd "$root" && python3 tools/mutation_carry.py export "$db" "$carried") || true
+}
+trap carry_out EXIT
 trap 'exit 130' INT TERM  # so that a stopped run takes its server with it
 while [ ! -S forkserver.sock ]; do kill -0 $server || exit 1; sleep 0.5; done
-db=$out/$name.sqlite
 if [ ! -f "$db" ]; then
   cosmic-ray init cosmic-ray.toml "$db"
   python3 "$root/tools/mutation_annotations.py" "$db"  # equivalent by construction: not run
+  # a session begun on another machine: its finished mutants, if made from this file
+  if [ -f "$carried" ]; then python3 "$root/tools/mutation_carry.py" import "$db" "$carried"; fi
 fi
 cosmic-ray baseline cosmic-ray.toml
 cosmic-ray exec cosmic-ray.toml "$db"

@@ -39,15 +39,17 @@ PYTHONPATH=$work/src:$work OMP_NUM_THREADS=1 python3 tools/mutation_forkserver.p
 server=$!
 db=$out/$name.sqlite
 carried=$root/docs/mutation/$name.csv.gz
+source=$out/$name.source  # the module as the session began: what its carried results are of
 carry_out() {
   kill $server 2>/dev/null || true
-  [ -f "$db" ] && (cd "$root" && python3 tools/mutation_carry.py export "$db" "$carried") || true
+  [ -f "$db" ] && python3 "$root/tools/mutation_carry.py" export "$db" "$carried" "$source" || true
 }
 trap carry_out EXIT
 trap 'exit 130' INT TERM  # so that a stopped run takes its server with it
 while [ ! -S forkserver.sock ]; do kill -0 $server || exit 1; sleep 0.5; done
 if [ ! -f "$db" ]; then
   cosmic-ray init cosmic-ray.toml "$db"
+  rm -rf "$source" && mkdir -p "$source/$(dirname "$module")" && cp "$module" "$source/$module"
   python3 "$root/tools/mutation_annotations.py" "$db"  # equivalent by construction: not run
   # a session begun on another machine: its finished mutants, if made from this file
   if [ -f "$carried" ]; then python3 "$root/tools/mutation_carry.py" import "$db" "$carried"; fi

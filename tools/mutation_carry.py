@@ -1,7 +1,7 @@
 """Carry a cosmic-ray session's results to another machine: out of its database into a
 small committed file, and back into a fresh session of the same module.
 
-    python tools/mutation_carry.py export runs/mutation/gp.sqlite docs/mutation/gp.csv.gz
+    python tools/mutation_carry.py export runs/mutation/gp.sqlite docs/mutation/gp.csv.gz SOURCE
     python tools/mutation_carry.py import runs/mutation/gp.sqlite docs/mutation/gp.csv.gz
 
 A session's database lives in ``runs/`` (ignored, lost with the machine), and a long
@@ -12,7 +12,9 @@ and the last lines of its test output (a real kill names its failing test); the 
 SHA-256 is written beside, so an ``import`` into a session of a changed file is refused
 (its mutants are other mutants). ``import`` writes those results into a database that
 ``cosmic-ray init`` has just made, leaving the rest pending; ``tools/mutation.sh`` does
-so by itself when ``docs/mutation/NAME.csv.gz`` exists and the database does not.
+so by itself when ``docs/mutation/NAME.csv.gz`` exists and the database does not, and
+exports whenever it stops, with ``SOURCE`` its copy of the module as the session began
+(``runs/mutation/NAME.source``; default: the current folder).
 """
 
 from __future__ import annotations
@@ -49,8 +51,15 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def export(db: str, out: str) -> int:
-    """Write the finished mutants of session ``db`` to ``out`` (gzip CSV); returns how many."""
+def export(db: str, out: str, source: str = ".") -> int:
+    """Write the finished mutants of session ``db`` to ``out`` (gzip CSV); returns how many.
+
+    Args:
+        db: the session's database.
+        out: the carried file to write.
+        source: the folder whose copy of each module is the one the session mutates
+            (its SHA-256 is written beside the results): the tree it began from.
+    """
     rows: list[list[str]] = []
     modules: set[str] = set()
     with use_db(db) as work:
@@ -66,7 +75,7 @@ def export(db: str, out: str) -> int:
             rows.append([str(m.module_path), m.operator_name, str(m.occurrence), _at(m.start_pos),
                          _at(m.end_pos), r.worker_outcome.value, test, tail])  # fmt: skip
     text = io.StringIO()
-    text.write("".join(f"# sha256 {name} {_sha(Path(name))}\n" for name in sorted(modules)))
+    text.write("".join(f"# sha256 {name} {_sha(Path(source) / name)}\n" for name in sorted(modules)))
     writer = csv.writer(text)
     writer.writerow(FIELDS)
     writer.writerows(rows)
@@ -109,10 +118,11 @@ def load(db: str, carried: str) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 4 or sys.argv[1] not in ("export", "import"):
-        sys.exit("usage: python tools/mutation_carry.py export|import SESSION.sqlite CARRIED.csv.gz")
-    verb, session, carried_file = sys.argv[1:]
+    if len(sys.argv) not in (4, 5) or sys.argv[1] not in ("export", "import"):
+        sys.exit("usage: python tools/mutation_carry.py export|import SESSION.sqlite CARRIED.csv.gz [SOURCE]")
+    verb, session, carried_file = sys.argv[1:4]
     if verb == "export":
-        print(f"{carried_file}: {export(session, carried_file)} finished mutants of {session}")
+        n = export(session, carried_file, *sys.argv[4:])
+        print(f"{carried_file}: {n} finished mutants of {session}")
     else:
         print(f"{session}: {load(session, carried_file)} results carried in from {carried_file}")

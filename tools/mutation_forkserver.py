@@ -50,6 +50,7 @@ def serve(path: str) -> int:
     import pytest  # noqa: F401
     import scipy  # noqa: F401
     import torch
+    import torch._dynamo  # noqa: F401  # a first optimizer imports it: 2-3 s of every gp.py mutant
 
     torch.set_num_threads(1)
     # what is imported now is never collected: a child's gc passes (pytest runs five at its

@@ -229,7 +229,12 @@ def rollout_states(dynamics: Dynamics, state: Tensor, actions: Tensor) -> Tensor
 
     Returns:
         ``(N, H + 1, nx)`` (or ``(H + 1, nx)``) states, the start state first.
+
+    Raises:
+        ValueError: when ``actions`` is neither ``(N, H, nu)`` nor ``(H, nu)``.
     """
+    if actions.ndim not in (2, 3):
+        raise ValueError(f"actions must have shape (N, H, nu) or (H, nu), got {tuple(actions.shape)}")
     single = actions.ndim == 2
     acts = actions.unsqueeze(0) if single else actions
     x = state.reshape(1, -1).to(acts.dtype).expand(acts.shape[0], -1)

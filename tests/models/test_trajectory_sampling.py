@@ -179,6 +179,9 @@ def test_rollout_py_survivors_the_seed_and_a_single_sequence():
     assert one.shape == (5, 1) and one[:, 0].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
     batch = rollout_states(integrator, torch.tensor([1.0]), torch.ones(1, 4, 1))
     assert torch.equal(batch[0], one)
+    for bad in (torch.ones(4), torch.ones(1, 1, 4, 1)):  # one step's action, a 4-d batch: named
+        with pytest.raises(ValueError, match=r"\(N, H, nu\) or \(H, nu\)"):
+            rollout_states(integrator, torch.tensor([1.0]), bad)
     # one particle is allowed; the risk term counts from two particles on
     assert sampler(noisy[0], noisy[1], "ts1", particles=1).particle_costs(torch.zeros(1), ACTIONS).shape == (
         3,

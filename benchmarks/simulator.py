@@ -20,6 +20,7 @@ import time
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 
@@ -121,6 +122,9 @@ def main() -> None:
     results: dict[str, Any] = dict(
         machine=f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
         seed=args.seed,
+        # the physics' version: another MuJoCo rounds the contacts otherwise, and a closed
+        # loop of 1000 replans carries that into the return (HalfCheetah, BENCHMARKS.md)
+        versions=dict(mujoco=mujoco.__version__, gymnasium=gym.__version__, torch=torch.__version__),
         throughput={},
         mpc=[],
     )
@@ -133,7 +137,7 @@ def main() -> None:
             f"2 threads {r['rollout_2threads'] / 1e3:7.1f} k/s, python env loop "
             f"{r['python_env_loop'] / 1e3:7.1f} k/s -> {r['speedup_2threads_vs_loop']:.2f}x"
         )
-    print(f"MPC with the simulator as the model, CEM, seed {args.seed}")
+    print(f"MPC with the simulator as the model, CEM, seed {args.seed}, MuJoCo {mujoco.__version__}")
     for env_id in ("HalfCheetah-v5", "Hopper-v5"):
         for name, budget in BUDGETS.items():
             r = mpc_episode(env_id, budget, steps, args.seed)

@@ -224,9 +224,15 @@ def test_a_state_or_cost_of_the_wrong_shape_is_named_not_planned_on():
     column = MPC.for_model(task.dynamics, lambda x, u, nxt: (x**2).sum(1, keepdim=True), planner, 5)
     with pytest.raises(ValueError, match=r"step cost returned \(2, 1\)"):
         column.act(np.array([1.0, 0.0, 0.0]))
+    # a cost summed over the batch (a scalar) or of one entry: smaller than a batch, named too
+    for shrunk, got in ((lambda x, u, nxt: (x**2).sum(), "\\(\\)"), (lambda x, u, nxt: x[:1, 0], "\\(1,\\)")):
+        with pytest.raises(ValueError, match=f"step cost returned {got}"):
+            RolloutCost(task.dynamics, shrunk)(torch.tensor([1.0, 0.0, 0.0]), torch.zeros(4, 3, 1))
     for kw, name in (
         (dict(terminal_cost=lambda x: x), "terminal cost returned \\(2, 3\\)"),
         (dict(terminated=lambda x: x[:, :1] > 0), "termination returned \\(2, 1\\)"),
+        (dict(terminal_cost=lambda x: x[:1, 0]), "terminal cost returned \\(1,\\)"),
+        (dict(terminated=lambda x: (x[:, 0] > 0).all()), "termination returned \\(\\)"),
     ):
         rollout = RolloutCost(task.dynamics, task.cost, **kw)
         with pytest.raises(ValueError, match=name):

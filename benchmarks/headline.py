@@ -62,13 +62,17 @@ def _planners(r: dict[str, Any], full: bool) -> tuple[str, bool]:
 
 
 def _simulator(r: dict[str, Any], full: bool) -> tuple[str, bool]:
-    """Holds when HalfCheetah's large budget returns >= 90% of 7000 over its 1000 steps and
-    Hopper falls within 200 steps at both budgets (quick mode runs the same episodes)."""
-    by = {(m["env"], m["budget"]): m for m in r["mpc"]}
-    cheetah = by[("HalfCheetah-v5", "large")]
-    falls = [by[("Hopper-v5", b)] for b in ("small", "large")]
-    text = f"HalfCheetah {cheetah['episode_return']:.0f}; Hopper falls at steps {[m['steps'] for m in falls]}"
-    held = cheetah["steps"] == 1000 and cheetah["episode_return"] >= 0.9 * 7000.4
+    """Holds when HalfCheetah's large budget returns >= 90% of the claimed median over its
+    1000 steps (the median of the seeds run: three in full mode, seed 0 in quick mode) and
+    Hopper falls within 200 steps at both budgets on every seed."""
+    cheetah = [m for m in r["mpc"] if m["env"] == "HalfCheetah-v5" and m["budget"] == "large"]
+    falls = [m for m in r["mpc"] if m["env"] == "Hopper-v5"]
+    returns = [m["episode_return"] for m in cheetah]
+    median = float(np.median(returns))
+    version = r.get("versions", {}).get("mujoco", "?")
+    text = (f"HalfCheetah {' '.join(f'{x:.0f}' for x in returns)} (median {median:.0f}, MuJoCo {version}); "
+            f"Hopper falls at steps {[m['steps'] for m in falls]}")  # fmt: skip
+    held = all(m["steps"] == 1000 for m in cheetah) and median >= 0.9 * CHEETAH_MEDIAN
     return text, held and all(m["fell"] and m["steps"] < 200 for m in falls)
 
 
@@ -124,6 +128,10 @@ PETS_PEND = (
     "--planner icem --population 200 --horizon 20"
 )
 PETS_CART = "pets.py --resume --env mbplan/CartPoleSwingUp-v0"  # its defaults: CEM 200 x 5, full-data refits
+# HalfCheetah's large-budget return, the median of seeds 0-2 (BENCHMARKS.md, "MuJoCo as the
+# model"): 6026, 4856, 3410 on MuJoCo 4.1.0, 7000, 5349, 6008 on 4.0.1 (Xeon, 2026-12-18).
+# The README's 7 000 was seed 0 on 4.0.1, the best of the three seeds there.
+CHEETAH_MEDIAN = 4856.0
 MBPO_IP = "mbpo.py --env InvertedPendulum-v5 --level 1000 --gradient-steps 20"
 
 FIGURES = [
@@ -137,12 +145,13 @@ FIGURES = [
     ),
     Figure(
         "simulator",
-        "MuJoCo as the model: HalfCheetah 7 000 in 1 000 steps (CEM 128 x 20 x 3); Hopper falls at step ~139",
+        "MuJoCo as the model: HalfCheetah 4 856 in 1 000 steps, the median of seeds 0-2 "
+        "(CEM 128 x 20 x 3, MuJoCo 4.1.0; 6 008 on 4.0.1); Hopper falls at step ~139",
         # the whole 1000-step episodes in quick mode too (~7 minutes): their first 200 steps,
         # judged at the 1000-step pace, returned 1327 on the Xeon and 1224 on the AMD EPYC
         # (the same code), whose 1000 steps returned 7243
         "simulator.py --seed 0 --out {out}/result.json".split(),
-        "simulator.py --seed 0 --out {out}/result.json".split(),
+        "simulator.py --seeds 0 1 2 --out {out}/result.json".split(),
         "result.json",
         _simulator,
     ),

@@ -6,9 +6,11 @@
    loop (``set_state`` then ``env.step`` per action). Medians over interleaved rounds.
 2. Closed-loop MPC in the real env with the simulator as the model (CEM, the nominal
    kept as a candidate) for ``HalfCheetah-v5`` (1000 steps) and ``Hopper-v5`` (up to
-   1000 steps, ends when it falls), at a small and a large budget.
+   1000 steps, ends when it falls), at a small and a large budget, for one seed or
+   several (``--seeds``: a closed loop of 1000 replans carries every rounding into the
+   return, so one seed's return is one draw; BENCHMARKS.md quotes the median).
 
-Run: ``python benchmarks/simulator.py [--quick] [--seed S] [--out results.json]``.
+Run: ``python benchmarks/simulator.py [--quick] [--seeds S ...] [--out results.json]``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import argparse
 import json
 import platform
 import time
+from itertools import product
 from typing import Any
 
 import gymnasium as gym
@@ -28,6 +31,7 @@ from mbplan import CEM, MPC
 from mbplan.models import MujocoSimulator
 from mbplan.tasks import make_task
 
+ENVS = ("HalfCheetah-v5", "Hopper-v5")
 BUDGETS = {
     "small": dict(num_samples=32, horizon=15, iterations=2),
     "large": dict(num_samples=128, horizon=20, iterations=3),
@@ -114,7 +118,8 @@ def mpc_episode(env_id: str, budget: dict[str, int], steps: int, seed: int) -> d
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true", help="fewer rounds, 200-step episodes")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the throughput's seed and the MPC's, unless --seeds")
+    p.add_argument("--seeds", type=int, nargs="+", help="the MPC episodes' seeds (default: --seed)")
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()
     torch.manual_seed(args.seed)
@@ -122,6 +127,7 @@ def main() -> None:
     results: dict[str, Any] = dict(
         machine=f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
         seed=args.seed,
+        seeds=args.seeds or [args.seed],
         # the physics' version: another MuJoCo rounds the contacts otherwise, and a closed
         # loop of 1000 replans carries that into the return (HalfCheetah, BENCHMARKS.md)
         versions=dict(mujoco=mujoco.__version__, gymnasium=gym.__version__, torch=torch.__version__),
@@ -129,7 +135,7 @@ def main() -> None:
         mpc=[],
     )
     print("physics steps per second (N=256 sequences x H=20 env steps from one state)")
-    for env_id in ("HalfCheetah-v5", "Hopper-v5"):
+    for env_id in ENVS:
         r = throughput(env_id, 256, 20, rounds, args.seed)
         results["throughput"][env_id] = r
         print(
@@ -137,19 +143,18 @@ def main() -> None:
             f"2 threads {r['rollout_2threads'] / 1e3:7.1f} k/s, python env loop "
             f"{r['python_env_loop'] / 1e3:7.1f} k/s -> {r['speedup_2threads_vs_loop']:.2f}x"
         )
-    print(f"MPC with the simulator as the model, CEM, seed {args.seed}, MuJoCo {mujoco.__version__}")
-    for env_id in ("HalfCheetah-v5", "Hopper-v5"):
-        for name, budget in BUDGETS.items():
-            r = mpc_episode(env_id, budget, steps, args.seed)
-            r["budget"] = name
-            results["mpc"].append(r)
-            print(
-                f"  {env_id:15s} {name:5s} N={budget['num_samples']:3d} H={budget['horizon']} "
-                f"iters={budget['iterations']}: return {r['episode_return']:8.1f} over {r['steps']} steps"
-                f"{' (fell)' if r['fell'] else ''}, plan {r['plan_ms_median']:.1f} ms/step, "
-                f"{r['wall_s']:.0f} s",
-                flush=True,
-            )
+    print(f"MPC with the simulator as the model, CEM, seeds {results['seeds']}, MuJoCo {mujoco.__version__}")
+    for seed, env_id, (name, budget) in product(results["seeds"], ENVS, BUDGETS.items()):
+        r = mpc_episode(env_id, budget, steps, seed)
+        r["budget"], r["seed"] = name, seed
+        results["mpc"].append(r)
+        print(
+            f"  seed {seed} {env_id:15s} {name:5s} N={budget['num_samples']:3d} H={budget['horizon']} "
+            f"iters={budget['iterations']}: return {r['episode_return']:8.1f} over {r['steps']} steps"
+            f"{' (fell)' if r['fell'] else ''}, plan {r['plan_ms_median']:.1f} ms/step, "
+            f"{r['wall_s']:.0f} s",
+            flush=True,
+        )
     if args.out:
         with open(args.out, "w") as f:
             json.dump(results, f, indent=2)

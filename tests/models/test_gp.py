@@ -230,3 +230,61 @@ def test_settings_inputs_and_a_saved_gp_are_checked_and_restored():
     assert copy.fitted and copy.sparse == fitted.sparse
     for a, b in zip(copy.predict(xs), fitted.predict(xs), strict=True):
         assert torch.equal(a, b)
+
+
+def test_gp_py_survivors_fitc_formula_pilcos_start_defaults_and_the_kernels_ceiling(monkeypatch):
+    """gp.py's mutants its mutation session let live (docs/testing.md): each assertion kills some."""
+    # FITC with fewer inducing points than data, against Snelson and Ghahramani's formulas
+    # written out densely: Lambda = diag(K_ff - Q_ff) + sn^2, Sigma^-1 = K_uu + K_uf Lambda^-1 K_fu
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(50, 2, generator=g, dtype=torch.float64)
+    y = torch.stack([torch.sin(2 * x[:, 0]), torch.cos(2 * x[:, 1])], 1)
+    y = y + 0.05 * torch.randn(50, 2, generator=g, dtype=torch.float64)
+    gp = GaussianProcess(sparse_threshold=40, num_inducing=6, seed=0)
+    assert gp.fit(x, y).sparse
+    q = torch.randn(7, 2, generator=g, dtype=torch.float64)
+    mean, var = gp.predict(q)
+    xu, ell, sf2, sn2 = gp.support, gp.lengthscales, gp.signal_var, gp.noise_var
+    for e in range(2):
+        def k(a, b, e=e):
+            return se_kernel(a, b, ell[e : e + 1], sf2[e : e + 1])[0]
+
+        kuu, kuf, kuq = k(xu, xu), k(xu, x), k(xu, q)
+        qff = kuf.T @ torch.linalg.solve(kuu, kuf)
+        lam = torch.diagonal(k(x, x) - qff) + sn2[e]
+        q_m = kuu + (kuf / lam) @ kuf.T  # Sigma^-1; condition ~1e10 here, so solves, not inverses
+        want_mean = kuq.T @ torch.linalg.solve(q_m, (kuf / lam) @ y[:, e])
+        want_var = sf2[e] - (kuq * (torch.linalg.solve(kuu, kuq) - torch.linalg.solve(q_m, kuq))).sum(0)
+        torch.testing.assert_close(mean[:, e], want_mean, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(var[:, e], want_var.clamp_min(0.0), rtol=1e-5, atol=1e-6)
+
+    # PILCO's start for the hyperparameter fit: length-scales the inputs' std (a constant
+    # input's floored at 1e-6), signal std the targets' std, noise std a tenth of it
+    class Still(torch.optim.LBFGS):
+        def step(self, closure):  # the loss evaluated, no step taken
+            return closure()
+
+    monkeypatch.setattr(torch.optim, "LBFGS", Still)
+    xs = torch.cat([x[:30], torch.zeros(30, 1, dtype=torch.float64)], 1)  # a constant third input
+    ys = 0.3 * y[:30]  # target std below 1
+    start = GaussianProcess()
+    start.fit(xs, ys)
+    x_std, y_std = xs.std(0).clamp_min(1e-6), ys.std(0)
+    torch.testing.assert_close(start.log_ell, torch.log(x_std).expand(2, 3))
+    torch.testing.assert_close(start.log_sf, torch.log(y_std))
+    torch.testing.assert_close(start.log_sn, torch.log(y_std / 10))
+    monkeypatch.undo()
+
+    # the documented defaults, keyword-only
+    d = GaussianProcess()
+    assert (d.sparse_threshold, d.num_inducing, d.ls_max, d.snr_max, d.penalty_power, d.iterations) == (
+        300, 200, 100.0, 500.0, 30, 100)  # fmt: skip
+    assert (d.jitter, d.max_jitter, d.seed) == (1e-8, 1e-2, 0)
+    with pytest.raises(TypeError):
+        GaussianProcess(300)  # type: ignore[misc]
+
+    # the kernel never exceeds its signal variance, even where the expanded squared
+    # distance rounds below zero (inputs near 1e6: rounding of ~5e-4 either way)
+    big = 1e6 + torch.randn(20, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    kbig = se_kernel(big, big, torch.ones(1, 2, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+    assert kbig.max() <= 1.0

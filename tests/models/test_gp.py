@@ -246,6 +246,7 @@ def test_gp_py_survivors_fitc_formula_pilcos_start_defaults_and_the_kernels_ceil
     mean, var = gp.predict(q)
     xu, ell, sf2, sn2 = gp.support, gp.lengthscales, gp.signal_var, gp.noise_var
     for e in range(2):
+
         def k(a, b, e=e):
             return se_kernel(a, b, ell[e : e + 1], sf2[e : e + 1])[0]
 

@@ -289,3 +289,38 @@ def test_gp_py_survivors_fitc_formula_pilcos_start_defaults_and_the_kernels_ceil
     big = 1e6 + torch.randn(20, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     kbig = se_kernel(big, big, torch.ones(1, 2, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
     assert kbig.max() <= 1.0
+
+
+def test_gp_py_survivors_the_sparse_fits_subset_the_jitter_ladder_and_the_rows_named():
+    """More of gp.py's surviving mutants (docs/testing.md): each assertion kills one."""
+    from mbplan.models.gp import _cholesky
+
+    # above the threshold, the hyperparameters are fitted on a seeded subset of that size:
+    # the same as an exact GP's fit on that subset
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(40, 2, generator=g, dtype=torch.float64)
+    y = torch.sin(x[:, :1]) + 0.05 * torch.randn(40, 1, generator=g, dtype=torch.float64)
+    sparse = GaussianProcess(sparse_threshold=30, num_inducing=10, seed=3)
+    assert sparse.fit(x, y).sparse
+    rows = torch.randperm(40, generator=torch.Generator().manual_seed(3))[:30]
+    exact = GaussianProcess(seed=3)
+    exact.fit(x[rows], y[rows])
+    for a, b in (
+        (sparse.log_ell, exact.log_ell),
+        (sparse.log_sf, exact.log_sf),
+        (sparse.log_sn, exact.log_sn),
+    ):
+        torch.testing.assert_close(a, b)
+    # the jitter grows tenfold up to max_jitter, which is tried itself: a matrix whose
+    # smallest eigenvalue is -5e-3 factors with 1e-2 on its diagonal
+    q = torch.linalg.qr(torch.randn(4, 4, generator=g, dtype=torch.float64))[0]
+    k = q @ torch.diag(torch.tensor([-5e-3, 1.0, 2.0, 3.0], dtype=torch.float64)) @ q.T
+    chol = _cholesky(k, "test", 1e-8, 1e-2)
+    torch.testing.assert_close(chol @ chol.T, k + 1e-2 * torch.eye(4, dtype=torch.float64))
+    with pytest.raises(GPError, match="even with jitter 0.001"):
+        _cholesky(k, "test", 1e-8, 1e-3)
+    # the rows holding NaN are named, the first five of them
+    bad = np.zeros((9, 2))
+    bad[[1, 2, 4, 5, 7, 8], 0] = np.nan
+    with pytest.raises(GPError, match=r"rows \[1, 2, 4, 5, 7\]\.\.\."):
+        GaussianProcess().fit(bad, np.zeros((9, 1)))

@@ -324,3 +324,37 @@ def test_gp_py_survivors_the_sparse_fits_subset_the_jitter_ladder_and_the_rows_n
     bad[[1, 2, 4, 5, 7, 8], 0] = np.nan
     with pytest.raises(GPError, match=r"rows \[1, 2, 4, 5, 7\]\.\.\."):
         GaussianProcess().fit(bad, np.zeros((9, 1)))
+
+
+def test_gp_py_survivors_shapes_refits_of_other_sizes_and_the_threshold_itself():
+    """gp.py's surviving mutants of its shape checks and warm start (docs/testing.md)."""
+    g = torch.Generator().manual_seed(5)
+    # targets of three dimensions, or fewer rows than the inputs, are named too
+    for bad_x, bad_y in ((np.zeros((5, 2)), np.zeros((5, 1, 1))), (np.zeros((4, 2)), np.zeros((5, 1)))):
+        with pytest.raises(GPError, match=r"inputs \(n, D\) and targets \(n, E\)"):
+            GaussianProcess().fit(bad_x, bad_y)
+    fitted, _, _ = random_gp(n=20)
+    with pytest.raises(ValueError, match=r"inputs must have shape \(B, D=3\)"):
+        fitted.predict(np.zeros((4, 3, 1)))
+    # more than 256 rows or input dimensions (CPython caches the small integers, so an
+    # identity test for equal sizes passes below 257 and fails above)
+    x = torch.randn(300, 2, generator=g, dtype=torch.float64)
+    big_n = GaussianProcess(sparse_threshold=30, num_inducing=10, iterations=3)
+    assert big_n.fit(x, torch.sin(x[:, :1])).num_points == 300
+    wide = torch.randn(12, 260, generator=g, dtype=torch.float64)
+    big_d = GaussianProcess(iterations=1)
+    big_d.fit(wide, wide[:, :1])
+    assert big_d.predict(wide[:3])[0].shape == (3, 1)
+    # exactly sparse_threshold points are still the exact GP
+    x30 = torch.randn(30, 2, generator=g, dtype=torch.float64)
+    assert not GaussianProcess(sparse_threshold=30, num_inducing=10).fit(x30, x30[:, :1]).sparse
+    # a refit on data of other sizes starts afresh, as a new GP would, not from the old fit
+    refit = GaussianProcess()
+    refit.fit(x30, x30[:, :1])
+    x3 = torch.randn(30, 3, generator=g, dtype=torch.float64)
+    y3 = torch.stack([torch.sin(x3[:, 0]), torch.cos(x3[:, 1])], 1)
+    refit.fit(x3, y3)
+    fresh = GaussianProcess()
+    fresh.fit(x3, y3)
+    torch.testing.assert_close(refit.log_ell, fresh.log_ell)
+    torch.testing.assert_close(refit.log_sn, fresh.log_sn)

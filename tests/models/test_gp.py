@@ -358,3 +358,25 @@ def test_gp_py_survivors_shapes_refits_of_other_sizes_and_the_threshold_itself()
     fresh.fit(x3, y3)
     torch.testing.assert_close(refit.log_ell, fresh.log_ell)
     torch.testing.assert_close(refit.log_sn, fresh.log_sn)
+
+
+def test_gp_py_survivors_variances_stay_variances_and_a_tiny_targets_start(monkeypatch):
+    """gp.py's survivors in its floors (docs/testing.md): a predicted variance is >= 0 where
+    FITC's K_uu^-1 - Q_M^-1 rounds it below (by up to 1e-3 here: K_uu's condition ~1e9),
+    and a target std below 1e-6 starts the fit at 1e-6."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(80, 2, generator=g, dtype=torch.float64)
+    fitc = GaussianProcess(sparse_threshold=40, num_inducing=20, seed=1)
+    fitc.fit(x, torch.sin(x[:, :1]))
+    _, var = fitc.predict(torch.cat([x, fitc.support]))
+    assert (var >= 0).all()
+
+    class Still(torch.optim.LBFGS):
+        def step(self, closure):  # the loss evaluated, no step taken
+            return closure()
+
+    tiny = GaussianProcess()
+    y = torch.cat([torch.sin(x[:30, :1]), 1e-7 * torch.randn(30, 1, generator=g, dtype=torch.float64)], 1)
+    monkeypatch.setattr(torch.optim, "LBFGS", Still)
+    tiny.fit(x[:30], y)
+    assert tiny.log_sf[1] == pytest.approx(np.log(1e-6)) and tiny.log_sn[1] == pytest.approx(np.log(1e-7))

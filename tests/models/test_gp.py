@@ -99,7 +99,7 @@ def test_bad_data_and_unfactorable_kernels_are_named():
     with pytest.raises(RuntimeError, match="fit the GP"):
         gp.predict(np.zeros((1, 2)))
     # duplicated inputs, no noise and no jitter allowed: the kernel is singular
-    tight = GaussianProcess(max_jitter=1e-300, iterations=1)
+    tight = GaussianProcess(jitter=1e-300, max_jitter=1e-300, iterations=1)
     tight.log_ell = torch.zeros(1, 2, dtype=torch.float64)
     tight.log_sf = torch.zeros(1, dtype=torch.float64)
     tight.log_sn = torch.full((1,), -40.0, dtype=torch.float64)
@@ -207,6 +207,10 @@ def test_settings_inputs_and_a_saved_gp_are_checked_and_restored():
             GaussianProcess(**kwargs)
     GaussianProcess(sparse_threshold=10, num_inducing=10)
     GaussianProcess(num_inducing=1)
+    for kwargs in (dict(jitter=0.0), dict(jitter=-1e-8), dict(jitter=1e-3, max_jitter=1e-4)):
+        with pytest.raises(ValueError, match=r"need 0 < jitter"):  # jitter 0 would retry 0 forever
+            GaussianProcess(**kwargs)
+    GaussianProcess(jitter=1e-4, max_jitter=1e-4)
     gp = GaussianProcess()
     with pytest.raises(GPError, match="at least 2 training points, got 1"):
         gp.fit(np.zeros((1, 2)), np.zeros((1, 1)))
@@ -215,6 +219,8 @@ def test_settings_inputs_and_a_saved_gp_are_checked_and_restored():
     x[3, 1] = np.inf
     with pytest.raises(GPError, match=r"inputs hold NaN or inf \(rows \[3\]"):
         GaussianProcess().fit(x, np.zeros((5, 1)))
+    with pytest.raises(GPError, match=r"target columns \[1\] are constant"):  # not "not positive definite"
+        GaussianProcess().fit(np.arange(10.0).reshape(5, 2), np.c_[np.arange(5.0), np.full(5, 2.0)])
     for bad_x, bad_y in ((np.zeros(3), np.zeros((3, 1))), (np.zeros((5, 2, 1)), np.zeros((5, 1))),
                          (np.zeros((5, 2)), np.zeros(5)), (np.zeros((5, 2)), np.zeros((4, 1)))):  # fmt: skip
         with pytest.raises(GPError, match=r"inputs \(n, D\) and targets \(n, E\)"):

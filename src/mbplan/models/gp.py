@@ -193,6 +193,8 @@ class GaussianProcess:
             raise ValueError(
                 f"need 1 <= num_inducing ({num_inducing}) <= sparse_threshold ({sparse_threshold})"
             )
+        if not 0.0 < jitter <= max_jitter:  # a zero jitter never grows: the ladder would not end
+            raise ValueError(f"need 0 < jitter ({jitter}) <= max_jitter ({max_jitter})")
         self.sparse_threshold = int(sparse_threshold)
         self.num_inducing = int(num_inducing)
         self.ls_max, self.snr_max, self.penalty_power = float(ls_max), float(snr_max), int(penalty_power)
@@ -244,6 +246,9 @@ class GaussianProcess:
             if not torch.isfinite(t).all():
                 rows = torch.nonzero(~torch.isfinite(t).all(dim=1)).flatten()[:5].tolist()
                 raise GPError(f"GP training {name} hold NaN or inf (rows {rows}...)")
+        constant = torch.nonzero((yt == yt[0]).all(dim=0)).flatten().tolist()
+        if constant:  # its signal and noise would fit to 0, and the kernel would not factor
+            raise GPError(f"GP target columns {constant} are constant: there is nothing to fit, drop them")
         return xt, yt
 
     def _neg_log_lik(self, x: Tensor, y: Tensor, log_ell: Tensor, log_sf: Tensor, log_sn: Tensor) -> Tensor:

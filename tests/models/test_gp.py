@@ -364,6 +364,11 @@ def test_gp_py_survivors_shapes_refits_of_other_sizes_and_the_threshold_itself()
     fresh.fit(x3, y3)
     torch.testing.assert_close(refit.log_ell, fresh.log_ell)
     torch.testing.assert_close(refit.log_sn, fresh.log_sn)
+    refit.fit(x30, x30[:, :1])  # and back to the smaller sizes
+    back = GaussianProcess()
+    back.fit(x30, x30[:, :1])
+    torch.testing.assert_close(refit.log_ell, back.log_ell)
+    assert GaussianProcess().sparse is False  # an unfitted GP is no sparse one
 
 
 def test_gp_py_survivors_variances_stay_variances_and_a_tiny_targets_start(monkeypatch):

@@ -19,6 +19,13 @@ def random_gp(d=3, e=2, n=40, seed=0, **kwargs):
     return gp, x, y
 
 
+class NoStepLBFGS(torch.optim.LBFGS):
+    """L-BFGS that evaluates the loss and takes no step: the fit ends at its starting point."""
+
+    def step(self, closure):
+        return closure()
+
+
 def random_gaussian(d, seed, scale=0.3):
     g = torch.Generator().manual_seed(seed)
     m = 0.3 * torch.randn(d, generator=g, dtype=torch.float64)
@@ -267,11 +274,7 @@ def test_gp_py_survivors_fitc_formula_pilcos_start_defaults_and_the_kernels_ceil
 
     # PILCO's start for the hyperparameter fit: length-scales the inputs' std (a constant
     # input's floored at 1e-6), signal std the targets' std, noise std a tenth of it
-    class Still(torch.optim.LBFGS):
-        def step(self, closure):  # the loss evaluated, no step taken
-            return closure()
-
-    monkeypatch.setattr(torch.optim, "LBFGS", Still)
+    monkeypatch.setattr(torch.optim, "LBFGS", NoStepLBFGS)
     xs = torch.cat([x[:30], torch.zeros(30, 1, dtype=torch.float64)], 1)  # a constant third input
     ys = 0.3 * y[:30]  # target std below 1
     start = GaussianProcess()
@@ -382,12 +385,8 @@ def test_gp_py_survivors_variances_stay_variances_and_a_tiny_targets_start(monke
     _, var = fitc.predict(torch.cat([x, fitc.support]))
     assert (var >= 0).all()
 
-    class Still(torch.optim.LBFGS):
-        def step(self, closure):  # the loss evaluated, no step taken
-            return closure()
-
     tiny = GaussianProcess()
     y = torch.cat([torch.sin(x[:30, :1]), 1e-7 * torch.randn(30, 1, generator=g, dtype=torch.float64)], 1)
-    monkeypatch.setattr(torch.optim, "LBFGS", Still)
+    monkeypatch.setattr(torch.optim, "LBFGS", NoStepLBFGS)
     tiny.fit(x[:30], y)
     assert tiny.log_sf[1] == pytest.approx(np.log(1e-6)) and tiny.log_sn[1] == pytest.approx(np.log(1e-7))

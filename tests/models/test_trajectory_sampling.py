@@ -53,6 +53,13 @@ def sampler(offsets, variances, propagation, particles=4, **kw):
 ACTIONS = torch.zeros(3, 5, 1)  # N = 3 sequences, H = 5
 
 
+class Sequences:
+    """A whole-sequence model for SequenceRolloutCost: ``x_t = x_0 + sum of the actions so far``."""
+
+    def rollout_sequences(self, state, actions):
+        return state.reshape(1, 1, -1).to(torch.float64) + actions.cumsum(dim=1).to(torch.float64)
+
+
 def integrator(x, u):
     """``x' = x + u``: a known model for the rollouts' own tests."""
     return x + u
@@ -235,10 +242,6 @@ def test_rollout_py_survivors_optimism_names_shapes_and_termination():
     def cost(x, u, nxt):
         return nxt[:, 0]
 
-    class Sequences:
-        def rollout_sequences(self, state, actions):
-            return state.reshape(1, 1, -1).to(torch.float64) + actions.cumsum(dim=1).to(torch.float64)
-
     # actions must be (N, H, nu): a single sequence or a 4-d batch is named, not broadcast
     rollouts = (RolloutCost(integrator, cost), SequenceRolloutCost(Sequences(), cost), two.particle_costs)
     for rollout in rollouts:
@@ -270,10 +273,6 @@ def test_rollout_py_survivors_of_the_rerun_defaults_keywords_one_particle_and_th
     model = DynamicsModel(OffsetEnsemble([1.0, -1.0], [0.0, 0.0]), 1, 1)
     # PETS's default: 20 particles a sequence
     assert TrajectorySampler(model, final_state_cost).num_particles == 20
-
-    class Sequences:
-        def rollout_sequences(self, state, actions):
-            return state.reshape(1, 1, -1).to(torch.float64) + actions.cumsum(dim=1).to(torch.float64)
 
     # the options of the sequence and the ensemble rollouts are keyword-only too
     with pytest.raises(TypeError):

@@ -9,13 +9,14 @@ from torch import nn
 
 import mbplan.tasks  # noqa: F401 - registers mbplan's envs
 from mbplan.agents.sac.networks import SquashedGaussianActor, TwinQ
+from mbplan.buffer import ReplayBuffer
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
 from mbplan.models.simulator import MujocoSimulator
 from mbplan.mpc import MPC
 from mbplan.planners import make_planner
 from mbplan.rollout import RolloutCost, SequenceRolloutCost, TrajectorySampler
 from mbplan.tasks import make_task
-from mbplan.value import CriticValue, policy_proposals, simulator_step
+from mbplan.value import CriticValue, TDValue, policy_proposals, simulator_step
 
 G = 0.9
 
@@ -293,3 +294,133 @@ def test_policy_proposals_draw_from_the_generator_they_are_given() -> None:
     unseeded_a = draw(None)
     torch.manual_seed(2)  # without a generator: a fixed seed of its own, not the global RNG
     torch.testing.assert_close(unseeded_a, draw(None))
+
+
+# ---------------------------------------------------------------- the TD value, fitted on the data
+
+
+def _n_step_by_hand(buf: ReplayBuffer, p: int, n: int, gamma: float):
+    """The n-step sum from position p in a plain loop over the stored transitions."""
+    data = buf.get()
+    total, k = 0.0, 0
+    while True:
+        total += gamma**k * float(data.reward[p + k])
+        k += 1
+        last = p + k - 1
+        if data.terminated[last]:
+            return total, data.next_obs[last], 0.0
+        if data.truncated[last] or k == n or p + k == len(buf):
+            return total, data.next_obs[last], gamma**k
+
+
+@pytest.mark.parametrize("capacity", [100, 13], ids=["filling", "wrapped"])
+def test_n_step_returns_stop_at_an_episode_end_at_n_and_at_the_newest(capacity: int) -> None:
+    buf = ReplayBuffer(1, 1, capacity=capacity, seed=0)
+    rng = np.random.default_rng(0)
+    # episodes of lengths 4 (terminated), 3 (truncated), 5 (terminated), then 6 still running
+    t = 0
+    for length, how in ((4, "term"), (3, "trunc"), (5, "term"), (6, "running")):
+        for i in range(length):
+            end = i == length - 1
+            buf.add([t], [0.0], [t + 1], float(rng.normal()), how == "term" and end, how == "trunc" and end)
+            t += 1
+    positions = np.arange(len(buf))
+    for n in (1, 3, 7):
+        obs, reward, nxt, discount = buf.n_step(positions, n, 0.9)
+        data = buf.get()
+        np.testing.assert_array_equal(obs, data.obs)
+        for p in positions:
+            want_r, want_next, want_d = _n_step_by_hand(buf, int(p), n, 0.9)
+            assert reward[p] == pytest.approx(want_r, rel=1e-6, abs=1e-6)
+            np.testing.assert_array_equal(nxt[p], want_next)
+            assert discount[p] == pytest.approx(want_d, rel=1e-6)
+    assert reward.dtype == np.float32 and discount.dtype == np.float32
+    with pytest.raises(IndexError, match="positions"):
+        buf.n_step(np.array([len(buf)]), 2, 0.9)
+    with pytest.raises(ValueError, match="n must be"):
+        buf.n_step(positions, 0, 0.9)
+
+
+def _chain(length: int, episodes: int) -> ReplayBuffer:
+    """A deterministic walk along ``length`` one-hot states, reward 1 a step, terminated at the end."""
+    buf = ReplayBuffer(length + 1, 1, seed=0)
+    eye = np.eye(length + 1, dtype=np.float32)
+    for _ in range(episodes):
+        for s in range(length):
+            buf.add(eye[s], [0.0], eye[s + 1], 1.0, s == length - 1, False)
+    return buf
+
+
+@pytest.mark.parametrize("n", [1, 4])
+def test_the_td_value_learns_a_chain_to_its_closed_form(n: int) -> None:
+    length, gamma = 8, 0.9
+    buf = _chain(length, 5)
+    td = TDValue(length + 1, gamma=gamma, members=3, hidden=32, learning_rate=3e-3, tau=0.05, seed=0)
+    updates = {1: 1500, 4: 600}[n]  # n-step targets carry the value back n times as fast
+    for _ in range(updates):
+        td.update_from(buf, 32, n)
+    states = torch.eye(length + 1)[:length]
+    want = torch.tensor([(1 - gamma ** (length - s)) / (1 - gamma) for s in range(length)])
+    got = td.members_value(states)
+    assert got.shape == (3, length)
+    torch.testing.assert_close(got.mean(0), want, atol=0.15, rtol=0)
+    assert td.updates == updates
+
+
+def test_each_member_fits_its_own_rows_and_the_value_is_pessimistic_over_them() -> None:
+    td = TDValue(2, gamma=0.5, members=2, hidden=16, learning_rate=1e-2, tau=1.0, seed=1)
+    obs = np.zeros((64, 2), dtype=np.float32)
+    reward = np.r_[np.zeros(32), np.full(32, 10.0)].astype(np.float32)  # member 0: 0, member 1: 10
+    zero = np.zeros(64, dtype=np.float32)  # discount 0: a plain regression on the reward
+    for _ in range(400):
+        td.update(obs, reward, obs, zero)
+    x = torch.zeros(3, 2, dtype=torch.float64)
+    vs = td.members_value(x)
+    torch.testing.assert_close(vs[0], torch.zeros(3), atol=0.05, rtol=0)
+    torch.testing.assert_close(vs[1], torch.full((3,), 10.0), atol=0.05, rtol=0)
+    mean, std = vs.mean(0), vs.std(0, unbiased=False)
+    torch.testing.assert_close(td.value(x), (mean - std).double())
+    torch.testing.assert_close(td(x), -(mean - std).double())
+    assert td.value(x).dtype == torch.float64
+    # a view through an observation function shares the networks
+    seen = td.with_observe(lambda state: state[:, :2] * 0.0)
+    torch.testing.assert_close(seen.value(torch.ones(3, 5)), td.value(torch.zeros(3, 2)).float())
+    assert seen.net is td.net and td.observe is None
+    optimistic = TDValue(2, gamma=0.5, members=2, hidden=16, pessimism=0.0)
+    optimistic.load_state_dict(td.state_dict())
+    torch.testing.assert_close(optimistic.value(x), mean.double())
+    with pytest.raises(ValueError, match="cannot be split among 2 members"):
+        td.update(obs[:3], reward[:3], obs[:3], zero[:3])
+
+
+def test_the_td_targets_come_from_a_polyak_copy() -> None:
+    td = TDValue(3, gamma=0.9, members=2, hidden=8, learning_rate=1e-2, tau=0.25, seed=0)
+    before = [p.detach().clone() for p in td.target.parameters()]
+    obs = np.random.default_rng(0).normal(size=(8, 3)).astype(np.float32)
+    td.update(obs, np.ones(8, np.float32), obs, np.full(8, 0.9, np.float32))
+    for old, new, live in zip(before, td.target.parameters(), td.net.parameters(), strict=True):
+        torch.testing.assert_close(new, old + 0.25 * (live.detach() - old))
+        assert not torch.equal(new, live)
+
+
+def test_the_td_value_refuses_bad_settings_by_name() -> None:
+    for kwargs, word in (
+        (dict(gamma=0.0), "gamma"), (dict(gamma=1.5), "gamma"), (dict(gamma=0.9, tau=0.0), "tau"),
+        (dict(gamma=0.9, pessimism=-1.0), "pessimism"), (dict(gamma=0.9, members=0), "members"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=word):
+            TDValue(3, **kwargs)
+
+
+def test_a_td_value_gets_a_short_horizon_round_the_wall() -> None:
+    """The point mass behind the wall, its cost-to-go regressed into a TDValue (discount 0:
+    the target is the reward): a short horizon with that terminal cost reaches the goal."""
+    task = make_task("mbplan/PointObstacle-v0")
+    g = torch.Generator().manual_seed(0)
+    lo, hi = torch.tensor([-1.6, -1.1, -1.0, -1.0]), torch.tensor([1.6, 1.1, 1.0, 1.0])
+    td = TDValue(4, gamma=0.9, members=2, hidden=128, learning_rate=3e-3, tau=1.0, seed=0, pessimism=0.0)
+    for _ in range(1500):
+        x = (lo + (hi - lo) * torch.rand(512, 4, generator=g)).numpy()
+        td.update(x, -task.cost_to_go(torch.as_tensor(x)).numpy(), x, np.zeros(512, np.float32))
+    ok, dist = _reaches_goal(task, td)
+    assert ok, f"the fitted TD value should lead round the wall (ended {dist:.2f} from the goal)"

@@ -148,10 +148,54 @@ class ReplayBuffer:
                 raise IndexError(
                     f"positions must be in [-{self._size}, {self._size}), got {idx.min()}..{idx.max()}"
                 )
-            idx = idx % self._size  # negatives count from the newest
-            if self._size == self.capacity and self._next:
-                idx = (idx + self._next) % self.capacity
+            idx = self._slots(idx)
         return TransitionBatch(*(getattr(self, f)[idx] for f in FIELDS))  # fancy indexing copies
+
+    def _slots(self, positions: np.ndarray) -> np.ndarray:
+        """The array slots of positions (oldest first; negatives count from the newest)."""
+        idx = np.asarray(positions) % self._size
+        if self._size == self.capacity and self._next:
+            idx = (idx + self._next) % self.capacity
+        return idx
+
+    def n_step(
+        self, positions: np.ndarray, n: int, gamma: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``n``-step returns from the transitions at ``positions``, in the order they were added.
+
+        From position ``p`` the steps ``p, p + 1, ...`` are summed while they belong to
+        the same episode: the sum stops after a step that ended it (terminated or
+        truncated), after ``n`` steps, or at the newest transition (an episode still
+        running). Transitions must have been added in the order they happened.
+
+        Args:
+            positions: ``(B,)`` in ``[0, len)``, oldest first.
+            n: the most steps summed, ``>= 1``.
+            gamma: the discount.
+
+        Returns:
+            ``obs (B, nx)`` at ``p``; ``reward (B,)`` = ``sum_{k<m} gamma^k r_{p+k}``;
+            ``next_obs (B, nx)``, the observation after the last summed step; and
+            ``discount (B,)`` = ``gamma^m``, or 0 where the last summed step terminated
+            (so the target is ``reward + discount * V(next_obs)``).
+        """
+        if int(n) < 1:
+            raise ValueError(f"n must be at least 1, got {n}")
+        p = np.asarray(positions, dtype=np.int64).reshape(-1)
+        if p.size and (self._size == 0 or p.min() < 0 or p.max() >= self._size):
+            raise IndexError(f"positions must be in [0, {self._size}), got {p.min()}..{p.max()}")
+        ks = np.arange(int(n))
+        pos = p[:, None] + ks[None, :]  # (B, n)
+        valid = pos < self._size
+        slots = self._slots(np.minimum(pos, self._size - 1))
+        ended = (self.terminated[slots] | self.truncated[slots]) & valid
+        used = valid & (np.cumsum(ended, axis=1) - ended == 0)  # no episode end before step k
+        m = used.sum(axis=1)  # >= 1: step 0 is always used
+        powers = float(gamma) ** ks
+        reward = (self.reward[slots] * powers * used).sum(axis=1).astype(np.float32)
+        last = slots[np.arange(len(p)), m - 1]
+        discount = np.where(self.terminated[last], 0.0, float(gamma) ** m).astype(np.float32)
+        return self.obs[slots[:, 0]], reward, self.next_obs[last], discount
 
     def sample(self, batch_size: int) -> TransitionBatch:
         """``batch_size`` transitions drawn uniformly with replacement."""

@@ -9,6 +9,10 @@ POLO do:
   (``mean - k std``; the minimum of two twins for ``k = 1``), as the terminal *cost*
   ``-V(x_H)``; used with the rollout's ``discount`` set to the critic's own ``gamma`` so
   that the planned objective is the critic's own ``H``-step bootstrap.
+- :class:`ValueEnsemble` and :class:`TDValue`: a state value ``V(o)`` learned by TD(0)
+  on the transitions the controller itself collected (no policy inside it, so no
+  actions the data never took: POLO's value, fitted as a critic is), pessimistic over
+  its members (``mean - k std``), and the same terminal cost.
 - :func:`policy_proposals`: the policy rolled through a one-step model, ``M`` candidate
   sequences the planner scores beside its own samples (:meth:`Planner.plan`'s
   ``proposals``), so a good policy's plan can win outright.
@@ -20,11 +24,15 @@ MuJoCo simulator's physics states) passes ``observe``
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
+
+from mbplan.buffer import ReplayBuffer
 
 Observe = Callable[[Tensor], Tensor]
 
@@ -72,6 +80,192 @@ class CriticValue:
     def __call__(self, state: Tensor) -> Tensor:
         """The terminal cost ``-V(x)`` ``(B,)``."""
         return -self.value(state)
+
+
+class ValueEnsemble(nn.Module):
+    """``K`` independent ReLU MLPs ``V_k(o)``, held as batched weights and evaluated at once.
+
+    Args:
+        obs_dim: ``no``.
+        members: ``K >= 1``.
+        hidden: width of each hidden layer.
+        depth: hidden layers per member (``>= 1``).
+        generator: the initialisation's generator (``nn.Linear``'s scheme per member).
+    """
+
+    def __init__(
+        self, obs_dim: int, members: int = 5, hidden: int = 256, depth: int = 2,
+        generator: torch.Generator | None = None,
+    ) -> None:  # fmt: skip
+        super().__init__()
+        if obs_dim < 1 or members < 1 or hidden < 1 or depth < 1:
+            raise ValueError(
+                f"need obs_dim, members, hidden, depth >= 1; got {obs_dim}, {members}, {hidden}, {depth}"
+            )
+        sizes = [int(obs_dim), *([int(hidden)] * int(depth)), 1]
+        self.members = int(members)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for d_in, d_out in zip(sizes[:-1], sizes[1:], strict=True):
+            bound = 1.0 / math.sqrt(d_in)  # nn.Linear's: kaiming_uniform(a=sqrt 5) and its bias
+            w = torch.empty(self.members, d_in, d_out).uniform_(-bound, bound, generator=generator)
+            b = torch.empty(self.members, 1, d_out).uniform_(-bound, bound, generator=generator)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """``(K, B)`` values of observations ``(B, no)`` (every member on the same rows) or
+        ``(K, B, no)`` (member ``k`` on its own rows ``obs[k]``)."""
+        x = obs.unsqueeze(0).expand(self.members, -1, -1) if obs.ndim == 2 else obs
+        n = len(self.weights)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            if i < n - 1:
+                x = torch.relu(x)
+        return x.squeeze(-1)
+
+
+class TDValue:
+    """A state value fitted by TD(0) on replayed transitions, and the terminal cost it gives.
+
+    Each member ``k`` regresses ``V_k(o)`` on ``r + gamma (1 - terminated) Vbar_k(o')``
+    over its own minibatch, ``Vbar_k`` a Polyak average of ``V_k`` (a truncated episode
+    bootstraps; a terminated one does not). The value is the behaviour's, the controller
+    that collected the data, so it holds no action the data never took; the planner is
+    kept from the states where the members disagree by
+    ``V(o) = mean_k V_k(o) - pessimism * std_k V_k(o)``.
+
+    Args:
+        obs_dim: ``no``.
+        gamma: the discount (the rollout's ``discount``).
+        members: ``K``.
+        hidden: width of each member's hidden layers.
+        depth: hidden layers per member.
+        learning_rate: Adam's.
+        tau: Polyak coefficient of the targets.
+        pessimism: ``k >= 0``.
+        observe: the observation of a model state ``(B, nx) -> (B, no)``; identity when None.
+        seed: seeds the initialisation.
+        device: where the networks live.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        *,
+        gamma: float,
+        members: int = 5,
+        hidden: int = 256,
+        depth: int = 2,
+        learning_rate: float = 3e-4,
+        tau: float = 0.005,
+        pessimism: float = 1.0,
+        observe: Observe | None = None,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {tau}")
+        if pessimism < 0:
+            raise ValueError(f"pessimism must be >= 0, got {pessimism}")
+        gen = torch.Generator().manual_seed(int(seed))
+        self.net = ValueEnsemble(obs_dim, members, hidden, depth, generator=gen).to(device)
+        self.target = ValueEnsemble(obs_dim, members, hidden, depth).to(device)
+        self.target.load_state_dict(self.net.state_dict())
+        self.target.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=learning_rate)
+        self.gamma, self.tau, self.pessimism = float(gamma), float(tau), float(pessimism)
+        self.observe = observe
+        self.device = torch.device(device)
+        self.updates = 0
+
+    @property
+    def members(self) -> int:
+        """``K``."""
+        return self.net.members
+
+    def update(
+        self, obs: np.ndarray, reward: np.ndarray, next_obs: np.ndarray, discount: np.ndarray
+    ) -> float:
+        """One Adam step towards ``reward + discount * Vbar_k(next_obs)`` (a one-step
+        transition has ``discount = gamma (1 - terminated)``; :meth:`ReplayBuffer.n_step`
+        gives ``n``-step ones). The ``K * B`` rows are split among the members, member
+        ``k`` taking rows ``k B .. (k + 1) B - 1``; returns the TD loss.
+
+        Args:
+            obs: ``(K B, no)``.
+            reward: ``(K B,)``.
+            next_obs: ``(K B, no)``.
+            discount: ``(K B,)``.
+        """
+        k = self.members
+        n = len(obs)
+        if n < k or n % k:
+            raise ValueError(f"a batch of {n} transitions cannot be split among {k} members")
+
+        def rows(a: np.ndarray) -> Tensor:
+            t = torch.as_tensor(a, dtype=torch.float32, device=self.device)
+            return t.reshape(k, n // k, *t.shape[1:])
+
+        with torch.no_grad():
+            y = rows(reward) + rows(discount) * self.target(rows(next_obs))
+        loss = (self.net(rows(obs)) - y).pow(2).mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        with torch.no_grad():
+            for p, q in zip(self.target.parameters(), self.net.parameters(), strict=True):
+                p.lerp_(q, self.tau)
+        self.updates += 1
+        return float(loss.detach())
+
+    def update_from(self, buffer: ReplayBuffer, batch_size: int, n: int = 1) -> float:
+        """One update on ``batch_size`` ``n``-step transitions per member, drawn uniformly
+        from ``buffer`` (its own generator)."""
+        positions = buffer.rng.integers(0, len(buffer), size=batch_size * self.members)
+        return self.update(*buffer.n_step(positions, n, self.gamma))
+
+    @torch.no_grad()
+    def members_value(self, obs: Tensor) -> Tensor:
+        """``(K, B)``: each member's value of observations ``(B, no)``."""
+        return self.net(obs.to(device=self.device, dtype=torch.float32))
+
+    @torch.no_grad()
+    def value(self, state: Tensor) -> Tensor:
+        """``V(x)`` ``(B,)`` of model states ``(B, nx)``, in the states' dtype."""
+        obs = self.observe(state) if self.observe is not None else state
+        vs = self.members_value(obs)
+        v = vs.mean(dim=0)
+        if self.pessimism and vs.shape[0] > 1:
+            v = v - self.pessimism * vs.std(dim=0, unbiased=False)
+        return v.to(device=state.device, dtype=state.dtype)
+
+    def __call__(self, state: Tensor) -> Tensor:
+        """The terminal cost ``-V(x)`` ``(B,)``."""
+        return -self.value(state)
+
+    def with_observe(self, observe: Observe | None) -> TDValue:
+        """A view of the same networks reading model states through ``observe``."""
+        view = object.__new__(TDValue)
+        view.__dict__.update(self.__dict__)
+        view.observe = observe
+        return view
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, targets, optimiser and the update count."""
+        return dict(
+            net=self.net.state_dict(), target=self.target.state_dict(),
+            optimizer=self.optimizer.state_dict(), updates=self.updates,
+        )  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` gave."""
+        self.net.load_state_dict(state["net"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])
 
 
 def policy_proposals(

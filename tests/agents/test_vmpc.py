@@ -13,6 +13,7 @@ from mbplan.agents import ValueMPC, ValueMPCConfig
 from mbplan.cli import main
 from mbplan.rollout import SequenceRolloutCost, TrajectorySampler
 from mbplan.settings import SettingError
+from mbplan.value import TDValue
 
 SIM = dict(env="InvertedPendulum-v5", total_steps=60, learning_starts=20, eval_every=30, batch_size=16,
            hidden=(16,), samples=16, iterations=2, horizon=4, proposals=3, threads=1,
@@ -79,7 +80,30 @@ def test_over_a_learned_ensemble(tmp_path) -> None:
     assert int(got[-1]["model_fits"]) >= 2 and np.isfinite(float(got[-1]["model_holdout_mse"]))
 
 
-@pytest.mark.parametrize("base", [SIM, ENS], ids=["simulator", "ensemble"])
+TD = {**SIM, "value_fit": "td", "value_members": 2, "value_hidden": 8, "value_steps": 3}
+
+
+def test_the_td_value_is_fitted_on_the_data_and_bootstraps_the_horizon(tmp_path) -> None:
+    agent = ValueMPC(ValueMPCConfig(**TD), tmp_path / "run", quiet=True)
+    assert isinstance(agent.td, TDValue) and agent.td.members == 2
+    before = [p.detach().clone() for p in agent.td.net.parameters()]
+    agent.train()
+    # one TD update per env step from learning_starts on, on n-step targets
+    assert agent.td.updates == TD["total_steps"] - TD["learning_starts"] + 1
+    assert not torch.equal(before[0], next(agent.td.net.parameters()))
+    env = agent.env
+    env.reset(seed=0)
+    physics = torch.as_tensor(agent.sim.get_state(env)).unsqueeze(0)
+    obs = torch.as_tensor(agent.task.observation(physics), dtype=torch.float32)
+    vs = agent.td.members_value(obs)
+    want = vs.mean(0) - vs.std(0, unbiased=False)
+    got = agent.mpc.rollout.terminal_cost(physics)
+    assert float(got[0]) == pytest.approx(-float(want[0]), rel=1e-5)
+    row = rows(tmp_path / "run")[-1]
+    assert np.isfinite(float(row["value_predicted"]))
+
+
+@pytest.mark.parametrize("base", [SIM, ENS, TD], ids=["simulator", "ensemble", "td"])
 def test_resume_equals_an_uninterrupted_run(tmp_path, base) -> None:
     whole = ValueMPC(ValueMPCConfig(**base), tmp_path / "whole", quiet=True).train()
     half = base["total_steps"] // 2

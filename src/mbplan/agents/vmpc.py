@@ -11,6 +11,12 @@ sequences of SAC's policy rolled through the same model
 and the policy off-policy, SAC's updates unchanged (:class:`~mbplan.agents.sac.SAC`, whose
 loop, checkpoints and resume this agent inherits).
 
+With ``value_fit="td"`` the terminal value is instead a state-value ensemble fitted by
+``n``-step TD on the same transitions (:class:`~mbplan.value.TDValue`): the value of the
+controller that collected them, with no policy inside it, so the planner cannot seek
+actions the critic never saw taken (the failure SAC's critic showed on Hopper); the
+members' spread is its pessimism.
+
 Evaluations play the MPC controller (its planner reseeded per evaluation) and, beside
 it, the policy alone; each row of ``progress.csv`` also says how much of the plans came
 from the policy's proposals and how the critic's value of the visited states compares
@@ -38,9 +44,10 @@ from mbplan.planners import PLANNERS, make_planner
 from mbplan.rollout import Rollout, SequenceRolloutCost, TrajectorySampler
 from mbplan.settings import SettingError, check_settings, setting
 from mbplan.tasks import MujocoTask, Task, make_task
-from mbplan.value import CriticValue, policy_proposals, simulator_step
+from mbplan.value import CriticValue, TDValue, policy_proposals, simulator_step
 
 MODELS = ("simulator", "ensemble")
+VALUE_FITS = ("critic", "td")
 
 
 @dataclass
@@ -58,8 +65,15 @@ class ValueMPCConfig(SACConfig):
         temperature: MPPI's lambda.
         proposals: M sequences of the policy rolled through the model, scored beside the
             planner's samples in every plan (0: none).
-        value: bootstrap the horizon with the critic's value as V(x_H) (off: plain MPC).
-        pessimism: k in V = mean(Q) - k std(Q) over the twin critics (1: their minimum).
+        value: bootstrap the horizon with a learned value as V(x_H) (off: plain MPC).
+        value_fit: where V comes from: SAC's critics, V(x) = Q(o, pi(o)) (critic), or a
+            state-value ensemble fitted by TD(0) on the collected transitions, the
+            controller's own value with no policy in it (td).
+        value_members: members of the td value ensemble.
+        value_hidden: width of the td value members' two hidden layers.
+        value_steps: n of the td value's n-step targets (summed within an episode).
+        pessimism: k in V = mean - k std over the critics (1 with two: their minimum) or
+            over the td value's members.
         threads: the simulator's rollout threads (torch's thread count when None).
         model_every: env steps between ensemble refits (model ensemble).
         ensemble_size: members of the ensemble (model ensemble).
@@ -81,6 +95,10 @@ class ValueMPCConfig(SACConfig):
     temperature: float = setting(1.0, low=0.0, low_open=True)
     proposals: int = setting(16, low=0)
     value: bool = True
+    value_fit: str = setting("critic", choices=VALUE_FITS)
+    value_members: int = setting(5, low=1)
+    value_hidden: int = setting(256, low=1)
+    value_steps: int = setting(10, low=1)
     pessimism: float = setting(1.0, low=0.0)
     threads: int | None = setting(None, low=1)
     model_every: int = setting(250, low=1)
@@ -115,6 +133,14 @@ class ValueMPC(SAC):
     """
 
     name = "vmpc"
+    #: Settings added after checkpoints were written, with the value their code had.
+    LEGACY_SETTINGS = {
+        **SAC.LEGACY_SETTINGS,
+        "value_fit": "critic",
+        "value_members": 5,
+        "value_hidden": 256,
+        "value_steps": 10,
+    }
 
     def __init__(
         self, config: ValueMPCConfig, out: str | Path, quiet: bool = False, task: Task | None = None
@@ -146,6 +172,13 @@ class ValueMPC(SAC):
             device=config.device,
         )
         self.proposal_gen = torch.Generator(device=config.device).manual_seed(config.seed + 202)
+        self.td: TDValue | None = None
+        if config.value_fit == "td":
+            self.td = TDValue(
+                self.obs_dim, gamma=config.gamma, members=config.value_members, hidden=config.value_hidden,
+                learning_rate=config.learning_rate, tau=config.tau, pessimism=config.pessimism,
+                seed=config.seed + 404, device=config.device,
+            )  # fmt: skip
         self.sim: MujocoSimulator | None = None
         self.ensemble: ProbabilisticEnsemble | None = None
         self.model_fits = 0
@@ -171,7 +204,7 @@ class ValueMPC(SAC):
         if sim is not None:
             assert isinstance(task, MujocoTask)
             observe = task.observation
-            value = CriticValue.from_learner(self.learner, observe=observe, pessimism=cfg.pessimism)
+            value = self._value(observe)
             rollout = SequenceRolloutCost(
                 sim,
                 task.physics_cost,
@@ -182,7 +215,7 @@ class ValueMPC(SAC):
             step = simulator_step(sim)
         else:
             observe = None
-            value = CriticValue.from_learner(self.learner, pessimism=cfg.pessimism)
+            value = self._value(None)
             rollout = TrajectorySampler(
                 self.dyn,
                 task.cost,
@@ -199,6 +232,12 @@ class ValueMPC(SAC):
                 self.learner.actor, step, num=cfg.proposals, low=lo, high=hi, observe=observe, generator=gen
             )
         return MPC(rollout, planner, cfg.horizon, proposals=proposals)
+
+    def _value(self, observe: Any) -> CriticValue | TDValue:
+        """The learned ``V`` (its terminal cost ``-V``) reading model states through ``observe``."""
+        if self.td is not None:
+            return self.td.with_observe(observe)
+        return CriticValue.from_learner(self.learner, observe=observe, pessimism=self.config.pessimism)
 
     def _measure(self, env: Any, sim: MujocoSimulator | None, obs: np.ndarray) -> Any:
         return sim.get_state(env) if sim is not None else obs
@@ -228,6 +267,9 @@ class ValueMPC(SAC):
         if self.ensemble is not None and self.steps % self.config.model_every == 0:
             self._fit_model()
         super()._learn()
+        if self.td is not None:
+            for _ in range(self.config.gradient_steps):
+                self.td.update_from(self.buffer, self.config.batch_size, self.config.value_steps)
 
     def _fit_model(self) -> None:
         assert self.ensemble is not None
@@ -254,7 +296,7 @@ class ValueMPC(SAC):
         gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 60_000 + n)
         sim = self.eval_sim if self.sim is not None else None
         mpc = self._make_mpc(planner, sim, gen, cfg.seed + 70_000 + n)
-        value = CriticValue.from_learner(self.learner, pessimism=cfg.pessimism)
+        value = self._value(None)
         returns: list[float] = []
         predicted: list[float] = []
         realised: list[float] = []
@@ -323,6 +365,8 @@ class ValueMPC(SAC):
             model_fits=self.model_fits,
             holdout_mse=self.holdout_mse,
         )
+        if self.td is not None:
+            state["td_value"] = self.td.state_dict()
         if self.ensemble is not None:
             state["ensemble"] = self.ensemble.checkpoint()
             assert isinstance(self.mpc.rollout, TrajectorySampler)
@@ -339,6 +383,8 @@ class ValueMPC(SAC):
         self._shares = list(state["shares"])
         self.model_fits = int(state["model_fits"])
         self.holdout_mse = float(state["holdout_mse"])
+        if self.td is not None:
+            self.td.load_state_dict(state["td_value"])
         if self.ensemble is not None:
             self.ensemble.restore(state["ensemble"])
             assert isinstance(self.mpc.rollout, TrajectorySampler)

@@ -9,7 +9,7 @@ POLO do:
   (``mean - k std``; the minimum of two twins for ``k = 1``), as the terminal *cost*
   ``-V(x_H)``; used with the rollout's ``discount`` set to the critic's own ``gamma`` so
   that the planned objective is the critic's own ``H``-step bootstrap.
-- :class:`ValueEnsemble` and :class:`TDValue`: a state value ``V(o)`` learned by TD(0)
+- :class:`ValueEnsemble` and :class:`TDValue`: a state value ``V(o)`` learned by ``n``-step TD
   on the transitions the controller itself collected (no policy inside it, so no
   actions the data never took: POLO's value, fitted as a critic is), pessimistic over
   its members (``mean - k std``), and the same terminal cost.
@@ -126,11 +126,12 @@ class ValueEnsemble(nn.Module):
 
 
 class TDValue:
-    """A state value fitted by TD(0) on replayed transitions, and the terminal cost it gives.
+    """A state value fitted by ``n``-step TD on replayed transitions, and the terminal cost it gives.
 
-    Each member ``k`` regresses ``V_k(o)`` on ``r + gamma (1 - terminated) Vbar_k(o')``
-    over its own minibatch, ``Vbar_k`` a Polyak average of ``V_k`` (a truncated episode
-    bootstraps; a terminated one does not). The value is the behaviour's, the controller
+    Each member ``k`` regresses ``V_k(o_t)`` on ``sum_{j<m} gamma^j r_{t+j} + gamma^m
+    Vbar_k(o_{t+m})`` over its own minibatch (``m <= n`` steps within the episode;
+    :meth:`ReplayBuffer.n_step`), ``Vbar_k`` a Polyak average of ``V_k``; a truncated
+    episode bootstraps, a terminated one does not. The value is the behaviour's, the controller
     that collected the data, so it holds no action the data never took; the planner is
     kept from the states where the members disagree by
     ``V(o) = mean_k V_k(o) - pessimism * std_k V_k(o)``.

@@ -46,6 +46,7 @@ def test_over_the_simulator_it_plans_with_the_critic_and_the_policy(tmp_path) ->
         ):
             assert np.isfinite(float(row[key])), key
         assert 0.0 <= float(row["eval_proposal_share"]) <= 1.0
+        assert 1 <= float(row["eval_length"]) <= SIM["max_steps"]
     # MPC collected the data after learning_starts: actions inside [-1, 1], not only the random ones
     data = agent.buffer.get()
     assert len(data.action) == 60 and np.abs(data.action).max() <= 1.0

@@ -67,7 +67,7 @@ class ValueMPCConfig(SACConfig):
             planner's samples in every plan (0: none).
         value: bootstrap the horizon with a learned value as V(x_H) (off: plain MPC).
         value_fit: where V comes from: SAC's critics, V(x) = Q(o, pi(o)) (critic), or a
-            state-value ensemble fitted by TD(0) on the collected transitions, the
+            state-value ensemble fitted by n-step TD on the collected transitions, the
             controller's own value with no policy in it (td).
         value_members: members of the td value ensemble.
         value_hidden: width of the td value members' two hidden layers.
@@ -298,6 +298,7 @@ class ValueMPC(SAC):
         mpc = self._make_mpc(planner, sim, gen, cfg.seed + 70_000 + n)
         value = self._value(None)
         returns: list[float] = []
+        lengths: list[int] = []
         predicted: list[float] = []
         realised: list[float] = []
         shares: list[float] = []
@@ -309,6 +310,7 @@ class ValueMPC(SAC):
                 state=sim.get_state if sim is not None else None, frames=frames,
             )  # fmt: skip
             returns.append(ep.total)
+            lengths.append(len(ep.rewards))
             v = value.value(torch.as_tensor(ep.observations[:-1], dtype=torch.float32))
             predicted.append(float(v.mean()))
             realised.append(float(np.mean(_discounted_to_go(ep.rewards, cfg.gamma))))
@@ -325,6 +327,7 @@ class ValueMPC(SAC):
         row = dict(
             env_steps=self.steps,
             eval_return=ret,
+            eval_length=float(np.mean(lengths)),
             policy_return=policy_ret,
             episodes=self.episodes,
             alpha=self.learner.alpha,

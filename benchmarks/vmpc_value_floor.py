@@ -1,0 +1,70 @@
+"""Does a pessimistic value below 0 make value-guided MPC dive on Hopper? A diagnostic.
+
+Hopper's episode ends when it falls, and a terminated rollout's terminal value is 0,
+while a pessimistic learned ``V = mean - k std`` can be below 0 where the members
+disagree: a plan that falls can then score better than one that lives on into states
+the value is unsure of. This loads a ``mbplan train vmpc --model simulator`` run's
+checkpoint and plays its MPC controller from the evaluation seeds twice, with the
+value as trained and with ``V`` floored at 0 (the value of falling), and prints each
+episode's length and return, and how often the planned ``V(x_H)`` was below 0.
+
+    python benchmarks/vmpc_value_floor.py RUN_DIR [--episodes 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mbplan.agents import ValueMPC, ValueMPCConfig
+from mbplan.agents.evaluation import play_episode
+from mbplan.planners import make_planner
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--episodes", type=int, default=4)
+    args = parser.parse_args()
+    cfg = json.loads((args.run / "config.json").read_text())
+    config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    agent = ValueMPC(config, args.run, quiet=True)  # reads the checkpoint; writes nothing
+    if not agent.load_checkpoint():
+        raise SystemExit(f"{args.run}: no checkpoint to read")
+    print(f"{args.run}: checkpoint at {agent.steps} env steps")
+    for floor in (False, True):
+        seed0 = 10_000 + config.seed * 100
+        for i in range(args.episodes):
+            planner_seed = config.seed + 90_000 + i
+            planner = make_planner(
+                config.planner, agent.eval_env.action_space, samples=config.samples,
+                iterations=config.iterations, noise_std=config.noise_std, temperature=config.temperature,
+                seed=planner_seed, device=config.device,
+            )  # fmt: skip
+            gen = torch.Generator().manual_seed(planner_seed)
+            mpc = agent._make_mpc(planner, agent.eval_sim, gen, planner_seed)
+            value = mpc.rollout.terminal_cost
+            below = []
+
+            def terminal(x: torch.Tensor, value=value, below=below, floor=floor) -> torch.Tensor:
+                c = value(x)  # -V
+                below.append(float((c > 0).double().mean()))
+                return torch.clamp(c, max=0.0) if floor else c
+
+            mpc.rollout.terminal_cost = terminal
+            ep = play_episode(
+                agent.eval_env, mpc.act, seed0 + i, on_reset=mpc.reset, state=agent.eval_sim.get_state
+            )
+            print(
+                f"V floored at 0: {floor!s:5}  seed {seed0 + i}: {len(ep.rewards):4d} steps, "
+                f"return {ep.total:7.1f}, share of x_H with V < 0: {np.mean(below):.3f}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -88,9 +88,14 @@ def test_the_td_value_is_fitted_on_the_data_and_bootstraps_the_horizon(tmp_path)
     agent = ValueMPC(ValueMPCConfig(**TD), tmp_path / "run", quiet=True)
     assert isinstance(agent.td, TDValue) and agent.td.members == 2
     before = [p.detach().clone() for p in agent.td.net.parameters()]
+    seen = []
+    n_step = agent.buffer.n_step
+    agent.buffer.n_step = lambda p, n, gamma: (seen.append((len(p), n, gamma)), n_step(p, n, gamma))[1]
     agent.train()
-    # one TD update per env step from learning_starts on, on n-step targets
+    # one TD update per env step from learning_starts on, on value_steps-step targets,
+    # batch_size rows for each member
     assert agent.td.updates == TD["total_steps"] - TD["learning_starts"] + 1
+    assert set(seen) == {(TD["batch_size"] * 2, 3, agent.config.gamma)} and len(seen) == agent.td.updates
     assert not torch.equal(before[0], next(agent.td.net.parameters()))
     env = agent.env
     env.reset(seed=0)
@@ -102,6 +107,17 @@ def test_the_td_value_is_fitted_on_the_data_and_bootstraps_the_horizon(tmp_path)
     assert float(got[0]) == pytest.approx(-float(want[0]), rel=1e-5)
     row = rows(tmp_path / "run")[-1]
     assert np.isfinite(float(row["value_predicted"]))
+
+
+def test_over_a_learned_ensemble_the_td_value_reads_its_states_as_they_are(tmp_path) -> None:
+    agent = ValueMPC(
+        ValueMPCConfig(**{**ENS, "value_fit": "td", "value_members": 3}), tmp_path / "r", quiet=True
+    )
+    value = agent.mpc.rollout.terminal_cost
+    assert isinstance(value, TDValue) and value.observe is None and value.net is agent.td.net
+    x = torch.randn(4, 2)
+    vs = agent.td.members_value(x)
+    torch.testing.assert_close(value(x), -(vs.mean(0) - vs.std(0, unbiased=False)))
 
 
 @pytest.mark.parametrize("base", [SIM, ENS, TD], ids=["simulator", "ensemble", "td"])

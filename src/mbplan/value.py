@@ -37,6 +37,14 @@ from mbplan.buffer import ReplayBuffer
 Observe = Callable[[Tensor], Tensor]
 
 
+def pessimistic(values: Tensor, k: float) -> Tensor:
+    """``mean - k std`` over the members ``(K, B) -> (B,)`` (the population std; one member: its value)."""
+    v = values.mean(dim=0)
+    if k and values.shape[0] > 1:
+        v = v - k * values.std(dim=0, unbiased=False)
+    return v
+
+
 class CriticValue:
     """A learned value ``V(x) = mean_i Q_i(o, a) - pessimism * std_i Q_i(o, a)``, ``a = pi(o)``.
 
@@ -72,10 +80,7 @@ class CriticValue:
         o = obs.to(device=param.device, dtype=param.dtype)
         a, _ = self.actor(o, deterministic=True)
         qs = torch.stack(list(self.critic(o, a)), dim=0)  # (K, B)
-        v = qs.mean(dim=0)
-        if self.pessimism and qs.shape[0] > 1:
-            v = v - self.pessimism * qs.std(dim=0, unbiased=False)
-        return v.to(device=state.device, dtype=state.dtype)
+        return pessimistic(qs, self.pessimism).to(device=state.device, dtype=state.dtype)
 
     def __call__(self, state: Tensor) -> Tensor:
         """The terminal cost ``-V(x)`` ``(B,)``."""
@@ -237,15 +242,9 @@ class TDValue:
     def value(self, state: Tensor) -> Tensor:
         """``V(x)`` ``(B,)`` of model states ``(B, nx)``, in the states' dtype."""
         obs = self.observe(state) if self.observe is not None else state
-        vs = self.members_value(obs)
-        v = vs.mean(dim=0)
-        if self.pessimism and vs.shape[0] > 1:
-            v = v - self.pessimism * vs.std(dim=0, unbiased=False)
-        return v.to(device=state.device, dtype=state.dtype)
+        return pessimistic(self.members_value(obs), self.pessimism).to(device=state.device, dtype=state.dtype)
 
-    def __call__(self, state: Tensor) -> Tensor:
-        """The terminal cost ``-V(x)`` ``(B,)``."""
-        return -self.value(state)
+    __call__ = CriticValue.__call__
 
     def with_observe(self, observe: Observe | None) -> TDValue:
         """A view of the same networks reading model states through ``observe``."""

@@ -22,7 +22,6 @@ import torch
 
 from mbplan.agents import ValueMPC, ValueMPCConfig
 from mbplan.agents.evaluation import play_episode
-from mbplan.planners import make_planner
 
 
 def main() -> None:
@@ -36,15 +35,11 @@ def main() -> None:
     if not agent.load_checkpoint():
         raise SystemExit(f"{args.run}: no checkpoint to read")
     print(f"{args.run}: checkpoint at {agent.steps} env steps")
+    seed0 = agent.eval_seed
     for floor in (False, True):
-        seed0 = 10_000 + config.seed * 100
         for i in range(args.episodes):
             planner_seed = config.seed + 90_000 + i
-            planner = make_planner(
-                config.planner, agent.eval_env.action_space, samples=config.samples,
-                iterations=config.iterations, noise_std=config.noise_std, temperature=config.temperature,
-                seed=planner_seed, device=config.device,
-            )  # fmt: skip
+            planner = agent.make_planner(planner_seed)
             gen = torch.Generator().manual_seed(planner_seed)
             mpc = agent._make_mpc(planner, agent.eval_sim, gen, planner_seed)
             value = mpc.rollout.terminal_cost

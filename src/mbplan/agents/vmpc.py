@@ -160,17 +160,7 @@ class ValueMPC(SAC):
         assert isinstance(self.config, ValueMPCConfig)
         config = self.config  # with compile and bfloat16 settled
         self.config: ValueMPCConfig = config
-        space = self.env.action_space
-        self.planner = make_planner(
-            config.planner,
-            space,
-            samples=config.samples,
-            iterations=config.iterations,
-            noise_std=config.noise_std,
-            temperature=config.temperature,
-            seed=config.seed + 101,
-            device=config.device,
-        )
+        self.planner = self.make_planner(config.seed + 101)
         self.proposal_gen = torch.Generator(device=config.device).manual_seed(config.seed + 202)
         self.td: TDValue | None = None
         if config.value_fit == "td":
@@ -195,6 +185,15 @@ class ValueMPC(SAC):
         self._shares: list[float] = []
 
     # ------------------------------------------------------------------ parts
+    def make_planner(self, seed: int) -> Any:
+        """A planner of the run's settings (``planner``, ``samples``, ``iterations``,
+        ``noise_std``, ``temperature``) over the env's actions, seeded with ``seed``."""
+        cfg = self.config
+        return make_planner(
+            cfg.planner, self.env.action_space, samples=cfg.samples, iterations=cfg.iterations,
+            noise_std=cfg.noise_std, temperature=cfg.temperature, seed=seed, device=cfg.device,
+        )  # fmt: skip
+
     def _make_mpc(
         self, planner: Any, sim: MujocoSimulator | None, gen: torch.Generator, sampler_seed: int
     ) -> MPC:
@@ -286,13 +285,9 @@ class ValueMPC(SAC):
         """The MPC controller's return (its planner reseeded for this evaluation), the
         policy's alone, and the value figures of the MPC episodes."""
         cfg = self.config
-        seed = 10_000 + cfg.seed * 100
+        seed = self.eval_seed
         n = len(self.evals)
-        planner = make_planner(
-            cfg.planner, self.eval_env.action_space, samples=cfg.samples, iterations=cfg.iterations,
-            noise_std=cfg.noise_std, temperature=cfg.temperature, seed=cfg.seed + 50_000 + n,
-            device=cfg.device,
-        )  # fmt: skip
+        planner = self.make_planner(cfg.seed + 50_000 + n)
         gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 60_000 + n)
         sim = self.eval_sim if self.sim is not None else None
         mpc = self._make_mpc(planner, sim, gen, cfg.seed + 70_000 + n)

@@ -103,6 +103,11 @@ class SAC:
         self._obs: np.ndarray | None = None
         self._stop: int | None = None
 
+    @property
+    def eval_seed(self) -> int:
+        """The seed of every evaluation's first episode (the next ones count up from it)."""
+        return 10_000 + self.config.seed * 100
+
     def scale(self, a: np.ndarray) -> np.ndarray:
         """``[-1, 1]`` to the env's bounds."""
         return (self.low + (np.asarray(a, dtype=np.float64) + 1.0) * 0.5 * (self.high - self.low)).astype(
@@ -268,7 +273,7 @@ class SAC:
 
     def _evaluate(self) -> None:
         cfg = self.config
-        seed = 10_000 + cfg.seed * 100
+        seed = self.eval_seed
 
         def act(o: np.ndarray) -> np.ndarray:
             return self.scale(self.learner.act(o, deterministic=True))

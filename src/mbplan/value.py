@@ -24,6 +24,7 @@ MuJoCo simulator's physics states) passes ``observe``
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from typing import Any
@@ -248,8 +249,7 @@ class TDValue:
 
     def with_observe(self, observe: Observe | None) -> TDValue:
         """A view of the same networks reading model states through ``observe``."""
-        view = object.__new__(TDValue)
-        view.__dict__.update(self.__dict__)
+        view = copy.copy(self)
         view.observe = observe
         return view
 

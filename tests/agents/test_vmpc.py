@@ -59,12 +59,16 @@ def test_the_ablations_switch_the_value_and_the_proposals_off(tmp_path) -> None:
     assert value_only.mpc.rollout.terminal_cost is not None and value_only.mpc.proposals is None
 
 
+def _reset_state(agent: ValueMPC) -> tuple[torch.Tensor, torch.Tensor]:
+    """The physics state ``(1, nstate)`` of the agent's env reset with seed 0, and its observation."""
+    agent.env.reset(seed=0)
+    physics = torch.as_tensor(agent.sim.get_state(agent.env)).unsqueeze(0)
+    return physics, torch.as_tensor(agent.task.observation(physics), dtype=torch.float32)
+
+
 def test_the_value_is_the_critics_on_the_observation_of_the_reached_state(tmp_path) -> None:
     agent = ValueMPC(ValueMPCConfig(**SIM), tmp_path / "run", quiet=True)
-    env = agent.env
-    env.reset(seed=0)
-    physics = torch.as_tensor(agent.sim.get_state(env)).unsqueeze(0)
-    obs = torch.as_tensor(agent.task.observation(physics), dtype=torch.float32)
+    physics, obs = _reset_state(agent)
     with torch.no_grad():
         a, _ = agent.learner.actor(obs, deterministic=True)
         q1, q2 = agent.learner.critic(obs, a)
@@ -97,10 +101,7 @@ def test_the_td_value_is_fitted_on_the_data_and_bootstraps_the_horizon(tmp_path)
     assert agent.td.updates == TD["total_steps"] - TD["learning_starts"] + 1
     assert set(seen) == {(TD["batch_size"] * 2, 3, agent.config.gamma)} and len(seen) == agent.td.updates
     assert not torch.equal(before[0], next(agent.td.net.parameters()))
-    env = agent.env
-    env.reset(seed=0)
-    physics = torch.as_tensor(agent.sim.get_state(env)).unsqueeze(0)
-    obs = torch.as_tensor(agent.task.observation(physics), dtype=torch.float32)
+    physics, obs = _reset_state(agent)
     vs = agent.td.members_value(obs)
     want = vs.mean(0) - vs.std(0, unbiased=False)
     got = agent.mpc.rollout.terminal_cost(physics)

@@ -121,7 +121,28 @@ def test_over_a_learned_ensemble_the_td_value_reads_its_states_as_they_are(tmp_p
     torch.testing.assert_close(value(x), -(vs.mean(0) - vs.std(0, unbiased=False)))
 
 
-@pytest.mark.parametrize("base", [SIM, ENS, TD], ids=["simulator", "ensemble", "td"])
+def test_explore_noise_perturbs_the_training_actions_by_its_std_and_not_the_evaluations(tmp_path) -> None:
+    noisy = ValueMPC(ValueMPCConfig(**{**TD, "explore_noise": 0.3}), tmp_path / "n", quiet=True)
+    plain = ValueMPC(ValueMPCConfig(**TD), tmp_path / "p", quiet=True)
+    obs, _ = plain.env.reset(seed=0)
+    noisy.env.reset(seed=0)  # the plan starts from the env's physics state
+    planned, perturbed = [], []
+    for _ in range(40):  # same planner seeds: the plans agree, the noise is the difference
+        planned.append(plain._act(obs))
+        perturbed.append(noisy._act(obs))
+    gap = np.array(perturbed) - np.array(planned)
+    inside = np.abs(np.array(perturbed)) < 1.0  # clipping shrinks the gap at the bounds
+    assert 0.2 < gap[inside].std() < 0.4
+    with pytest.raises(SettingError, match="explore_noise"):
+        ValueMPCConfig(**{**TD, "explore_noise": -0.1})
+    drawn = noisy.rng.bit_generator.state
+    noisy._evaluate()  # the evaluation plays the plan's own actions: no noise drawn
+    assert noisy.rng.bit_generator.state == drawn
+
+
+@pytest.mark.parametrize(
+    "base", [SIM, ENS, TD, {**TD, "explore_noise": 0.2}], ids=["simulator", "ensemble", "td", "noise"]
+)
 def test_resume_equals_an_uninterrupted_run(tmp_path, base) -> None:
     whole = ValueMPC(ValueMPCConfig(**base), tmp_path / "whole", quiet=True).train()
     half = base["total_steps"] // 2

@@ -74,6 +74,9 @@ class ValueMPCConfig(SACConfig):
         value_steps: n of the td value's n-step targets (summed within an episode).
         pessimism: k in V = mean - k std over the critics (1 with two: their minimum) or
             over the td value's members.
+        explore_noise: std of the Gaussian noise added to MPC's action in training, in
+            SAC's [-1, 1] units, as TD-MPC explores (0: the plan's action; evaluations
+            never add it).
         threads: the simulator's rollout threads (torch's thread count when None).
         model_every: env steps between ensemble refits (model ensemble).
         ensemble_size: members of the ensemble (model ensemble).
@@ -100,6 +103,7 @@ class ValueMPCConfig(SACConfig):
     value_hidden: int = setting(256, low=1)
     value_steps: int = setting(10, low=1)
     pessimism: float = setting(1.0, low=0.0)
+    explore_noise: float = setting(0.0, low=0.0)
     threads: int | None = setting(None, low=1)
     model_every: int = setting(250, low=1)
     ensemble_size: int = setting(5, low=1)
@@ -140,6 +144,7 @@ class ValueMPC(SAC):
         "value_members": 5,
         "value_hidden": 256,
         "value_steps": 10,
+        "explore_noise": 0.0,
     }
 
     def __init__(
@@ -249,14 +254,18 @@ class ValueMPC(SAC):
 
     # ------------------------------------------------------------------- loop
     def _act(self, obs: np.ndarray) -> np.ndarray:
-        """MPC's action, in SAC's ``[-1, 1]`` (the ensemble is fitted before its first plan)."""
+        """MPC's action, in SAC's ``[-1, 1]``, plus ``explore_noise`` (the ensemble is
+        fitted before its first plan)."""
         if self.ensemble is not None and self.model_fits == 0:
             self._fit_model()
         u = self.mpc.act(self._measure(self.env, self.sim, obs))
         share = self.mpc.last_result.proposal_share if self.mpc.last_result is not None else None
         if share is not None:
             self._shares.append(share)
-        return np.clip(self._normalise(u), -1.0, 1.0)
+        a = self._normalise(u)
+        if self.config.explore_noise > 0:  # SAC's generator: unused after learning_starts
+            a = a + self.rng.normal(0.0, self.config.explore_noise, a.shape).astype(np.float32)
+        return np.clip(a, -1.0, 1.0)
 
     def _episode_ended(self) -> None:
         self.mpc.reset()

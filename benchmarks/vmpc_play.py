@@ -1,0 +1,87 @@
+"""Play a value-guided MPC run's checkpoint with other planner settings: is the value or the planner short?
+
+A ``mbplan train vmpc --model simulator`` run's evaluations are one episode each, with
+the planner it trained with. This loads the run's checkpoint (its learned value frozen)
+and plays the MPC controller from ``--episodes`` evaluation starts for each planner
+setting asked for, so a return can be told apart as the value's limit or the planner's:
+
+    python benchmarks/vmpc_play.py RUN_DIR --episodes 4 \\
+        --setting samples=128,iterations=2,horizon=5 --setting samples=256,iterations=3,horizon=5
+
+Each ``--setting`` is a comma-separated list of ``samples``, ``iterations``, ``horizon``
+and ``pessimism`` (the td value's ``k``); the run's own value where one is left out.
+Prints one line per episode and a median per setting; nothing is written to the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mbplan.agents import ValueMPC, ValueMPCConfig
+from mbplan.agents.evaluation import play_episode
+
+KEYS = {"samples": int, "iterations": int, "horizon": int, "pessimism": float}
+
+
+def parse_setting(text: str) -> dict[str, float]:
+    """``"samples=256,horizon=5"`` to ``{"samples": 256, "horizon": 5}``."""
+    out: dict[str, float] = {}
+    for part in filter(None, text.split(",")):
+        key, _, val = part.partition("=")
+        if key not in KEYS:
+            raise argparse.ArgumentTypeError(f"unknown key {key!r}; one of {sorted(KEYS)}")
+        out[key] = KEYS[key](val)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--setting", type=parse_setting, action="append", default=None)
+    parser.add_argument("--seed", type=int, default=0, help="the planners' seeds: seed + 90 000 + episode")
+    args = parser.parse_args()
+    cfg = json.loads((args.run / "config.json").read_text())
+    config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    agent = ValueMPC(config, args.run, quiet=True)  # reads the checkpoint; writes nothing
+    if not agent.load_checkpoint():
+        raise SystemExit(f"{args.run}: no checkpoint to read")
+    print(f"{args.run}: checkpoint at {agent.steps} env steps, {torch.get_num_threads()} threads", flush=True)
+    trained = agent.config
+    seed0 = agent.eval_seed
+    for setting in args.setting or [{}]:
+        pessimism = setting.get("pessimism", trained.pessimism)
+        agent.config = dataclasses.replace(
+            trained, **{k: v for k, v in setting.items() if k != "pessimism"}, pessimism=pessimism
+        )
+        if agent.td is not None:
+            agent.td.pessimism = float(pessimism)
+        c = agent.config
+        label = f"N={c.samples} I={c.iterations} H={c.horizon} k={c.pessimism:g}"
+        returns = []
+        for i in range(args.episodes):
+            planner_seed = args.seed + trained.seed + 90_000 + i
+            gen = torch.Generator().manual_seed(planner_seed)
+            mpc = agent._make_mpc(agent.make_planner(planner_seed), agent.eval_sim, gen, planner_seed)
+            t0 = time.perf_counter()
+            ep = play_episode(
+                agent.eval_env, mpc.act, seed0 + i, on_reset=mpc.reset, state=agent.eval_sim.get_state
+            )
+            returns.append(ep.total)
+            print(
+                f"{label}  start {seed0 + i}: {len(ep.rewards):4d} steps, return {ep.total:7.1f}, "
+                f"plan {np.median(mpc.plan_ms):5.1f} ms median, {time.perf_counter() - t0:5.0f} s",
+                flush=True,
+            )
+        print(f"{label}  median return {np.median(returns):.1f}, mean {np.mean(returns):.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

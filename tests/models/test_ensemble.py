@@ -196,6 +196,17 @@ def test_predict_reuses_its_buffers_yet_reads_the_current_weights():
     assert torch.allclose(after, before + 1.0, atol=1e-6)
 
 
+def test_buffers_made_under_a_planners_inference_mode_do_not_break_a_predict_outside_it():
+    ens = ProbabilisticEnsemble(2, 1, num_members=2, hidden=4, depth=1, seed=0)
+    x = torch.randn(5, 2)
+    with torch.inference_mode():
+        inside = ens.predict(x)[0].clone()
+    outside = ens.predict(x)[0]  # writing an inference buffer here would raise
+    assert not outside.is_inference() and torch.equal(outside, inside)
+    with torch.inference_mode():  # and back: a normal buffer is written inside, no new one needed
+        assert torch.equal(ens.predict(x)[0], inside)
+
+
 def test_member_groups_keep_the_row_order_within_each_member_at_scale():
     # 10 000 rows: torch's unstable sort reorders equal keys at this size
     member = torch.randint(0, 3, (10_000,), generator=torch.Generator().manual_seed(0))

@@ -62,6 +62,14 @@ def test_the_learned_termination_catches_the_falls_it_has_not_seen():
     x, u, nx = (torch.as_tensor(v[:100]) for v in (s, a, n))
     assert torch.equal(twin.cost(x, u, nx), task.cost(x, u, nx))
     assert torch.equal(twin.terminated(nx), task.terminated(nx))
+    # under inference mode (the planners' rollouts) the cost's classification is kept for
+    # terminated() though such a tensor keeps no version counter
+    with torch.inference_mode():
+        xi, ui, nxi = x.clone(), u.clone(), nx.clone()
+        cost = task.cost(xi, ui, nxi)
+        assert task._last_done is not None and task._last_done[0] is nxi
+        assert torch.equal(task.terminated(nxi), twin.terminated(nxi)) and task._last_done is None
+    assert torch.equal(cost, twin.cost(x, u, nx))
 
 
 TINY = dict(population=40, iterations=2, particles=4, horizon=5, ensemble_size=2, hidden=16, depth=1,

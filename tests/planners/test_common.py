@@ -138,6 +138,26 @@ def test_from_box_space_and_unsupported_space():
 
 
 @pytest.mark.parametrize("cls", ALL)
+def test_the_objective_runs_under_inference_mode_and_the_plan_comes_out_of_it(cls):
+    # autograd's bookkeeping is a quarter of a small eager plan; no sampling planner needs it
+    base = quadratic_objective(torch.full((3, 1), 0.5))
+    modes = []
+
+    def objective(actions):
+        modes.append(torch.is_inference_mode_enabled())
+        return base(actions)
+
+    planner = cls([-1.0], [1.0], num_samples=16, seed=0, keep_nominal=True)
+    res = planner.plan(objective, warm_start=torch.zeros(3, 1), return_samples=True)
+    assert modes and all(modes)
+    tensors = [res.actions, res.mean, res.std, *res.samples, *res.sample_costs]
+    assert not any(t.is_inference() for t in tensors)
+    res.actions.add_(0.0)  # a caller may edit the plan in place (an inference tensor refuses)
+    again = planner.plan(objective, warm_start=res.actions)  # and warm-start from it
+    assert torch.isfinite(again.actions).all()
+
+
+@pytest.mark.parametrize("cls", ALL)
 def test_planners_never_touch_the_global_rng(cls):
     before = torch.get_rng_state()
     planner = cls([-1.0, -2.0], [1.0, 2.0], num_samples=32, seed=0)

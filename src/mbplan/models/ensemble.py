@@ -161,7 +161,11 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
 
     def _buffer(self, layer: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
         buf = self._buffers_by_layer.get(layer)
-        if buf is None or buf.shape != shape or buf.dtype != like.dtype or buf.device != like.device:
+        if (
+            buf is None or buf.shape != shape or buf.dtype != like.dtype or buf.device != like.device
+            # a buffer made under inference mode (a planner's) cannot be written outside it
+            or buf.is_inference() != torch.is_inference_mode_enabled()
+        ):  # fmt: skip
             buf = torch.empty(shape, dtype=like.dtype, device=like.device)
             self._buffers_by_layer[layer] = buf
         return buf

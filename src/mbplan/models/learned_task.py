@@ -154,7 +154,7 @@ class LearnedTask(Task):
             if not torch.compiler.is_compiling():
                 # the rollouts ask terminated(next_state) right after the cost, of the same
                 # tensor: keep the answer for that one call, so the classifier runs once a step
-                self._last_done = (next_state, next_state._version, done)
+                self._last_done = (next_state, _version(next_state), done)
             reward = torch.where(done, reward.new_tensor(self.terminal_reward), reward)
         return -reward
 
@@ -167,7 +167,7 @@ class LearnedTask(Task):
         if not self.done_trained:
             return torch.zeros(next_state.shape[0], dtype=torch.bool, device=next_state.device)
         last, self._last_done = self._last_done, None
-        if last is not None and last[0] is next_state and last[1] == next_state._version:
+        if last is not None and last[0] is next_state and last[1] == _version(next_state):
             return last[2]
         with torch.no_grad():
             z = (next_state.to(self.done_mean.device, torch.float32) - self.done_mean) / self.done_std
@@ -292,3 +292,9 @@ def _classifier(obs_dim: int, hidden: int, g: torch.Generator) -> nn.Module:
                 layer.weight.copy_(torch.rand(layer.weight.shape, generator=g) * 2 * bound - bound)
                 layer.bias.zero_()
     return net
+
+
+def _version(t: Tensor) -> int:
+    """``t``'s in-place version counter; -1 for an inference tensor, which keeps none (the
+    planners' rollouts run under inference mode and do not modify a state in place)."""
+    return -1 if t.is_inference() else int(t._version)

@@ -195,7 +195,8 @@ class Planner(ABC):
         """Minimise ``objective`` over action sequences within the bounds.
 
         Args:
-            objective: maps ``(N, H, nu)`` actions to ``(N,)`` costs.
+            objective: maps ``(N, H, nu)`` actions to ``(N,)`` costs; it is called under
+                ``torch.inference_mode`` (a sampling planner never differentiates it).
             warm_start: ``(H, nu)`` initial mean (e.g. the shifted previous plan).
             horizon: ``H``; needed when ``warm_start`` is None.
             return_samples: keep every sampled sequence and its cost in the result.
@@ -229,14 +230,18 @@ class Planner(ABC):
             warm_start = self.clip(warm_start)
         self._proposals = self._check_proposals(proposals, h)
         rec = _Recorder(return_samples)
-        try:
-            result = self._plan(objective, warm_start, h, rec)
-        finally:
-            self._proposals = None
-        result.samples, result.sample_costs = rec.samples, rec.costs
-        if self.keep_nominal and warm_start is not None:
-            self._keep_nominal(objective, warm_start, result)
-        return result
+        # No sampling planner differentiates its objective, and eager torch spends a
+        # quarter of a small plan's time on autograd's bookkeeping for every operation of
+        # the rollout: inference mode drops it (BENCHMARKS.md, "A faster eager path").
+        with torch.inference_mode():
+            try:
+                result = self._plan(objective, warm_start, h, rec)
+            finally:
+                self._proposals = None
+            result.samples, result.sample_costs = rec.samples, rec.costs
+            if self.keep_nominal and warm_start is not None:
+                self._keep_nominal(objective, warm_start, result)
+        return _outside_inference(result)
 
     def _check_proposals(self, proposals: Tensor | None, horizon: int) -> Tensor | None:
         """Time-major ``(H, M, nu)`` clipped proposals, or None; a bad one is refused by name."""
@@ -376,6 +381,17 @@ class Planner(ABC):
             if (s <= 0).any() or not torch.isfinite(s).all():
                 raise ValueError(f"std must be positive and finite, got {s.tolist()}")
         return s.expand(horizon, self.nu).clone()
+
+
+def _outside_inference(result: PlanResult) -> PlanResult:
+    """``result`` with its tensors copied out of inference mode, so that a caller may
+    modify them in place or use them with autograd (the copies are ``(H, nu)``; the
+    recorded samples are copied only when asked for)."""
+    result.actions, result.mean, result.std = (t.clone() for t in (result.actions, result.mean, result.std))
+    if result.samples is not None and result.sample_costs is not None:
+        result.samples = [t.clone() for t in result.samples]
+        result.sample_costs = [t.clone() for t in result.sample_costs]
+    return result
 
 
 class _Recorder:

@@ -139,7 +139,7 @@ def test_from_box_space_and_unsupported_space():
 
 @pytest.mark.parametrize("cls", ALL)
 def test_the_objective_runs_under_inference_mode_and_the_plan_comes_out_of_it(cls):
-    # autograd's bookkeeping is a quarter of a small eager plan; no sampling planner needs it
+    # autograd's bookkeeping costs every eager operation of a plan; no sampling planner needs it
     base = quadratic_objective(torch.full((3, 1), 0.5))
     modes = []
 

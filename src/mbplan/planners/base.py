@@ -230,9 +230,9 @@ class Planner(ABC):
             warm_start = self.clip(warm_start)
         self._proposals = self._check_proposals(proposals, h)
         rec = _Recorder(return_samples)
-        # No sampling planner differentiates its objective, and eager torch spends a
-        # quarter of a small plan's time on autograd's bookkeeping for every operation of
-        # the rollout: inference mode drops it (BENCHMARKS.md, "A faster eager path").
+        # No sampling planner differentiates its objective, and eager torch pays autograd's
+        # bookkeeping on every operation of the rollout: inference mode drops it (eager
+        # MPPI, N 8192, H 40: 1.32x -> 1.50x pytorch_mppi's rate; BENCHMARKS.md, item 3).
         with torch.inference_mode():
             try:
                 result = self._plan(objective, warm_start, h, rec)

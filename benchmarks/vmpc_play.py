@@ -41,6 +41,16 @@ def parse_setting(text: str) -> dict[str, float]:
     return out
 
 
+def load_trained(run: Path) -> ValueMPC:
+    """The agent of a ``mbplan train vmpc`` run folder at its newest checkpoint (nothing is written)."""
+    cfg = json.loads((run / "config.json").read_text())
+    config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    agent = ValueMPC(config, run, quiet=True)
+    if not agent.load_checkpoint():
+        raise SystemExit(f"{run}: no checkpoint to read")
+    return agent
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -48,11 +58,7 @@ def main() -> None:
     parser.add_argument("--setting", type=parse_setting, action="append", default=None)
     parser.add_argument("--seed", type=int, default=0, help="the planners' seeds: seed + 90 000 + episode")
     args = parser.parse_args()
-    cfg = json.loads((args.run / "config.json").read_text())
-    config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-    agent = ValueMPC(config, args.run, quiet=True)  # reads the checkpoint; writes nothing
-    if not agent.load_checkpoint():
-        raise SystemExit(f"{args.run}: no checkpoint to read")
+    agent = load_trained(args.run)
     print(f"{args.run}: checkpoint at {agent.steps} env steps, {torch.get_num_threads()} threads", flush=True)
     trained = agent.config
     seed0 = agent.eval_seed

@@ -14,13 +14,12 @@ episode's length and return, and how often the planned ``V(x_H)`` was below 0.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
+from vmpc_play import load_trained
 
-from mbplan.agents import ValueMPC, ValueMPCConfig
 from mbplan.agents.evaluation import play_episode
 
 
@@ -29,11 +28,8 @@ def main() -> None:
     parser.add_argument("run", type=Path)
     parser.add_argument("--episodes", type=int, default=4)
     args = parser.parse_args()
-    cfg = json.loads((args.run / "config.json").read_text())
-    config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-    agent = ValueMPC(config, args.run, quiet=True)  # reads the checkpoint; writes nothing
-    if not agent.load_checkpoint():
-        raise SystemExit(f"{args.run}: no checkpoint to read")
+    agent = load_trained(args.run)
+    config = agent.config
     print(f"{args.run}: checkpoint at {agent.steps} env steps")
     seed0 = agent.eval_seed
     for floor in (False, True):

@@ -203,8 +203,10 @@ def test_buffers_made_under_a_planners_inference_mode_do_not_break_a_predict_out
         inside = ens.predict(x)[0].clone()
     outside = ens.predict(x)[0]  # writing an inference buffer here would raise
     assert not outside.is_inference() and torch.equal(outside, inside)
+    ptrs = [ens._buffers_by_layer[i].data_ptr() for i in range(2)]
     with torch.inference_mode():  # and back: a normal buffer is written inside, no new one needed
         assert torch.equal(ens.predict(x)[0], inside)
+    assert [ens._buffers_by_layer[i].data_ptr() for i in range(2)] == ptrs
 
 
 def test_member_groups_keep_the_row_order_within_each_member_at_scale():

@@ -164,7 +164,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         if (
             buf is None or buf.shape != shape or buf.dtype != like.dtype or buf.device != like.device
             # a buffer made under inference mode (a planner's) cannot be written outside it
-            or buf.is_inference() != torch.is_inference_mode_enabled()
+            or (buf.is_inference() and not torch.is_inference_mode_enabled())
         ):  # fmt: skip
             buf = torch.empty(shape, dtype=like.dtype, device=like.device)
             self._buffers_by_layer[layer] = buf

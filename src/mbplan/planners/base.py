@@ -384,13 +384,10 @@ class Planner(ABC):
 
 
 def _outside_inference(result: PlanResult) -> PlanResult:
-    """``result`` with its tensors copied out of inference mode, so that a caller may
-    modify them in place or use them with autograd (the copies are ``(H, nu)``; the
-    recorded samples are copied only when asked for)."""
+    """``result`` with its plan copied out of inference mode, so that a caller may modify
+    it in place or use it with autograd (the copies are ``(H, nu)``; the recorded samples
+    are made ordinary tensors by :class:`_Recorder` already)."""
     result.actions, result.mean, result.std = (t.clone() for t in (result.actions, result.mean, result.std))
-    if result.samples is not None and result.sample_costs is not None:
-        result.samples = [t.clone() for t in result.samples]
-        result.sample_costs = [t.clone() for t in result.sample_costs]
     return result
 
 
@@ -403,5 +400,6 @@ class _Recorder:
 
     def add(self, batch: Tensor, costs: Tensor) -> None:
         if self.samples is not None and self.costs is not None:
-            self.samples.append(batch.detach().clone())
-            self.costs.append(costs.detach().clone())
+            with torch.inference_mode(False):  # the one copy, an ordinary tensor for the caller
+                self.samples.append(batch.detach().clone())
+                self.costs.append(costs.detach().clone())

@@ -25,7 +25,8 @@ import numpy as np
 import torch
 
 from mbplan.agents import ValueMPC, ValueMPCConfig
-from mbplan.agents.evaluation import play_episode
+from mbplan.agents.evaluation import Episode, play_episode
+from mbplan.mpc import MPC
 
 KEYS = {"samples": int, "iterations": int, "horizon": int, "pessimism": float}
 
@@ -51,6 +52,17 @@ def load_trained(run: Path) -> ValueMPC:
     return agent
 
 
+def start_mpc(agent: ValueMPC, seed: int) -> MPC:
+    """The run's MPC over its evaluation simulator, planner, proposals and sampler seeded with ``seed``."""
+    gen = torch.Generator().manual_seed(seed)
+    return agent._make_mpc(agent.make_planner(seed), agent.eval_sim, gen, seed)
+
+
+def play_start(agent: ValueMPC, mpc: MPC, start: int) -> Episode:
+    """One MPC episode from the env's reset with seed ``start``."""
+    return play_episode(agent.eval_env, mpc.act, start, on_reset=mpc.reset, state=agent.eval_sim.get_state)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -63,23 +75,15 @@ def main() -> None:
     trained = agent.config
     seed0 = agent.eval_seed
     for setting in args.setting or [{}]:
-        pessimism = setting.get("pessimism", trained.pessimism)
-        agent.config = dataclasses.replace(
-            trained, **{k: v for k, v in setting.items() if k != "pessimism"}, pessimism=pessimism
-        )
-        if agent.td is not None:
-            agent.td.pessimism = float(pessimism)
-        c = agent.config
+        agent.config = c = dataclasses.replace(trained, **setting)
+        if agent.td is not None:  # the td value keeps its own k; the critic's reads the config
+            agent.td.pessimism = float(c.pessimism)
         label = f"N={c.samples} I={c.iterations} H={c.horizon} k={c.pessimism:g}"
         returns = []
         for i in range(args.episodes):
-            planner_seed = args.seed + trained.seed + 90_000 + i
-            gen = torch.Generator().manual_seed(planner_seed)
-            mpc = agent._make_mpc(agent.make_planner(planner_seed), agent.eval_sim, gen, planner_seed)
+            mpc = start_mpc(agent, args.seed + trained.seed + 90_000 + i)
             t0 = time.perf_counter()
-            ep = play_episode(
-                agent.eval_env, mpc.act, seed0 + i, on_reset=mpc.reset, state=agent.eval_sim.get_state
-            )
+            ep = play_start(agent, mpc, seed0 + i)
             returns.append(ep.total)
             print(
                 f"{label}  start {seed0 + i}: {len(ep.rewards):4d} steps, return {ep.total:7.1f}, "

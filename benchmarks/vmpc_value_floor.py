@@ -18,9 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from vmpc_play import load_trained
-
-from mbplan.agents.evaluation import play_episode
+from vmpc_play import load_trained, play_start, start_mpc
 
 
 def main() -> None:
@@ -29,15 +27,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4)
     args = parser.parse_args()
     agent = load_trained(args.run)
-    config = agent.config
     print(f"{args.run}: checkpoint at {agent.steps} env steps")
     seed0 = agent.eval_seed
     for floor in (False, True):
         for i in range(args.episodes):
-            planner_seed = config.seed + 90_000 + i
-            planner = agent.make_planner(planner_seed)
-            gen = torch.Generator().manual_seed(planner_seed)
-            mpc = agent._make_mpc(planner, agent.eval_sim, gen, planner_seed)
+            mpc = start_mpc(agent, agent.config.seed + 90_000 + i)
             value = mpc.rollout.terminal_cost
             below = []
 
@@ -47,9 +41,7 @@ def main() -> None:
                 return torch.clamp(c, max=0.0) if floor else c
 
             mpc.rollout.terminal_cost = terminal
-            ep = play_episode(
-                agent.eval_env, mpc.act, seed0 + i, on_reset=mpc.reset, state=agent.eval_sim.get_state
-            )
+            ep = play_start(agent, mpc, seed0 + i)
             print(
                 f"V floored at 0: {floor!s:5}  seed {seed0 + i}: {len(ep.rewards):4d} steps, "
                 f"return {ep.total:7.1f}, share of x_H with V < 0: {np.mean(below):.3f}",

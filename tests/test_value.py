@@ -222,6 +222,9 @@ def test_critic_value_is_the_pessimistic_twin() -> None:
     torch.testing.assert_close(v(x), -torch.minimum(q1, q2).double())
     torch.testing.assert_close(CriticValue(critic, actor, pessimism=0.0).value(x), ((q1 + q2) / 2).double())
     assert v.value(x).dtype == torch.float64
+    # the optimistic view of the twins at c = 1 is their maximum; the value itself is unchanged
+    torch.testing.assert_close(v.optimistic(1.0).value(x), torch.maximum(q1, q2).double())
+    torch.testing.assert_close(v.value(x), torch.minimum(q1, q2).double())
 
 
 def test_policy_proposals_roll_the_policy_through_the_model() -> None:
@@ -386,9 +389,17 @@ def test_each_member_fits_its_own_rows_and_the_value_is_pessimistic_over_them() 
     seen = td.with_observe(lambda state: state[:, :2] * 0.0)
     torch.testing.assert_close(seen.value(torch.ones(3, 5)), td.value(torch.zeros(3, 2)).float())
     assert seen.net is td.net and td.observe is None
-    optimistic = TDValue(2, gamma=0.5, members=2, hidden=16, pessimism=0.0)
-    optimistic.load_state_dict(td.state_dict())
-    torch.testing.assert_close(optimistic.value(x), mean.double())
+    neutral = TDValue(2, gamma=0.5, members=2, hidden=16, pessimism=0.0)
+    neutral.load_state_dict(td.state_dict())
+    torch.testing.assert_close(neutral.value(x), mean.double())
+    # the optimistic view: mean + c std over the same members, which it follows as they train
+    up = td.optimistic(1.5)
+    torch.testing.assert_close(up.value(x), (mean + 1.5 * std).double())
+    torch.testing.assert_close(up(x), -(mean + 1.5 * std).double())
+    assert up.net is td.net and td.pessimism == 1.0
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="optimism"):
+            td.optimistic(bad)
     with pytest.raises(ValueError, match="cannot be split among 2 members"):
         td.update(obs[:3], reward[:3], obs[:3], zero[:3])
 

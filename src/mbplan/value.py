@@ -24,10 +24,11 @@ MuJoCo simulator's physics states) passes ``observe``
 
 from __future__ import annotations
 
+import abc
 import copy
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import torch
@@ -46,7 +47,37 @@ def pessimistic(values: Tensor, k: float) -> Tensor:
     return v
 
 
-class CriticValue:
+class _LearnedValue(abc.ABC):
+    """What every learned value shares: the terminal cost it gives and its optimistic view."""
+
+    pessimism: float
+
+    @abc.abstractmethod
+    def value(self, state: Tensor) -> Tensor:
+        """``V(x)`` ``(B,)`` of model states ``(B, nx)``, in the states' dtype."""
+
+    def __call__(self, state: Tensor) -> Tensor:
+        """The terminal cost ``-V(x)`` ``(B,)``."""
+        return -self.value(state)
+
+    def optimistic(self, optimism: float) -> Self:
+        """A view of the same networks valued ``mean + optimism * std`` over the members.
+
+        For exploring, as POLO does with its value ensemble: a planner guided by it seeks
+        the states the members disagree about, those the data has not settled. The
+        members are shared, so the view follows their training.
+
+        Args:
+            optimism: ``c >= 0`` (0: the members' mean).
+        """
+        if not math.isfinite(optimism) or optimism < 0:
+            raise ValueError(f"optimism must be a finite number >= 0, got {optimism}")
+        view = copy.copy(self)
+        view.pessimism = -float(optimism)
+        return view
+
+
+class CriticValue(_LearnedValue):
     """A learned value ``V(x) = mean_i Q_i(o, a) - pessimism * std_i Q_i(o, a)``, ``a = pi(o)``.
 
     Called, it is the terminal *cost* ``-V(x)`` (costs are negated rewards).
@@ -82,10 +113,6 @@ class CriticValue:
         a, _ = self.actor(o, deterministic=True)
         qs = torch.stack(list(self.critic(o, a)), dim=0)  # (K, B)
         return pessimistic(qs, self.pessimism).to(device=state.device, dtype=state.dtype)
-
-    def __call__(self, state: Tensor) -> Tensor:
-        """The terminal cost ``-V(x)`` ``(B,)``."""
-        return -self.value(state)
 
 
 class ValueEnsemble(nn.Module):
@@ -131,7 +158,7 @@ class ValueEnsemble(nn.Module):
         return x.squeeze(-1)
 
 
-class TDValue:
+class TDValue(_LearnedValue):
     """A state value fitted by ``n``-step TD on replayed transitions, and the terminal cost it gives.
 
     Each member ``k`` regresses ``V_k(o_t)`` on ``sum_{j<m} gamma^j r_{t+j} + gamma^m
@@ -244,8 +271,6 @@ class TDValue:
         """``V(x)`` ``(B,)`` of model states ``(B, nx)``, in the states' dtype."""
         obs = self.observe(state) if self.observe is not None else state
         return pessimistic(self.members_value(obs), self.pessimism).to(device=state.device, dtype=state.dtype)
-
-    __call__ = CriticValue.__call__
 
     def with_observe(self, observe: Observe | None) -> TDValue:
         """A view of the same networks reading model states through ``observe``."""

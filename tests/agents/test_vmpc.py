@@ -140,8 +140,32 @@ def test_explore_noise_perturbs_the_training_actions_by_its_std_and_not_the_eval
     assert noisy.rng.bit_generator.state == drawn
 
 
+def test_explore_optimism_trains_with_the_optimistic_value_and_evaluates_with_the_pessimistic(
+    tmp_path,
+) -> None:
+    agent = ValueMPC(ValueMPCConfig(**{**TD, "explore_optimism": 2.0}), tmp_path / "o", quiet=True)
+    agent.train()  # the members differ once fitted
+    physics, obs = _reset_state(agent)
+    vs = agent.td.members_value(obs)
+    mean, std = vs.mean(0), vs.std(0, unbiased=False)
+    assert float(std[0]) > 0
+    trained = agent.mpc.rollout.terminal_cost
+    assert trained.net is agent.td.net  # a view: it follows the training
+    assert float(trained(physics)[0]) == pytest.approx(-float(mean[0] + 2.0 * std[0]), rel=1e-5)
+    planner = agent.make_planner(0)
+    evaluating = agent._make_mpc(planner, agent.eval_sim, torch.Generator().manual_seed(0), 0)
+    assert float(evaluating.rollout.terminal_cost(physics)[0]) == pytest.approx(
+        -float(mean[0] - std[0]), rel=1e-5
+    )
+    with pytest.raises(SettingError, match="explore_optimism"):
+        ValueMPCConfig(**{**TD, "explore_optimism": -1.0})
+    assert json.loads((tmp_path / "o" / "config.json").read_text())["explore_optimism"] == 2.0
+
+
 @pytest.mark.parametrize(
-    "base", [SIM, ENS, TD, {**TD, "explore_noise": 0.2}], ids=["simulator", "ensemble", "td", "noise"]
+    "base",
+    [SIM, ENS, TD, {**TD, "explore_noise": 0.2}, {**TD, "explore_optimism": 1.0}],
+    ids=["simulator", "ensemble", "td", "noise", "optimism"],
 )
 def test_resume_equals_an_uninterrupted_run(tmp_path, base) -> None:
     whole = ValueMPC(ValueMPCConfig(**base), tmp_path / "whole", quiet=True).train()

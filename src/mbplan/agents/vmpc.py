@@ -77,6 +77,10 @@ class ValueMPCConfig(SACConfig):
         explore_noise: std of the Gaussian noise added to MPC's action in training, in
             SAC's [-1, 1] units, as TD-MPC explores (0: the plan's action; evaluations
             never add it).
+        explore_optimism: c > 0 makes the training MPC plan with the optimistic value
+            V = mean + c std over the same members, as POLO explores with its value
+            ensemble: it seeks the states the members disagree about (0: the pessimistic
+            value, as evaluations always use).
         threads: the simulator's rollout threads (torch's thread count when None).
         model_every: env steps between ensemble refits (model ensemble).
         ensemble_size: members of the ensemble (model ensemble).
@@ -104,6 +108,7 @@ class ValueMPCConfig(SACConfig):
     value_steps: int = setting(10, low=1)
     pessimism: float = setting(1.0, low=0.0)
     explore_noise: float = setting(0.0, low=0.0)
+    explore_optimism: float = setting(0.0, low=0.0)
     threads: int | None = setting(None, low=1)
     model_every: int = setting(250, low=1)
     ensemble_size: int = setting(5, low=1)
@@ -145,6 +150,7 @@ class ValueMPC(SAC):
         "value_hidden": 256,
         "value_steps": 10,
         "explore_noise": 0.0,
+        "explore_optimism": 0.0,
     }
 
     def __init__(
@@ -186,7 +192,9 @@ class ValueMPC(SAC):
                 self.task, self.obs_dim, self.act_dim, members=config.ensemble_size,
                 hidden=config.model_hidden, depth=config.model_depth, seed=config.seed, device=config.device,
             )  # fmt: skip
-        self.mpc = self._make_mpc(self.planner, self.sim, self.proposal_gen, config.seed + 303)
+        self.mpc = self._make_mpc(
+            self.planner, self.sim, self.proposal_gen, config.seed + 303, optimism=config.explore_optimism
+        )
         self._shares: list[float] = []
 
     # ------------------------------------------------------------------ parts
@@ -200,15 +208,22 @@ class ValueMPC(SAC):
         )  # fmt: skip
 
     def _make_mpc(
-        self, planner: Any, sim: MujocoSimulator | None, gen: torch.Generator, sampler_seed: int
+        self,
+        planner: Any,
+        sim: MujocoSimulator | None,
+        gen: torch.Generator,
+        sampler_seed: int,
+        optimism: float = 0.0,
     ) -> MPC:
+        """MPC over the run's model with the learned value as its terminal cost: the
+        pessimistic value, or with ``optimism > 0`` the optimistic ``mean + optimism std``."""
         cfg, task = self.config, self.task
         lo, hi = self.env.action_space.low, self.env.action_space.high  # type: ignore[attr-defined]
         rollout: Rollout
         if sim is not None:
             assert isinstance(task, MujocoTask)
             observe = task.observation
-            value = self._value(observe)
+            value = self._value(observe, optimism)
             rollout = SequenceRolloutCost(
                 sim,
                 task.physics_cost,
@@ -219,7 +234,7 @@ class ValueMPC(SAC):
             step = simulator_step(sim)
         else:
             observe = None
-            value = self._value(None)
+            value = self._value(None, optimism)
             rollout = TrajectorySampler(
                 self.dyn,
                 task.cost,
@@ -237,11 +252,15 @@ class ValueMPC(SAC):
             )
         return MPC(rollout, planner, cfg.horizon, proposals=proposals)
 
-    def _value(self, observe: Any) -> CriticValue | TDValue:
-        """The learned ``V`` (its terminal cost ``-V``) reading model states through ``observe``."""
+    def _value(self, observe: Any, optimism: float = 0.0) -> CriticValue | TDValue:
+        """The learned ``V`` (its terminal cost ``-V``) reading model states through
+        ``observe``: pessimistic, or optimistic where ``optimism > 0``."""
+        value: CriticValue | TDValue
         if self.td is not None:
-            return self.td.with_observe(observe)
-        return CriticValue.from_learner(self.learner, observe=observe, pessimism=self.config.pessimism)
+            value = self.td.with_observe(observe)
+        else:
+            value = CriticValue.from_learner(self.learner, observe=observe, pessimism=self.config.pessimism)
+        return value.optimistic(optimism) if optimism > 0 else value
 
     def _measure(self, env: Any, sim: MujocoSimulator | None, obs: np.ndarray) -> Any:
         return sim.get_state(env) if sim is not None else obs

@@ -8,8 +8,10 @@ setting asked for, so a return can be told apart as the value's limit or the pla
     python benchmarks/vmpc_play.py RUN_DIR --episodes 4 \\
         --setting samples=128,iterations=2,horizon=5 --setting samples=256,iterations=3,horizon=5
 
-Each ``--setting`` is a comma-separated list of ``samples``, ``iterations``, ``horizon``
-and ``pessimism`` (the td value's ``k``); the run's own value where one is left out.
+Each ``--setting`` is a comma-separated list of ``samples``, ``iterations``, ``horizon``,
+``pessimism`` (the td value's ``k``) and ``optimism`` (``c > 0``: the value's optimistic
+view ``mean + c std``, as ``--explore-optimism`` trains with); the run's own where one is
+left out (``optimism`` 0: the pessimistic value, as the run's evaluations play).
 Prints one line per episode and a median per setting; nothing is written to the run.
 """
 
@@ -28,7 +30,7 @@ from mbplan.agents import ValueMPC, ValueMPCConfig
 from mbplan.agents.evaluation import Episode, play_episode
 from mbplan.mpc import MPC
 
-KEYS = {"samples": int, "iterations": int, "horizon": int, "pessimism": float}
+KEYS = {"samples": int, "iterations": int, "horizon": int, "pessimism": float, "optimism": float}
 
 
 def parse_setting(text: str) -> dict[str, float]:
@@ -52,10 +54,11 @@ def load_trained(run: Path) -> ValueMPC:
     return agent
 
 
-def start_mpc(agent: ValueMPC, seed: int) -> MPC:
-    """The run's MPC over its evaluation simulator, planner, proposals and sampler seeded with ``seed``."""
+def start_mpc(agent: ValueMPC, seed: int, optimism: float = 0.0) -> MPC:
+    """The run's MPC over its evaluation simulator, planner, proposals and sampler seeded with
+    ``seed``; its value optimistic by ``optimism`` where that is above 0."""
     gen = torch.Generator().manual_seed(seed)
-    return agent._make_mpc(agent.make_planner(seed), agent.eval_sim, gen, seed)
+    return agent._make_mpc(agent.make_planner(seed), agent.eval_sim, gen, seed, optimism=optimism)
 
 
 def play_start(agent: ValueMPC, mpc: MPC, start: int) -> Episode:
@@ -75,13 +78,16 @@ def main() -> None:
     trained = agent.config
     seed0 = agent.eval_seed
     for setting in args.setting or [{}]:
+        optimism = float(setting.pop("optimism", 0.0))
         agent.config = c = dataclasses.replace(trained, **setting)
         if agent.td is not None:  # the td value keeps its own k; the critic's reads the config
             agent.td.pessimism = float(c.pessimism)
-        label = f"N={c.samples} I={c.iterations} H={c.horizon} k={c.pessimism:g}"
+        label = f"N={c.samples} I={c.iterations} H={c.horizon} " + (
+            f"c={optimism:g}" if optimism > 0 else f"k={c.pessimism:g}"
+        )
         returns = []
         for i in range(args.episodes):
-            mpc = start_mpc(agent, args.seed + trained.seed + 90_000 + i)
+            mpc = start_mpc(agent, args.seed + trained.seed + 90_000 + i, optimism)
             t0 = time.perf_counter()
             ep = play_start(agent, mpc, seed0 + i)
             returns.append(ep.total)

@@ -13,6 +13,10 @@ Each ``--setting`` is a comma-separated list of ``samples``, ``iterations``, ``h
 view ``mean + c std``, as ``--explore-optimism`` trains with); the run's own where one is
 left out (``optimism`` 0: the pessimistic value, as the run's evaluations play).
 Prints one line per episode and a median per setting; nothing is written to the run.
+
+A run over the learned ensemble (``--model ensemble``) is played through MuJoCo itself
+with ``--through-simulator``: the same learned value at the horizon of a true model, so
+a return can be told apart as the value's limit or the model's.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -54,6 +59,17 @@ def load_trained(run: Path) -> ValueMPC:
     return agent
 
 
+def through_simulator(agent: ValueMPC, scratch: Path) -> ValueMPC:
+    """A ``model="simulator"`` agent with ``agent``'s td value (its networks' weights)."""
+    if agent.td is None:
+        raise SystemExit("--through-simulator needs a run with --value-fit td")
+    config = dataclasses.replace(agent.config, model="simulator")
+    sim_agent = ValueMPC(config, scratch, quiet=True)
+    assert sim_agent.td is not None
+    sim_agent.td.load_state_dict(agent.td.state_dict())
+    return sim_agent
+
+
 def start_mpc(agent: ValueMPC, seed: int, optimism: float = 0.0) -> MPC:
     """The run's MPC over its evaluation simulator, planner, proposals and sampler seeded with
     ``seed``; its value optimistic by ``optimism`` where that is above 0."""
@@ -72,9 +88,20 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--setting", type=parse_setting, action="append", default=None)
     parser.add_argument("--seed", type=int, default=0, help="the planners' seeds: seed + 90 000 + episode")
+    parser.add_argument(
+        "--through-simulator", action="store_true", help="plan through MuJoCo with the run's td value"
+    )
     args = parser.parse_args()
     agent = load_trained(args.run)
-    print(f"{args.run}: checkpoint at {agent.steps} env steps, {torch.get_num_threads()} threads", flush=True)
+    steps = agent.steps
+    scratch = tempfile.TemporaryDirectory()
+    if args.through_simulator:
+        agent = through_simulator(agent, Path(scratch.name) / "run")
+    elif agent.config.model != "simulator":
+        raise SystemExit(f"{args.run} plans over its {agent.config.model}: play it with --through-simulator")
+    how = "through MuJoCo with its value" if args.through_simulator else "as trained"
+    threads = torch.get_num_threads()
+    print(f"{args.run}: checkpoint at {steps} env steps, {how}, {threads} threads", flush=True)
     trained = agent.config
     seed0 = agent.eval_seed
     for setting in args.setting or [{}]:

@@ -1,6 +1,6 @@
 """Play a value-guided MPC run's checkpoint with other planner settings: is the value or the planner short?
 
-A ``mbplan train vmpc --model simulator`` run's evaluations are one episode each, with
+A ``mbplan train vmpc`` run's evaluations are one episode each, with
 the planner it trained with. This loads the run's checkpoint (its learned value frozen)
 and plays the MPC controller from ``--episodes`` evaluation starts for each planner
 setting asked for, so a return can be told apart as the value's limit or the planner's:
@@ -14,9 +14,10 @@ view ``mean + c std``, as ``--explore-optimism`` trains with); the run's own whe
 left out (``optimism`` 0: the pessimistic value, as the run's evaluations play).
 Prints one line per episode and a median per setting; nothing is written to the run.
 
-A run over the learned ensemble (``--model ensemble``) is played through MuJoCo itself
-with ``--through-simulator``: the same learned value at the horizon of a true model, so
-a return can be told apart as the value's limit or the model's.
+A run over the learned ensemble (``--model ensemble``) plays over its ensemble as
+trained, or through MuJoCo itself with ``--through-simulator``: the same learned value at
+the horizon of a true model, so a return can be told apart as the value's limit or the
+model's.
 """
 
 from __future__ import annotations
@@ -74,12 +75,14 @@ def start_mpc(agent: ValueMPC, seed: int, optimism: float = 0.0) -> MPC:
     """The run's MPC over its evaluation simulator, planner, proposals and sampler seeded with
     ``seed``; its value optimistic by ``optimism`` where that is above 0."""
     gen = torch.Generator().manual_seed(seed)
-    return agent._make_mpc(agent.make_planner(seed), agent.eval_sim, gen, seed, optimism=optimism)
+    sim = agent.eval_sim if agent.sim is not None else None  # None: the run's ensemble
+    return agent._make_mpc(agent.make_planner(seed), sim, gen, seed, optimism=optimism)
 
 
 def play_start(agent: ValueMPC, mpc: MPC, start: int) -> Episode:
     """One MPC episode from the env's reset with seed ``start``."""
-    return play_episode(agent.eval_env, mpc.act, start, on_reset=mpc.reset, state=agent.eval_sim.get_state)
+    state = agent.eval_sim.get_state if agent.sim is not None else None  # the ensemble plans from obs
+    return play_episode(agent.eval_env, mpc.act, start, on_reset=mpc.reset, state=state)
 
 
 def main() -> None:
@@ -97,8 +100,6 @@ def main() -> None:
     scratch = tempfile.TemporaryDirectory()
     if args.through_simulator:
         agent = through_simulator(agent, Path(scratch.name) / "run")
-    elif agent.config.model != "simulator":
-        raise SystemExit(f"{args.run} plans over its {agent.config.model}: play it with --through-simulator")
     how = "through MuJoCo with its value" if args.through_simulator else "as trained"
     threads = torch.get_num_threads()
     print(f"{args.run}: checkpoint at {steps} env steps, {how}, {threads} threads", flush=True)

@@ -42,6 +42,16 @@ def read(path: Path) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
+def save_figure(fig: plt.Figure, ax: plt.Axes, out: Path) -> None:
+    """Legend and grid on ``ax``, then ``fig`` written to ``out`` (its folder made)."""
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", action="append", required=True, metavar="LABEL=PATH", help="a run, repeatable")
@@ -78,12 +88,7 @@ def main() -> None:
     ax.set_ylabel("evaluation return (5 deterministic episodes)")
     ax.set_title("MBPO on Hopper-v5: mbplan's seeds against the paper's curve")
     ax.set_xlim(0, 120_000)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
-    print(f"wrote {args.out}")
+    save_figure(fig, ax, args.out)
 
 
 if __name__ == "__main__":

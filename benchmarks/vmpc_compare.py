@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hopper_curve import read  # noqa: E402
+from hopper_curve import read, save_figure  # noqa: E402
 
 Curve = tuple[np.ndarray, np.ndarray]
 
@@ -121,12 +121,7 @@ def main() -> None:
         ax.set_xlabel("env steps")
         ax.set_ylabel("evaluation return")
         ax.set_title(args.title)
-        ax.legend(loc="upper left", fontsize=8)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.out, dpi=110)
-        print(f"\nwrote {args.out}")
+        save_figure(fig, ax, args.out)
 
 
 if __name__ == "__main__":

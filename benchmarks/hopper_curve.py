@@ -42,6 +42,13 @@ def read(path: Path) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
+def at_step(curve: tuple[np.ndarray, np.ndarray], step: int) -> float | None:
+    """The evaluation of ``curve`` (steps, returns) at exactly ``step`` (None: none there)."""
+    steps, returns = curve
+    hit = returns[steps == step]
+    return float(hit[0]) if hit.size else None
+
+
 def save_figure(fig: plt.Figure, ax: plt.Axes, out: Path) -> None:
     """Legend and grid on ``ax``, then ``fig`` written to ``out`` (its folder made)."""
     ax.legend(loc="upper left", fontsize=8)
@@ -77,10 +84,10 @@ def main() -> None:
         ax.plot(steps, returns, lw=1.2, label=f"mbplan, {label}")
         cells = []
         for s in TARGETS:
-            hit = returns[steps == s]
-            cells.append(f"{hit[0]:.0f}" if hit.size else "—")
-            if hit.size:
-                at[s].append(float(hit[0]))
+            v = at_step((steps, returns), s)
+            cells.append("—" if v is None else f"{v:.0f}")
+            if v is not None:
+                at[s].append(v)
         print(f"| {label} | " + " | ".join(cells) + f" | {returns[-1]:.0f} at {steps[-1]} |")
     means = [f"{np.mean(v):.0f} ({len(v)})" if v else "—" for v in at.values()]
     print("| mean (seeds) | " + " | ".join(means) + " | |")

@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hopper_curve import read, save_figure  # noqa: E402
+from hopper_curve import at_step, read, save_figure  # noqa: E402
 
 Curve = tuple[np.ndarray, np.ndarray]
 
@@ -38,13 +38,6 @@ def window_mean(curve: Curve, step: int, window: int) -> float | None:
     steps, returns = curve
     sel = (steps > step - window) & (steps <= step)
     return float(returns[sel].mean()) if sel.any() else None
-
-
-def at_step(curve: Curve, step: int) -> float | None:
-    """The evaluation at exactly ``step`` (None: none there)."""
-    steps, returns = curve
-    hit = returns[steps == step]
-    return float(hit[0]) if hit.size else None
 
 
 def _cell(v: float | None) -> str:

@@ -97,8 +97,8 @@ def main() -> None:
     args = parser.parse_args()
     agent = load_trained(args.run)
     steps = agent.steps
-    scratch = tempfile.TemporaryDirectory()
-    if args.through_simulator:
+    if args.through_simulator:  # the scratch folder lives as long as main
+        scratch = tempfile.TemporaryDirectory()
         agent = through_simulator(agent, Path(scratch.name) / "run")
     how = "through MuJoCo with its value" if args.through_simulator else "as trained"
     threads = torch.get_num_threads()

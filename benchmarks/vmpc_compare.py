@@ -109,7 +109,8 @@ def main() -> None:
         colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         for i, m in enumerate(methods):
             for j, (seed, (steps, returns)) in enumerate(runs[m].items()):
-                ax.plot(steps, returns, lw=1.2, color=colours[i % len(colours)], alpha=1.0 - 0.25 * j,
+                shade = max(0.25, 1.0 - 0.25 * j)  # seeds of one method: one colour, fading
+                ax.plot(steps, returns, lw=1.2, color=colours[i % len(colours)], alpha=shade,
                         label=f"{m}, seed {seed}")  # fmt: skip
         ax.set_xlabel("env steps")
         ax.set_ylabel("evaluation return")

@@ -220,7 +220,7 @@ TRAIN_COMMANDS = (
         "value-guided MPC: short-horizon planning bootstrapped by SAC's critic, with policy proposals",
         "ValueMPCConfig",
         "ValueMPC",
-        None,
+        "vmpc_defaults",
         lambda s: (
             f"final MPC evaluation return {s['final_return']:.1f}, {s['s_per_env_step']:.3f} s/env step"
         ),

@@ -197,3 +197,34 @@ def test_cli(tmp_path) -> None:
           "--max-steps", "20", "--out", str(out), "--quiet"])  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())
     assert summary["env_steps"] == 30 and np.isfinite(summary["final_return"])
+
+
+def test_hoppers_profile_is_the_measured_setting_and_a_users_flags_win(tmp_path, capsys) -> None:
+    from mbplan.tasks import HopperTask, Task
+
+    hopper = ValueMPCConfig.for_env("Hopper-v5")
+    for name, value in HopperTask.vmpc_defaults.items():
+        assert getattr(hopper, name) == value
+    assert (hopper.value_fit, hopper.horizon, hopper.explore_optimism) == ("td", 5, 1.0)
+    assert ValueMPCConfig.for_env("Hopper-v5", horizon=8, explore_optimism=None).horizon == 8
+    assert ValueMPCConfig.for_env("Hopper-v5", explore_optimism=0.0).explore_optimism == 0.0
+    assert ValueMPCConfig.for_env("InvertedPendulum-v5") == ValueMPCConfig()  # no profile: the dataclass's
+    mine = Task.from_functions("Hopper-v5", cost=lambda x, u, y: x[:, 0], env_id="my/Hop-v0",
+                               vmpc_defaults={"horizon": 7})  # fmt: skip
+    assert mine.vmpc_defaults == {"horizon": 7}
+    with pytest.raises(ValueError, match="unknown env id 'Nope-v0'") as err:
+        ValueMPCConfig.for_env("Nope-v0")
+    assert "--reward" not in str(err.value)  # vmpc cannot learn a reward: no such way out
+    # the command line fills what is not given from the profile and records it
+    out = tmp_path / "hop"
+    main(["train", "vmpc", "--env", "Hopper-v5", "--steps", "4", "--learning-starts", "3",
+          "--eval-every", "4", "--samples", "8", "--hidden", "8", "--value-hidden", "8", "--batch-size", "2",
+          "--max-steps", "3", "--threads", "1", "--out", str(out), "--quiet"])  # fmt: skip
+    config = json.loads((out / "config.json").read_text())
+    chosen = (config["horizon"], config["samples"], config["explore_optimism"], config["value_fit"])
+    assert chosen == (5, 8, 1.0, "td")
+    with pytest.raises(SystemExit) as stop:
+        main(["train", "vmpc", "--env", "Nope-v0", "--out", str(tmp_path / "n"), "--quiet"])
+    assert stop.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "unknown env id 'Nope-v0'" in lines[0]

@@ -43,7 +43,7 @@ from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
 from mbplan.rollout import Rollout, SequenceRolloutCost, TrajectorySampler
 from mbplan.settings import SettingError, check_settings, setting
-from mbplan.tasks import MujocoTask, Task, make_task
+from mbplan.tasks import MujocoTask, Task, agent_settings, make_task
 from mbplan.value import CriticValue, TDValue, policy_proposals, simulator_step
 
 MODELS = ("simulator", "ensemble")
@@ -124,6 +124,23 @@ class ValueMPCConfig(SACConfig):
             raise SettingError(
                 "gradients autograd runs without compile and bfloat16; drop them or use manual"
             )
+
+    @classmethod
+    def for_env(cls, env: str | Task, **overrides: Any) -> ValueMPCConfig:
+        """The task's defaults (``Task.vmpc_defaults``), then ``overrides`` (``None`` values ignored).
+
+        Hopper-v5's are the setting measured in BENCHMARKS.md (the TD value, H = 5,
+        CEM 128 x 2, exploration noise 0.1 and optimism 1); a task without any gets the
+        dataclass's defaults (InvertedPendulum-v5's measured setting).
+
+        Args:
+            env: a task, or the id (or ``module:attr``) of one.
+
+        Raises:
+            ValueError: an env mbplan has no task for (the message names the known ones).
+        """
+        env_id, values = agent_settings(env, "vmpc_defaults", overrides, learned_reward=False)
+        return cls(env=env_id, **values)
 
 
 class ValueMPC(SAC):

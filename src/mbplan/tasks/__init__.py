@@ -157,22 +157,29 @@ def resolve_reward(env: str | Task, reward: str | None) -> str | None:
     return "task" if find_task(env) is not None else "learned"
 
 
-def agent_settings(env: str | Task, profile: str, overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+def agent_settings(
+    env: str | Task, profile: str, overrides: dict[str, Any], *, learned_reward: bool = True
+) -> tuple[str, dict[str, Any]]:
     """The task id of ``env`` and an agent's settings: the task's ``profile`` (e.g.
     ``"pets_defaults"``), then the ``overrides`` that are not ``None``.
 
     An env mbplan has no task for has no defaults, and is allowed only with
-    ``reward="learned"`` among the overrides.
+    ``reward="learned"`` among the overrides, for an agent that can learn its reward
+    (``learned_reward``; the settings then carry ``reward``). An agent that cannot gets
+    no ``reward`` setting, and an unknown env is refused.
 
     Raises:
-        ValueError: an unknown id without a learned reward (the message says both ways out).
+        ValueError: an unknown id without a learned reward (the message says the ways out).
     """
-    overrides = {**overrides, "reward": resolve_reward(env, overrides.get("reward"))}
+    if learned_reward:
+        overrides = {**overrides, "reward": resolve_reward(env, overrides.get("reward"))}
     task = find_task(env)
     if task is None and overrides.get("reward") != "learned":
         try:
             make_task(env)  # the unknown id's error, naming the known ones
         except ValueError as err:
+            if not learned_reward:
+                raise
             raise ValueError(f"{err}; or learn its reward and termination: --reward learned") from None
     env_id = task.env_id if task is not None else str(env)
     defaults = getattr(task, profile) if task is not None else {}

@@ -99,6 +99,8 @@ class Task(ABC):
     pets_defaults: ClassVar[dict[str, Any]] = {}
     #: :class:`~mbplan.agents.MBPOConfig` fields this task sets (a user's flags win).
     mbpo_defaults: ClassVar[dict[str, Any]] = {}
+    #: :class:`~mbplan.agents.ValueMPCConfig` fields this task sets (a user's flags win).
+    vmpc_defaults: ClassVar[dict[str, Any]] = {}
     #: :class:`~mbplan.agents.pilco.PILCOSpec` fields, for tasks PILCO can learn.
     pilco_spec: ClassVar[dict[str, Any] | None] = None
     #: Names of the observation's entries, for plots and ``trajectory.csv``.
@@ -128,6 +130,7 @@ class Task(ABC):
         defaults: dict[str, Any] | None = None,
         pets_defaults: dict[str, Any] | None = None,
         mbpo_defaults: dict[str, Any] | None = None,
+        vmpc_defaults: dict[str, Any] | None = None,
         pilco_spec: dict[str, Any] | None = None,
         obs_labels: list[str] | None = None,
         signals: Sequence[Signal] = (),
@@ -147,8 +150,8 @@ class Task(ABC):
             dynamics: the true ``dynamics(state, action) -> next_state``, if known.
             preprocess: model input features of observations (identity by default).
             cost_to_go: a terminal cost ``V(x_H) (B,)``, if there is one.
-            defaults, pets_defaults, mbpo_defaults, pilco_spec, obs_labels, signals: as
-                the class attributes of the same names.
+            defaults, pets_defaults, mbpo_defaults, vmpc_defaults, pilco_spec, obs_labels,
+                signals: as the class attributes of the same names.
             **env_kwargs: settings of the env, passed to ``gymnasium.make`` or the factory.
 
         Raises:
@@ -163,8 +166,8 @@ class Task(ABC):
         return FunctionTask(
             env_id, env, cost, terminated=terminated, dynamics=dynamics, preprocess=preprocess,
             cost_to_go=cost_to_go, defaults=defaults or {}, pets_defaults=pets_defaults or {},
-            mbpo_defaults=mbpo_defaults or {}, pilco_spec=pilco_spec, obs_labels=obs_labels, signals=signals,
-            **env_kwargs,
+            mbpo_defaults=mbpo_defaults or {}, vmpc_defaults=vmpc_defaults or {}, pilco_spec=pilco_spec,
+            obs_labels=obs_labels, signals=signals, **env_kwargs,
         )  # fmt: skip
 
     def check(self, env: gym.Env) -> None:
@@ -274,6 +277,7 @@ class FunctionTask(Task):
         pilco_spec: dict[str, Any] | None,
         obs_labels: list[str] | None,
         signals: Sequence[Signal] = (),
+        vmpc_defaults: dict[str, Any] | None = None,
         **env_kwargs: Any,
     ) -> None:
         super().__init__(**env_kwargs)
@@ -281,6 +285,7 @@ class FunctionTask(Task):
         self._env, self._cost, self._terminated = env, cost, terminated
         self._dynamics, self._preprocess, self._cost_to_go = dynamics, preprocess, cost_to_go
         self.defaults, self.pets_defaults, self.mbpo_defaults = defaults, pets_defaults, mbpo_defaults  # type: ignore[misc]
+        self.vmpc_defaults = vmpc_defaults or {}  # type: ignore[misc]
         self.pilco_spec, self.obs_labels = pilco_spec, obs_labels  # type: ignore[misc]
         self.signals = tuple(signals)  # type: ignore[misc]
 

@@ -181,6 +181,20 @@ class HopperTask(MujocoTask):
         target_entropy=-1.0,
         rollout_schedule=(20, 150, 1, 15),
     )
+    #: BENCHMARKS.md's Hopper-v5 setting of value-guided MPC (issue 21): with MuJoCo or
+    #: the ensemble as the model it walks the 1 000 steps (>= 2 500) on the seeds measured.
+    vmpc_defaults: ClassVar[dict[str, Any]] = dict(
+        total_steps=50_000,
+        learning_starts=1000,
+        eval_every=2500,
+        value_fit="td",
+        horizon=5,
+        samples=128,
+        iterations=2,
+        proposals=0,
+        explore_noise=0.1,
+        explore_optimism=1.0,
+    )
     defaults: ClassVar[dict[str, Any]] = dict(
         horizon=30, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
     )

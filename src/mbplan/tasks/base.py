@@ -274,10 +274,10 @@ class FunctionTask(Task):
         defaults: dict[str, Any],
         pets_defaults: dict[str, Any],
         mbpo_defaults: dict[str, Any],
+        vmpc_defaults: dict[str, Any],
         pilco_spec: dict[str, Any] | None,
         obs_labels: list[str] | None,
         signals: Sequence[Signal] = (),
-        vmpc_defaults: dict[str, Any] | None = None,
         **env_kwargs: Any,
     ) -> None:
         super().__init__(**env_kwargs)
@@ -285,7 +285,7 @@ class FunctionTask(Task):
         self._env, self._cost, self._terminated = env, cost, terminated
         self._dynamics, self._preprocess, self._cost_to_go = dynamics, preprocess, cost_to_go
         self.defaults, self.pets_defaults, self.mbpo_defaults = defaults, pets_defaults, mbpo_defaults  # type: ignore[misc]
-        self.vmpc_defaults = vmpc_defaults or {}  # type: ignore[misc]
+        self.vmpc_defaults = vmpc_defaults  # type: ignore[misc]
         self.pilco_spec, self.obs_labels = pilco_spec, obs_labels  # type: ignore[misc]
         self.signals = tuple(signals)  # type: ignore[misc]
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -50,11 +51,24 @@ def parse_setting(text: str) -> dict[str, float]:
     return out
 
 
+_COPIES: list[tempfile.TemporaryDirectory[str]] = []  # the runs' copies, kept while the process lives
+
+
 def load_trained(run: Path) -> ValueMPC:
-    """The agent of a ``mbplan train vmpc`` run folder at its newest checkpoint (nothing is written)."""
+    """The agent of a ``mbplan train vmpc`` run folder at its newest checkpoint.
+
+    It is loaded from a copy of the folder: loading a checkpoint is how a run resumes, and
+    a resume drops the rows of ``progress.csv`` after the checkpoint and the run's
+    ``summary.json`` (the run is unfinished again), so loading the run itself would
+    change it. Nothing is written to ``run``.
+    """
     cfg = json.loads((run / "config.json").read_text())
     config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-    agent = ValueMPC(config, run, quiet=True)
+    scratch = tempfile.TemporaryDirectory()
+    _COPIES.append(scratch)
+    copy = Path(scratch.name) / "run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("videos", "events.out.tfevents.*"))
+    agent = ValueMPC(config, copy, quiet=True)
     if not agent.load_checkpoint():
         raise SystemExit(f"{run}: no checkpoint to read")
     return agent

@@ -228,3 +228,25 @@ def test_hoppers_profile_is_the_measured_setting_and_a_users_flags_win(tmp_path,
     assert stop.value.code == 2
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(lines) == 1 and "unknown env id 'Nope-v0'" in lines[0]
+
+
+def _files(folder) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_the_play_benchmark_reads_a_finished_run_without_changing_it(tmp_path, monkeypatch) -> None:
+    # loading a checkpoint is a resume, which drops the summary and later rows: the
+    # benchmark that replays a run's controller must do it on a copy
+    import importlib
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[2] / "benchmarks"))
+    play = importlib.import_module("vmpc_play")
+    ValueMPC(ValueMPCConfig(**TD), tmp_path / "run", quiet=True).train()
+    before = _files(tmp_path / "run")
+    assert "summary.json" in before
+    agent = play.load_trained(tmp_path / "run")
+    assert agent.steps == TD["total_steps"]
+    episode = play.play_start(agent, play.start_mpc(agent, 0), agent.eval_seed)
+    assert 0 < len(episode.rewards) <= TD["max_steps"]
+    assert _files(tmp_path / "run") == before

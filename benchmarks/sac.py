@@ -1,14 +1,14 @@
 """mbplan's SAC against Stable-Baselines3's SAC, same hyperparameters, same seeds.
 
 Both use SB3's defaults (Adam 3e-4, batch 256, tau 0.005, gamma 0.99, one update per
-env step after 100 random steps, automatic entropy tuning to -dim(A), 256-256 ReLU
+env step after 100 random steps (``--learning-starts``), automatic entropy tuning to -dim(A), 256-256 ReLU
 networks). Every ``--eval-every`` steps each is evaluated the same way: the mean
 return of ``--eval-episodes`` deterministic episodes on a separate env with fixed
 seeds. Runs go one after another (never two at once: on 2 cores two torch processes
 slow each other down tenfold), mbplan then SB3 for each seed.
 
 Run: ``python benchmarks/sac.py [--env Pendulum-v1] [--steps 8000] [--seeds 0 1 2]
-[--out runs/bench_sac]`` (needs the ``bench`` extra: ``pip install -e '.[bench]'``).
+[--learning-starts 100] [--out runs/bench_sac]`` (needs the ``bench`` extra: ``pip install -e '.[bench]'``).
 """
 
 from __future__ import annotations
@@ -26,21 +26,30 @@ from mbplan.agents import SAC, SACConfig
 from mbplan.agents.sac import evaluate
 
 
-def run_mbplan(env_id: str, steps: int, seed: int, every: int, episodes: int, out: Path) -> dict[str, Any]:
+def run_mbplan(
+    env_id: str, steps: int, seed: int, every: int, episodes: int, starts: int, out: Path
+) -> dict[str, Any]:
     cfg = SACConfig(
-        env=env_id, total_steps=steps, seed=seed, eval_every=every, eval_episodes=episodes, compile=False
+        env=env_id,
+        total_steps=steps,
+        seed=seed,
+        eval_every=every,
+        eval_episodes=episodes,
+        learning_starts=starts,
+        compile=False,
     )  # eager, as its figures were measured
     t0 = time.perf_counter()
     summary = SAC(cfg, out / f"mbplan_seed{seed}", quiet=True).train()
     return dict(steps=summary["eval_steps"], returns=summary["eval_returns"], wall_s=time.perf_counter() - t0)
 
 
-def run_sb3(env_id: str, steps: int, seed: int, every: int, episodes: int) -> dict[str, Any]:
+def run_sb3(env_id: str, steps: int, seed: int, every: int, episodes: int, starts: int) -> dict[str, Any]:
     from stable_baselines3 import SAC as SB3SAC
 
     env = gym.make(env_id)
     eval_env = gym.make(env_id)
-    model = SB3SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu")  # SB3's defaults
+    # SB3's defaults, but for the random steps (its default, 100, is ``--learning-starts``'s)
+    model = SB3SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu", learning_starts=starts)
     space = env.action_space
     assert isinstance(space, gym.spaces.Box)
     t0 = time.perf_counter()
@@ -72,13 +81,17 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=5)
+    p.add_argument(
+        "--learning-starts", type=int, default=100, help="uniform random steps before the first update, both"
+    )
     p.add_argument("--level", type=float, default=-200.0, help="report the first eval at or above this")
     p.add_argument("--out", type=Path, default=Path("runs/bench_sac"))
     args = p.parse_args()
     results: dict[str, Any] = {"env": args.env, "runs": {}}
     for seed in args.seeds:
-        mine = run_mbplan(args.env, args.steps, seed, args.eval_every, args.eval_episodes, args.out)
-        peer = run_sb3(args.env, args.steps, seed, args.eval_every, args.eval_episodes)
+        common = (args.env, args.steps, seed, args.eval_every, args.eval_episodes, args.learning_starts)
+        mine = run_mbplan(*common, args.out)
+        peer = run_sb3(*common)
         results["runs"][seed] = {"mbplan": mine, "sb3": peer}
         for name, r in (("mbplan", mine), ("sb3", peer)):
             hit = first_reaching(r["steps"], r["returns"], args.level)

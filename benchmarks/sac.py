@@ -1,14 +1,15 @@
 """mbplan's SAC against Stable-Baselines3's SAC, same hyperparameters, same seeds.
 
 Both use SB3's defaults (Adam 3e-4, batch 256, tau 0.005, gamma 0.99, one update per
-env step after 100 random steps (``--learning-starts``), automatic entropy tuning to -dim(A), 256-256 ReLU
-networks). Every ``--eval-every`` steps each is evaluated the same way: the mean
-return of ``--eval-episodes`` deterministic episodes on a separate env with fixed
-seeds. Runs go one after another (never two at once: on 2 cores two torch processes
+env step after 100 random steps (``--learning-starts``), automatic entropy tuning to
+-dim(A), 256-256 ReLU networks). Every ``--eval-every`` steps each is evaluated the same
+way: the mean return of ``--eval-episodes`` deterministic episodes on a separate env with
+fixed seeds. Runs go one after another (never two at once: on 2 cores two torch processes
 slow each other down tenfold), mbplan then SB3 for each seed.
 
 Run: ``python benchmarks/sac.py [--env Pendulum-v1] [--steps 8000] [--seeds 0 1 2]
-[--learning-starts 100] [--out runs/bench_sac]`` (needs the ``bench`` extra: ``pip install -e '.[bench]'``).
+[--learning-starts 100] [--out runs/bench_sac]`` (needs the ``bench`` extra:
+``pip install -e '.[bench]'``).
 """
 
 from __future__ import annotations

@@ -65,8 +65,9 @@ def member_loop(ens: ProbabilisticEnsemble, x: torch.Tensor) -> torch.Tensor:
     return torch.stack(outs)
 
 
-def median_ms(fn: Callable[[], Any], reps: int) -> float:
-    for _ in range(2):
+def median_ms(fn: Callable[[], Any], reps: int, warmup: int = 2) -> float:
+    """Median milliseconds of ``reps`` calls of ``fn`` after ``warmup`` untimed ones."""
+    for _ in range(warmup):
         fn()
     ts = []
     for _ in range(reps):

@@ -13,27 +13,14 @@ Run: ``python benchmarks/pets_step_floor.py [--threads 2] [--seed 0]``.
 from __future__ import annotations
 
 import argparse
-import time
-from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
+from models import median_ms  # benchmarks/models.py
 
 MEMBERS, ROWS = 5, 2_000  # 500 candidates x 20 particles, shared by the 5 members
 LAYERS = [(6, 200), (200, 200), (200, 200), (200, 8)]  # cart-pole: 5 features + 1 action in, 4 x 2 out
 FORWARDS = 5 * 15  # iterations x horizon
-
-
-def median_ms(fn: Callable[[], object], repeats: int) -> float:
-    for _ in range(10):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return 1e3 * times[len(times) // 2]
 
 
 def main() -> None:
@@ -56,12 +43,13 @@ def main() -> None:
         for d_in, d_out in LAYERS:
             h, w, b = randn(MEMBERS, ROWS, d_in), randn(MEMBERS, d_in, d_out), randn(MEMBERS, 1, d_out)
             out = torch.empty(MEMBERS, ROWS, d_out, dtype=dtype)
-            ms = median_ms(lambda h=h, w=w, b=b, out=out: torch.baddbmm(b, h, w, out=out), args.repeats)
+            product = lambda h=h, w=w, b=b, out=out: torch.baddbmm(b, h, w, out=out)  # noqa: E731
+            ms = median_ms(product, args.repeats, warmup=10)
             gflops = 2 * MEMBERS * ROWS * d_in * d_out / ms / 1e6
             print(f"  product {d_in:3d} -> {d_out:3d}: {ms:6.3f} ms ({gflops:4.0f} GFLOPS)")
             products += ms
         act = randn(MEMBERS, ROWS, 200)
-        silu = median_ms(lambda: F.silu(act, inplace=True), args.repeats)
+        silu = median_ms(lambda: F.silu(act, inplace=True), args.repeats, warmup=10)
         print(f"  in-place SiLU on {MEMBERS} x {ROWS} x 200: {silu:6.3f} ms")
     forward = products + 3 * silu
     print(f"one forward: products {products:.3f} ms + 3 SiLUs {3 * silu:.3f} ms = {forward:.3f} ms")

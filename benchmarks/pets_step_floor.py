@@ -13,6 +13,7 @@ Run: ``python benchmarks/pets_step_floor.py [--threads 2] [--seed 0]``.
 from __future__ import annotations
 
 import argparse
+from functools import partial
 
 import torch
 import torch.nn.functional as F
@@ -43,8 +44,7 @@ def main() -> None:
         for d_in, d_out in LAYERS:
             h, w, b = randn(MEMBERS, ROWS, d_in), randn(MEMBERS, d_in, d_out), randn(MEMBERS, 1, d_out)
             out = torch.empty(MEMBERS, ROWS, d_out, dtype=dtype)
-            product = lambda h=h, w=w, b=b, out=out: torch.baddbmm(b, h, w, out=out)  # noqa: E731
-            ms = median_ms(product, args.repeats, warmup=10)
+            ms = median_ms(partial(torch.baddbmm, b, h, w, out=out), args.repeats, warmup=10)
             gflops = 2 * MEMBERS * ROWS * d_in * d_out / ms / 1e6
             print(f"  product {d_in:3d} -> {d_out:3d}: {ms:6.3f} ms ({gflops:4.0f} GFLOPS)")
             products += ms

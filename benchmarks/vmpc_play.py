@@ -51,7 +51,14 @@ def parse_setting(text: str) -> dict[str, float]:
     return out
 
 
-_COPIES: list[tempfile.TemporaryDirectory[str]] = []  # the runs' copies, kept while the process lives
+_SCRATCH: list[tempfile.TemporaryDirectory[str]] = []  # kept while the process lives
+
+
+def scratch_run() -> Path:
+    """A fresh run folder's path in a temporary directory that lives as long as the process."""
+    scratch = tempfile.TemporaryDirectory()
+    _SCRATCH.append(scratch)
+    return Path(scratch.name) / "run"
 
 
 def load_trained(run: Path) -> ValueMPC:
@@ -64,9 +71,7 @@ def load_trained(run: Path) -> ValueMPC:
     """
     cfg = json.loads((run / "config.json").read_text())
     config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-    scratch = tempfile.TemporaryDirectory()
-    _COPIES.append(scratch)
-    copy = Path(scratch.name) / "run"
+    copy = scratch_run()
     shutil.copytree(run, copy, ignore=shutil.ignore_patterns("videos", "events.out.tfevents.*"))
     agent = ValueMPC(config, copy, quiet=True)
     if not agent.load_checkpoint():
@@ -111,9 +116,8 @@ def main() -> None:
     args = parser.parse_args()
     agent = load_trained(args.run)
     steps = agent.steps
-    if args.through_simulator:  # the scratch folder lives as long as main
-        scratch = tempfile.TemporaryDirectory()
-        agent = through_simulator(agent, Path(scratch.name) / "run")
+    if args.through_simulator:
+        agent = through_simulator(agent, scratch_run())
     how = "through MuJoCo with its value" if args.through_simulator else "as trained"
     threads = torch.get_num_threads()
     print(f"{args.run}: checkpoint at {steps} env steps, {how}, {threads} threads", flush=True)

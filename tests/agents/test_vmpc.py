@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import importlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -237,9 +239,6 @@ def _files(folder) -> dict[str, bytes]:
 def test_the_play_benchmark_reads_a_finished_run_without_changing_it(tmp_path, monkeypatch) -> None:
     # loading a checkpoint is a resume, which drops the summary and later rows: the
     # benchmark that replays a run's controller must do it on a copy
-    import importlib
-    from pathlib import Path
-
     monkeypatch.syspath_prepend(str(Path(__file__).parents[2] / "benchmarks"))
     play = importlib.import_module("vmpc_play")
     ValueMPC(ValueMPCConfig(**TD), tmp_path / "run", quiet=True).train()

@@ -16,23 +16,21 @@ Variants (``TrainConfig`` fields; all start from the same seed):
   a fixed number of epochs).
 
 Run: ``python benchmarks/pets_refit_check.py runs/bench_pets_cheetah3/seed0 --train 4000``.
-The run directory is copied first; the run itself is not touched.
+The run is read without being changed (``mbplan.agents.load_trained``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from mbplan.agents.pets import PETS, PETSConfig
+from mbplan.agents import PETS, load_trained
 from mbplan.models import DynamicsModel, ProbabilisticEnsemble
+from mbplan.runs import RunError
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "nll": dict(stop_on="nll"),
@@ -52,21 +50,22 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    config = json.loads((args.run / "config.json").read_text())
-    with tempfile.TemporaryDirectory() as tmp:
-        shutil.copytree(args.run, Path(tmp) / "run")
-        agent = PETS(PETSConfig(**config), Path(tmp) / "run", quiet=True)
-        if not agent.load_checkpoint():
-            p.error(f"{args.run} holds no checkpoint")
+    try:
+        agent = load_trained(args.run)  # read-only: the run is not changed
+    except RunError as err:
+        p.error(str(err))
+    if not isinstance(agent, PETS):
+        p.error(f"{args.run}: not a `mbplan train pets` run")
+    config = agent.config
     data, n = agent.buffer.get(), len(agent.buffer)
     if not 0 < args.train < n:
         p.error(f"--train must lie in (0, {n}): the buffer holds {n} transitions")
     obs, act, nxt = (torch.as_tensor(x, dtype=torch.float32) for x in (data.obs, data.action, data.next_obs))
     cut = args.train
-    print(f"{args.run} ({config['env']}): train on transitions 0-{cut - 1}, score on {cut}-{n - 1}")
+    print(f"{args.run} ({config.env}): train on transitions 0-{cut - 1}, score on {cut}-{n - 1}")
     for name in args.variants:
         ensemble = ProbabilisticEnsemble(agent.task.feature_dim(agent.obs_dim) + agent.act_dim, agent.obs_dim,
-                                         config["ensemble_size"], config["hidden"], config["depth"],
+                                         config.ensemble_size, config.hidden, config.depth,
                                          seed=args.seed)  # fmt: skip
         model = DynamicsModel(ensemble, agent.obs_dim, agent.act_dim, preprocess=agent.task.preprocess)
         fit = {"epochs": 300, "patience": 25, "seed": args.seed, **VARIANTS[name]}
@@ -81,7 +80,7 @@ def main() -> None:
             pred = mean[model.elites].mean(dim=0) - obs[rows]
             scores.append(1 - ((true - pred) ** 2).mean(dim=0) / true.var(dim=0))
         later, seen = scores
-        key = 8 if config["env"] == "HalfCheetah-v5" else 0  # the forward velocity, or obs[0]
+        key = 8 if config.env == "HalfCheetah-v5" else 0  # the forward velocity, or obs[0]
         print(f"{name:9s} best epoch {metrics.best_epoch:3d} of {metrics.epochs_run:3d} ({seconds:4.0f} s): "
               f"R^2 of obs[{key}] later {later[key]:.2f} (training rows {seen[key]:.2f}); "
               "every obs later: " + " ".join(f"{v:.2f}" for v in later.tolist()), flush=True)  # fmt: skip

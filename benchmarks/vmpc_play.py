@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -33,9 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mbplan.agents import ValueMPC, ValueMPCConfig
+from mbplan.agents import ValueMPC, load_trained
 from mbplan.agents.evaluation import Episode, play_episode
 from mbplan.mpc import MPC
+from mbplan.runs import RunError
 
 KEYS = {"samples": int, "iterations": int, "horizon": int, "pessimism": float, "optimism": float}
 
@@ -61,21 +60,15 @@ def scratch_run() -> Path:
     return Path(scratch.name) / "run"
 
 
-def load_trained(run: Path) -> ValueMPC:
-    """The agent of a ``mbplan train vmpc`` run folder at its newest checkpoint.
-
-    It is loaded from a copy of the folder: loading a checkpoint is how a run resumes, and
-    a resume drops the rows of ``progress.csv`` after the checkpoint and the run's
-    ``summary.json`` (the run is unfinished again), so loading the run itself would
-    change it. Nothing is written to ``run``.
-    """
-    cfg = json.loads((run / "config.json").read_text())
-    config = ValueMPCConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
-    copy = scratch_run()
-    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("videos", "events.out.tfevents.*"))
-    agent = ValueMPC(config, copy, quiet=True)
-    if not agent.load_checkpoint():
-        raise SystemExit(f"{run}: no checkpoint to read")
+def load_run(run: Path) -> ValueMPC:
+    """The agent of a ``mbplan train vmpc`` run folder at its newest checkpoint, read-only
+    (:func:`mbplan.agents.load_trained`): nothing is written to ``run``."""
+    try:
+        agent = load_trained(run)
+    except RunError as err:
+        raise SystemExit(str(err)) from None
+    if not isinstance(agent, ValueMPC):
+        raise SystemExit(f"{run}: not a `mbplan train vmpc` run")
     return agent
 
 
@@ -114,7 +107,7 @@ def main() -> None:
         "--through-simulator", action="store_true", help="plan through MuJoCo with the run's td value"
     )
     args = parser.parse_args()
-    agent = load_trained(args.run)
+    agent = load_run(args.run)
     steps = agent.steps
     if args.through_simulator:
         agent = through_simulator(agent, scratch_run())

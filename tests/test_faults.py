@@ -123,7 +123,7 @@ def test_a_damaged_checkpoint_is_named_and_the_one_before_is_used(tmp_path, caps
     buf.write_bytes(buf.read_bytes()[:200])  # truncated, as by a full disk or a bad copy
     summary = _pets(out, 4).train(resume=True)
     err = capsys.readouterr().err
-    assert "buffer.npz: damaged" in err and "resuming from checkpoint.old" in err
+    assert "buffer.npz: damaged" in err and "using checkpoint.old instead" in err
     assert summary["episode_returns"] == straight["episode_returns"]  # episode 3 replayed, as it was
     # both damaged: one line naming each, nothing half restored
     for name in ("checkpoint", "checkpoint.old"):

@@ -418,7 +418,7 @@ class RunDir:
                 problems.append(str(err))
                 continue
             if problems:  # a warning, not progress: printed also when quiet
-                print(f"{problems[-1]}; resuming from {path.name} instead", file=sys.stderr)
+                print(f"{problems[-1]}; using {path.name} instead", file=sys.stderr)
             return result
         if problems:
             raise CheckpointError("no usable checkpoint: " + "; ".join(problems))

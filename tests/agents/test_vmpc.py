@@ -244,7 +244,7 @@ def test_the_play_benchmark_reads_a_finished_run_without_changing_it(tmp_path, m
     ValueMPC(ValueMPCConfig(**TD), tmp_path / "run", quiet=True).train()
     before = _files(tmp_path / "run")
     assert "summary.json" in before
-    agent = play.load_trained(tmp_path / "run")
+    agent = play.load_run(tmp_path / "run")
     assert agent.steps == TD["total_steps"]
     episode = play.play_start(agent, play.start_mpc(agent, 0), agent.eval_seed)
     assert 0 < len(episode.rewards) <= TD["max_steps"]

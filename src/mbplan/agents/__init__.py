@@ -4,6 +4,7 @@ from mbplan.agents.mbpo import MBPO, MBPOConfig
 from mbplan.agents.pets import PETS, PETSConfig
 from mbplan.agents.pilco import PILCO, PILCOConfig
 from mbplan.agents.sac import SAC, SACConfig, SACLearner
+from mbplan.agents.trained import load_trained
 from mbplan.agents.vmpc import ValueMPC, ValueMPCConfig
 
 __all__ = [
@@ -18,4 +19,5 @@ __all__ = [
     "SACLearner",
     "ValueMPC",
     "ValueMPCConfig",
+    "load_trained",
 ]

@@ -23,6 +23,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -261,16 +262,22 @@ class PETS:
 
         return self.run.write_checkpoint(write)
 
-    def load_checkpoint(self) -> bool:
+    def load_checkpoint(self, *, read_only: bool = False) -> bool:
         """Restore the newest usable checkpoint; returns whether one was found.
+
+        Args:
+            read_only: read the run without continuing it (to play or inspect a trained
+                agent): ``progress.csv`` and ``summary.json`` are left as they are. By
+                default the load is a resume, which drops the rows after the checkpoint
+                and the summary of a finished run.
 
         Raises:
             RunError: settings or command differ from the checkpoint's, or no
                 checkpoint is usable (each damaged file named).
         """
-        return self.run.load_checkpoint(self._load_from) is not None
+        return self.run.load_checkpoint(partial(self._load_from, read_only=read_only)) is not None
 
-    def _load_from(self, path: Path) -> bool:
+    def _load_from(self, path: Path, read_only: bool = False) -> bool:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
         free = ("episodes", "device", "tensorboard", "video", "video_every")  # may change on resume
@@ -297,7 +304,8 @@ class PETS:
         self.wall_s = float(state["wall_s"])
         if isinstance(self.task, LearnedTask):
             self.task.load_state_dict(state["learned_task"])
-        self._trim_progress()
+        if not read_only:
+            self._trim_progress()
         return True
 
     def _trim_progress(self) -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -430,16 +431,22 @@ class PILCO:
         )
         self.run.write_checkpoint(lambda folder: save_state(state, folder / "state.pt"))
 
-    def load_checkpoint(self) -> bool:
+    def load_checkpoint(self, *, read_only: bool = False) -> bool:
         """Restore the newest usable checkpoint; False if there is none.
+
+        Args:
+            read_only: read the run without continuing it (to play or inspect a trained
+                policy): ``progress.csv`` and ``summary.json`` are left as they are. By
+                default the load is a resume, which drops the rows after the checkpoint
+                and the summary of a finished run.
 
         Raises:
             RunError: the checkpoint was written with other settings or by another
                 command, or none is usable (each damaged file named).
         """
-        return self.run.load_checkpoint(self._load_from) is not None
+        return self.run.load_checkpoint(partial(self._load_from, read_only=read_only)) is not None
 
-    def _load_from(self, path: Path) -> bool:
+    def _load_from(self, path: Path, read_only: bool = False) -> bool:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
         saved = state["config"]
@@ -449,7 +456,8 @@ class PILCO:
             raise RunError(f"--resume with changed settings {changed}; use the run's own")
         self.inputs, self.targets = list(state["inputs"]), list(state["targets"])
         self.records = [TrialRecord(**r) for r in state["records"]]
-        self.run.resume_progress(len(self.records))  # one row per trial
+        if not read_only:
+            self.run.resume_progress(len(self.records))  # one row per trial
         self.trial, self.wall_s = state["trial"], state["wall_s"]
         self.policy.load_state_dict(state["policy"])
         self.gp.load_state_dict(state["gp"])

@@ -155,16 +155,22 @@ class SAC:
     def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
         """Restore what :meth:`_extra_state` saved (``extra``: what :meth:`_read_extra` read)."""
 
-    def load_checkpoint(self) -> bool:
+    def load_checkpoint(self, *, read_only: bool = False) -> bool:
         """Restore the newest usable checkpoint; False if none.
+
+        Args:
+            read_only: read the run without continuing it (to play or inspect a trained
+                agent): ``progress.csv`` and ``summary.json`` are left as they are. By
+                default the load is a resume, which drops the rows after the checkpoint
+                and the summary of a finished run.
 
         Raises:
             RunError: the checkpoint was written with other settings or by another
                 command, or none is usable (each damaged file named).
         """
-        return self.run.load_checkpoint(self._load_from) is not None
+        return self.run.load_checkpoint(partial(self._load_from, read_only=read_only)) is not None
 
-    def _load_from(self, path: Path) -> bool:
+    def _load_from(self, path: Path, read_only: bool = False) -> bool:
         state = load_state(path / "state.pt")
         check_command(state, self.command, path)
         mine = dataclasses.asdict(self.config)
@@ -189,7 +195,8 @@ class SAC:
         self.rng.bit_generator.state = state["rng"]
         self.steps, self.episodes = state["steps"], state["episodes"]
         self.evals, self.wall_s = list(state["evals"]), state["wall_s"]
-        self.run.resume_progress(len(self.evals))  # one row per evaluation
+        if not read_only:
+            self.run.resume_progress(len(self.evals))  # one row per evaluation
         self._restore_extra(path, state, extra)
         if state["obs"] is not None:
             self.env.reset(seed=self.config.seed)  # then put the episode back where it was

@@ -1,0 +1,118 @@
+"""A trained agent from its run folder, read without changing the run.
+
+``mbplan train ALGO --out DIR`` leaves a checkpoint in ``DIR``; :func:`load_trained`
+rebuilds the agent that wrote it (the command from ``run.json``, the settings from
+``config.json``) at its newest checkpoint, so a user can play, inspect or film the
+trained controller::
+
+    from mbplan.agents import load_trained
+
+    agent = load_trained("runs/vmpc_hopper")
+    action = agent.learner.act(obs, deterministic=True)
+
+Loading a checkpoint to train on is a resume (``--resume``): it drops the rows of
+``progress.csv`` after the checkpoint and the summary of a finished run. Here the load
+is read-only, and nothing is written into the folder: the run stays as it was, finished
+or still being written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+from mbplan.agents.mbpo import MBPO, MBPOConfig
+from mbplan.agents.pets import PETS, PETSConfig
+from mbplan.agents.pilco import PILCO, PILCOConfig
+from mbplan.agents.sac import SAC, SACConfig
+from mbplan.agents.vmpc import ValueMPC, ValueMPCConfig
+from mbplan.runs import RUN_FILE, RunDir, RunError
+from mbplan.tasks.base import Task
+
+#: The agent and config class of each training command's runs.
+AGENTS: dict[str, tuple[type[Any], type[Any]]] = {
+    "train pets": (PETS, PETSConfig),
+    "train pilco": (PILCO, PILCOConfig),
+    "train sac": (SAC, SACConfig),
+    "train mbpo": (MBPO, MBPOConfig),
+    "train vmpc": (ValueMPC, ValueMPCConfig),
+}
+
+#: Settings a read-only load turns off: they would write into the run's folder.
+_WRITERS = {"video": False, "tensorboard": False}
+
+
+def trained_config(run: str | Path, config_cls: type[Any], **overrides: Any) -> Any:
+    """The settings of the run in ``run`` (its ``config.json``), ``overrides`` applied.
+
+    Raises:
+        RunError: no ``config.json``, one that is not JSON, or one with settings this
+            version of mbplan does not know (the message names them).
+    """
+    path = Path(run) / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunError(f"{path}: missing; not a finished or started training run") from None
+    except ValueError as err:
+        raise RunError(f"{path}: not JSON ({err})") from None
+    if not isinstance(saved, dict):
+        raise RunError(f"{path}: not a settings object")
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(saved) - fields)
+    if unknown:
+        raise RunError(f"{path}: settings this mbplan does not know: {', '.join(unknown)}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}
+    values.update({k: v for k, v in _WRITERS.items() if k in fields})
+    values.update(overrides)
+    try:
+        return config_cls(**values)
+    except (TypeError, ValueError) as err:
+        raise RunError(f"{path}: {err}") from None
+
+
+def load_trained(
+    run: str | Path, *, device: str | None = None, task: Task | None = None, quiet: bool = True
+) -> PETS | PILCO | SAC:
+    """The agent of the training run in ``run`` at its newest checkpoint, read-only.
+
+    A :class:`ValueMPC` or :class:`MBPO` run comes back as that class (both are
+    :class:`SAC` subclasses). Nothing is written into ``run``; calling ``train(resume=True)``
+    on the agent afterwards continues the run as ``--resume`` would.
+
+    Args:
+        run: the run folder (``--out`` of ``mbplan train ALGO``).
+        device: where to put the networks (``"cpu"``, ``"cuda"``); the run's own by default.
+        task: the task of a run on a user's own task (the ``--env module:attr`` a run
+            was trained with), when its module is not imported in this process.
+        quiet: no progress lines.
+
+    Raises:
+        RunError: ``run`` is not an mbplan training run, holds no checkpoint, or holds
+            none that is usable (the message names the file and why).
+    """
+    folder = RunDir(run)
+    if not (folder.path / RUN_FILE).exists():
+        raise RunError(f"{folder.path}: no {RUN_FILE}, so not an mbplan run")
+    command = folder.owner()
+    if command not in AGENTS:
+        known = ", ".join(f"`mbplan {c}`" for c in AGENTS)
+        raise RunError(f"{folder.path} holds a `mbplan {command}` run, not a trained agent ({known})")
+    agent_cls, config_cls = AGENTS[command]
+    overrides = {"device": device} if device is not None else {}
+    config = trained_config(folder.path, config_cls, **overrides)
+    kwargs: dict[str, Any] = {"quiet": quiet}
+    if task is not None:
+        kwargs["task"] = task
+    try:
+        agent = agent_cls(config, folder.path, **kwargs)
+    except (ValueError, gym.error.Error) as err:  # e.g. a user's env not registered here
+        raise RunError(f"{folder.path}: {err}") from None
+    if not agent.load_checkpoint(read_only=True):
+        raise RunError(f"{folder.path} holds no checkpoint yet")
+    result: PETS | PILCO | SAC = agent
+    return result

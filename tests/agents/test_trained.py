@@ -1,0 +1,121 @@
+"""``load_trained``: a finished or running run's agent, read without changing the run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from mbplan.agents import MBPO, PETS, PILCO, SAC, SACConfig, ValueMPC, ValueMPCConfig, load_trained
+from mbplan.agents.trained import trained_config
+from mbplan.cli import main
+from mbplan.runs import RunError
+from tests.fault_driver import make_agent
+
+VMPC = dict(env="InvertedPendulum-v5", total_steps=40, learning_starts=20, eval_every=20, batch_size=16,
+            hidden=(16,), samples=16, iterations=2, horizon=4, proposals=2, threads=1,
+            max_steps=20)  # fmt: skip
+CLASSES = {"pets": PETS, "sac": SAC, "mbpo": MBPO, "pilco": PILCO, "vmpc": ValueMPC}
+
+
+def _files(folder) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _weights(agent) -> dict[str, torch.Tensor]:
+    """The agent's learned parameters: what a load must bring back."""
+    if isinstance(agent, PETS):
+        return dict(agent.ensemble.state_dict())
+    if isinstance(agent, PILCO):
+        return {k: torch.as_tensor(v) for k, v in agent.policy.state_dict().items()}
+    out = {f"learner.{k}": v for k, v in agent.learner.state_dict().items() if isinstance(v, torch.Tensor)}
+    if isinstance(agent, MBPO):
+        out.update({f"ensemble.{k}": v for k, v in agent.ensemble.state_dict().items()})
+    return out
+
+
+def _train(name: str, out):
+    if name == "vmpc":
+        agent = ValueMPC(ValueMPCConfig(**VMPC), out, quiet=True)
+    else:
+        agent = make_agent(name, out)
+    agent.train()
+    return agent
+
+
+@pytest.mark.parametrize("name", sorted(CLASSES))
+def test_a_finished_run_loads_as_it_was_trained_and_is_left_byte_for_byte(name, tmp_path) -> None:
+    torch.set_num_threads(1)
+    run = tmp_path / "run"
+    trained = _train(name, run)
+    before = _files(run)
+    assert "summary.json" in before  # what a resume would delete
+    agent = load_trained(run)
+    assert type(agent) is CLASSES[name]
+    want, got = _weights(trained), _weights(agent)
+    assert want.keys() == got.keys() and want
+    for key in want:
+        torch.testing.assert_close(got[key], want[key], rtol=0, atol=0, msg=key)
+    if isinstance(agent, SAC):
+        assert agent.steps == trained.steps and agent.evals == trained.evals
+        assert len(agent.buffer) == len(trained.buffer)
+    assert _files(run) == before
+
+
+def test_a_run_still_being_written_keeps_the_rows_after_its_checkpoint(tmp_path) -> None:
+    # a run killed (or still going) past its last checkpoint has rows the checkpoint does not
+    # hold: a resume drops them, a read must not
+    run = tmp_path / "run"
+    _train("sac", run)
+    (run / "summary.json").unlink()
+    with (run / "progress.csv").open("a", newline="") as f:
+        header = next(csv.reader((run / "progress.csv").open()))
+        csv.writer(f).writerow(["1"] * len(header))
+    before = _files(run)
+    agent = load_trained(run)
+    assert len(agent.evals) == len(list(csv.reader((run / "progress.csv").open()))) - 2
+    assert _files(run) == before
+
+
+def test_the_loaded_agent_acts_and_resumes_as_the_command_would(tmp_path) -> None:
+    run = tmp_path / "run"
+    _train("sac", run)
+    agent = load_trained(run)
+    assert isinstance(agent, SAC)
+    obs, _ = agent.eval_env.reset(seed=0)
+    action = agent.learner.act(obs, deterministic=True)
+    assert action.shape == (agent.act_dim,) and np.all(np.abs(action) <= 1)
+    # the same run continued to a larger budget, from the loaded agent
+    agent.config = trained_config(run, SACConfig, total_steps=240)
+    summary = agent.train(resume=True)
+    assert summary["env_steps"] == 240
+
+
+def test_what_is_not_a_trained_run_is_refused_in_one_line(tmp_path) -> None:
+    with pytest.raises(RunError, match="no run.json, so not an mbplan run"):
+        load_trained(tmp_path)
+    assert main(["plan", "--env", "Pendulum-v1", "--episodes", "1", "--max-steps", "3", "--out",
+                 str(tmp_path / "plan"), "--quiet"]) == 0  # fmt: skip
+    with pytest.raises(RunError, match=r"holds a `mbplan plan` run, not a trained agent"):
+        load_trained(tmp_path / "plan")
+    run = tmp_path / "run"
+    _train("sac", run)
+    empty = tmp_path / "started"
+    shutil.copytree(run, empty)
+    shutil.rmtree(empty / "checkpoint")
+    shutil.rmtree(empty / "checkpoint.old", ignore_errors=True)
+    with pytest.raises(RunError, match="holds no checkpoint yet"):
+        load_trained(empty)
+    newer = tmp_path / "newer"
+    shutil.copytree(run, newer)
+    config = json.loads((newer / "config.json").read_text())
+    (newer / "config.json").write_text(json.dumps({**config, "warp_drive": 1}))
+    with pytest.raises(RunError, match="settings this mbplan does not know: warp_drive"):
+        load_trained(newer)
+    (newer / "config.json").write_text("{not json")
+    with pytest.raises(RunError, match="config.json: not JSON"):
+        load_trained(newer)

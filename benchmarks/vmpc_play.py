@@ -32,8 +32,6 @@ import numpy as np
 import torch
 
 from mbplan.agents import ValueMPC, load_trained
-from mbplan.agents.evaluation import Episode, play_episode
-from mbplan.mpc import MPC
 from mbplan.runs import RunError
 
 KEYS = {"samples": int, "iterations": int, "horizon": int, "pessimism": float, "optimism": float}
@@ -83,20 +81,6 @@ def through_simulator(agent: ValueMPC, scratch: Path) -> ValueMPC:
     return sim_agent
 
 
-def start_mpc(agent: ValueMPC, seed: int, optimism: float = 0.0) -> MPC:
-    """The run's MPC over its evaluation simulator, planner, proposals and sampler seeded with
-    ``seed``; its value optimistic by ``optimism`` where that is above 0."""
-    gen = torch.Generator().manual_seed(seed)
-    sim = agent.eval_sim if agent.sim is not None else None  # None: the run's ensemble
-    return agent._make_mpc(agent.make_planner(seed), sim, gen, seed, optimism=optimism)
-
-
-def play_start(agent: ValueMPC, mpc: MPC, start: int) -> Episode:
-    """One MPC episode from the env's reset with seed ``start``."""
-    state = agent.eval_sim.get_state if agent.sim is not None else None  # the ensemble plans from obs
-    return play_episode(agent.eval_env, mpc.act, start, on_reset=mpc.reset, state=state)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -126,9 +110,9 @@ def main() -> None:
         )
         returns = []
         for i in range(args.episodes):
-            mpc = start_mpc(agent, args.seed + trained.seed + 90_000 + i, optimism)
+            mpc = agent.evaluation_mpc(args.seed + trained.seed + 90_000 + i, optimism)
             t0 = time.perf_counter()
-            ep = play_start(agent, mpc, seed0 + i)
+            ep = agent.play_mpc(mpc, seed0 + i)
             returns.append(ep.total)
             print(
                 f"{label}  start {seed0 + i}: {len(ep.rewards):4d} steps, return {ep.total:7.1f}, "

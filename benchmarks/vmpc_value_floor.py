@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from vmpc_play import load_trained, play_start, start_mpc
+from vmpc_play import load_run
 
 
 def main() -> None:
@@ -26,12 +26,12 @@ def main() -> None:
     parser.add_argument("run", type=Path)
     parser.add_argument("--episodes", type=int, default=4)
     args = parser.parse_args()
-    agent = load_trained(args.run)
+    agent = load_run(args.run)
     print(f"{args.run}: checkpoint at {agent.steps} env steps")
     seed0 = agent.eval_seed
     for floor in (False, True):
         for i in range(args.episodes):
-            mpc = start_mpc(agent, agent.config.seed + 90_000 + i)
+            mpc = agent.evaluation_mpc(agent.config.seed + 90_000 + i)
             value = mpc.rollout.terminal_cost
             below = []
 
@@ -41,7 +41,7 @@ def main() -> None:
                 return torch.clamp(c, max=0.0) if floor else c
 
             mpc.rollout.terminal_cost = terminal
-            ep = play_start(agent, mpc, seed0 + i)
+            ep = agent.play_mpc(mpc, seed0 + i)
             print(
                 f"V floored at 0: {floor!s:5}  seed {seed0 + i}: {len(ep.rewards):4d} steps, "
                 f"return {ep.total:7.1f}, share of x_H with V < 0: {np.mean(below):.3f}",

@@ -8,6 +8,8 @@ MuJoCo simulator itself as the model.
 ``mbplan train pilco``: PILCO, a GP model and an analytically optimised policy.
 ``mbplan train sac``: soft actor-critic, model-free, with Stable-Baselines3's defaults.
 ``mbplan train mbpo``: MBPO, SAC trained on short branched rollouts of an ensemble.
+``mbplan train vmpc``: value-guided MPC, a learned value at the end of a short horizon.
+``mbplan eval``: a trained run's controller played for more episodes; the run is not changed.
 ``mbplan sweep``: any of the above over seeds x settings, each run its own run folder.
 
 Each command's settings are written once, in its config dataclass
@@ -32,6 +34,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 import gymnasium as gym
+import numpy as np
 import torch
 
 from mbplan.runs import RunDir, RunError
@@ -264,6 +267,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--cache", type=Path, help="folder for the trained models (default: ~/.cache/mbplan/lab)"
     )
 
+    ev = sub.add_parser(
+        "eval", help="play a trained run's controller for more episodes (the run is read, not changed)"
+    )
+    ev.add_argument("run", type=Path, help="the run folder (--out of mbplan train ALGO)")
+    ev.add_argument("--episodes", type=_positive, default=5, help="episodes played (default: 5)")
+    ev.add_argument(
+        "--seed", type=_number(int), help="the first episode's start (default: the run's evaluation starts)"
+    )
+    ev.add_argument("--device", help="where the networks run (default: the run's own)")
+    ev.add_argument("--quiet", action="store_true", help="only the summary line")
+
     train = sub.add_parser("train", help="model-based learning loops")
     algos = train.add_subparsers(dest="algo", required=True)
     agents = _agents()
@@ -450,6 +464,51 @@ def run_lab_command(args: argparse.Namespace) -> None:
         raise UsageError(f"cannot listen on {args.host}:{args.port}: {err.strerror or err}") from None
 
 
+def _positive(text: str) -> int:
+    value = _number(int)(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return int(value)
+
+
+def _trained_for(agent: Any) -> str:
+    """How far the agent was trained: env steps, episodes or trials."""
+    if hasattr(agent, "steps"):
+        return f"{agent.steps} env steps"
+    if hasattr(agent, "episodes_done"):
+        return f"{agent.episodes_done} episodes"
+    return f"{len(agent.records)} trials"
+
+
+def run_eval_command(args: argparse.Namespace) -> dict[str, Any]:
+    """Run ``mbplan eval``: load the run read-only, play, print; returns the figures."""
+    from mbplan.agents import load_trained
+
+    device = _check_device(args.device) if args.device else None
+    try:
+        agent = load_trained(args.run, device=device)
+        command = RunDir(args.run).owner()
+        if not args.quiet:
+            print(f"{args.run}: `mbplan {command}` at {_trained_for(agent)}", flush=True)
+        returns, lengths = [], []
+        for i, ep in enumerate(agent.play_episodes(args.episodes, args.seed)):
+            returns.append(ep.total)
+            lengths.append(len(ep.rewards))
+            if not args.quiet:
+                end = "terminated" if ep.terminated else "time limit"
+                print(f"episode {i}: return {ep.total:.1f}, {len(ep.rewards)} steps ({end})", flush=True)
+    except (RunError, ValueError, gym.error.Error) as err:
+        raise UsageError(str(err)) from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    r = np.asarray(returns)
+    print(
+        f"{len(r)} episodes: mean return {r.mean():.1f}, median {np.median(r):.1f}, "
+        f"min {r.min():.1f}, max {r.max():.1f}; mean length {np.mean(lengths):.0f} steps"
+    )
+    return dict(returns=returns, lengths=lengths, command=command, trained_for=_trained_for(agent))
+
+
 def _port(text: str) -> int:
     value = _number(int)(text)
     if not 0 <= value <= 65535:
@@ -469,6 +528,8 @@ def _main(argv: Sequence[str] | None) -> int:
         run_demo_command(args)
     elif args.command == "lab":
         run_lab_command(args)
+    elif args.command == "eval":
+        run_eval_command(args)
     else:
         run_train(args)
     return 0

@@ -119,3 +119,59 @@ def test_what_is_not_a_trained_run_is_refused_in_one_line(tmp_path) -> None:
     (newer / "config.json").write_text("{not json")
     with pytest.raises(RunError, match="config.json: not JSON"):
         load_trained(newer)
+
+
+@pytest.mark.parametrize("name", sorted(CLASSES))
+def test_mbplan_eval_plays_the_trained_controller_and_leaves_the_run(name, tmp_path, capsys) -> None:
+    torch.set_num_threads(1)
+    run = tmp_path / "run"
+    trained = _train(name, run)
+    before = _files(run)
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{run}: `mbplan train {name}` at ")
+    assert [line.split(":")[0] for line in lines[1:3]] == ["episode 0", "episode 1"]
+    assert lines[3].startswith("2 episodes: mean return ")
+    assert _files(run) == before
+    if isinstance(trained, SAC) and not isinstance(trained, ValueMPC):
+        # the policy from the run's evaluation starts: the first episodes are its last evaluation
+        first = float(lines[1].split("return ")[1].split(",")[0])
+        assert first == pytest.approx(trained.evals[-1][1], abs=0.05)
+    if isinstance(trained, PILCO):  # a played trial is not data
+        agent = load_trained(run)
+        n = len(agent.inputs)
+        list(agent.play_episodes(2))
+        assert len(agent.inputs) == n
+
+
+def test_the_episodes_come_from_the_starts_asked_for(tmp_path) -> None:
+    run = tmp_path / "run"
+    _train("pets", run)
+    agent = load_trained(run)
+    assert isinstance(agent, PETS)
+    played = [ep.total for ep in agent.play_episodes(2, seed=500)]
+    # a fresh load holds the checkpoint's planner state: the same MPC from the same starts
+    assert played == load_trained(run).evaluate(2, seed=500)
+    assert played != load_trained(run).evaluate(2, seed=600)
+    sac = tmp_path / "sac"
+    _train("sac", sac)
+    policy = load_trained(sac)
+    a, b = list(policy.play_episodes(2, seed=7)), list(policy.play_episodes(2, seed=7))
+    np.testing.assert_array_equal(a[1].observations, b[1].observations)
+    assert not np.array_equal(a[0].observations[0], a[1].observations[0])
+
+
+def test_mbplan_eval_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    _train("sac", run)
+    for argv, words in (
+        (["eval", str(run), "--episodes", "0"], "expected an integer >= 1, got 0"),
+        (["eval", str(run), "--episodes", "many"], "expected an integer, got 'many'"),
+        (["eval", str(tmp_path / "nothing")], "no run.json, so not an mbplan run"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and "\n" not in err and "Traceback" not in err

@@ -237,8 +237,8 @@ def _files(folder) -> dict[str, bytes]:
 
 
 def test_the_play_benchmark_reads_a_finished_run_without_changing_it(tmp_path, monkeypatch) -> None:
-    # loading a checkpoint is a resume, which drops the summary and later rows: the
-    # benchmark that replays a run's controller must do it on a copy
+    # loading a checkpoint to train is a resume, which drops the summary and later rows:
+    # the benchmark that replays a run's controller must read it without that
     monkeypatch.syspath_prepend(str(Path(__file__).parents[2] / "benchmarks"))
     play = importlib.import_module("vmpc_play")
     ValueMPC(ValueMPCConfig(**TD), tmp_path / "run", quiet=True).train()
@@ -246,6 +246,6 @@ def test_the_play_benchmark_reads_a_finished_run_without_changing_it(tmp_path, m
     assert "summary.json" in before
     agent = play.load_run(tmp_path / "run")
     assert agent.steps == TD["total_steps"]
-    episode = play.play_start(agent, play.start_mpc(agent, 0), agent.eval_seed)
+    episode = agent.play_mpc(agent.evaluation_mpc(0), agent.eval_seed)
     assert 0 < len(episode.rewards) <= TD["max_steps"]
     assert _files(tmp_path / "run") == before

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mbplan.agents.evaluation import episode_returns
+from mbplan.agents.evaluation import Episode, play_episode
 from mbplan.buffer import ReplayBuffer
 from mbplan.models.ensemble import ensemble_dynamics
 from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
@@ -375,10 +376,21 @@ class PETS:
         Played on a separate env; nothing is added to the buffer and the model is not
         refitted, so this measures the controller the last episode ended with.
         """
+        return [ep.total for ep in self.play_episodes(episodes, seed)]
+
+    def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
+        """The episodes behind :meth:`evaluate` (``seed`` 10 000 when None): MPC over the
+        model as it stands, on a separate env, each played as the iterator is advanced;
+        nothing is stored or refitted.
+
+        Raises:
+            ValueError: the model was never fitted (the run ended in its random episodes).
+        """
         if self.episodes_done <= self.config.seed_episodes:
             raise ValueError("evaluate needs a fitted model: train past the random seed episodes first")
         env = self.task.make_env(**self._env_kwargs)
-        return episode_returns(env, self.mpc.act, episodes, seed, on_reset=self.mpc.reset)
+        start = 10_000 if seed is None else seed
+        return (play_episode(env, self.mpc.act, start + i, on_reset=self.mpc.reset) for i in range(episodes))
 
     def train(self, resume: bool = False) -> dict[str, Any]:
         """Run (or continue) the loop; returns the summary it writes."""

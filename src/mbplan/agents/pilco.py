@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mbplan.agents.evaluation import Episode
 from mbplan.agents.pilco_math import (
     LinearPolicy,
     RBFPolicy,
@@ -327,12 +329,12 @@ class PILCO:
             seed=seed,
         )
 
-    def _reset_env(self) -> np.ndarray:
-        seed = int(self.rng.integers(2**31))
+    def _reset_env(self, rng: np.random.Generator) -> np.ndarray:
+        seed = int(rng.integers(2**31))
         self.env.reset(seed=seed)
         raw: Any = self.env.unwrapped
         spec = self.spec
-        x0 = np.asarray(spec.init_mean) + spec.init_std * self.rng.standard_normal(spec.state_dim)
+        x0 = np.asarray(spec.init_mean) + spec.init_std * rng.standard_normal(spec.state_dim)
         if spec.env == "Pendulum-v1":
             raw.state = x0.copy()  # Gymnasium keeps (theta, theta_dot) unwrapped
         else:
@@ -351,31 +353,50 @@ class PILCO:
             u = squash(self.policy(phi), torch.tensor(spec.u_max, dtype=torch.float64))
         return u[0].numpy()
 
-    def rollout(self, random: bool) -> dict[str, Any]:
-        """One real trial: the policy (or uniform random actions) for the horizon."""
+    def _play(
+        self, random: bool, rng: np.random.Generator, frames: list[np.ndarray] | None = None
+    ) -> Episode:
+        """One trial's episode from a start drawn with ``rng``: the policy (or uniform
+        random actions, drawn with ``rng``) for the horizon; ``frames`` collects the renders."""
         spec = self.spec
-        x = self._reset_env()
-        states, actions, env_return = [x], [], 0.0
+        x = self._reset_env(rng)
+        states, actions, rewards, env_return, terminated = [x], [], [], 0.0, False
         u_max = np.asarray(spec.u_max)
-        record = self.videos is not None and self.videos.wants(self.trial)
-        frames: list[np.ndarray] = []
-        rewards: list[float] = []
         for _ in range(spec.horizon):
-            u = self.rng.uniform(-u_max, u_max) if random else self._act(x)
+            u = rng.uniform(-u_max, u_max) if random else self._act(x)
             _, reward, terminated, truncated, _ = self.env.step(u.astype(np.float32))
             x = self._state()
             states.append(x)
             actions.append(np.asarray(u, dtype=np.float64))
+            rewards.append(float(reward))
             env_return += float(reward)
-            if record:
+            if frames is not None:
                 frames.append(self.env.render())  # type: ignore[arg-type]
-                rewards.append(float(reward))
             if terminated:
                 break
-        if record and self.videos is not None:
+        return Episode(np.array(states), np.array(rewards), bool(terminated), env_return, np.array(actions))
+
+    def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
+        """``episodes`` trials of the policy as it stands, their starts drawn from the
+        task's start distribution with seeds ``seed, seed + 1, ...`` (``10 000 + 100 x`` the
+        run's seed by default), each played as the iterator is advanced; nothing is added to
+        the data. ``observations`` are the
+        states PILCO controls (e.g. the pendulum's angle and velocity), ``(T + 1, state_dim)``."""
+        start = 10_000 + 100 * self.config.seed if seed is None else seed
+        return (self._play(False, np.random.default_rng(start + i)) for i in range(episodes))
+
+    def rollout(self, random: bool) -> dict[str, Any]:
+        """One real trial: the policy (or uniform random actions) for the horizon."""
+        spec = self.spec
+        record = self.videos is not None and self.videos.wants(self.trial)
+        frames: list[np.ndarray] | None = [] if record else None
+        episode = self._play(random, self.rng, frames)
+        if frames is not None and self.videos is not None:
             label = f"PILCO trial {self.trial}" + (" (random actions)" if random else "")
+            rewards = list(episode.rewards)
             self.videos.save(f"trial-{self.trial:03d}", frames, rewards, label, env_fps(self.env))
-        xs, us = np.array(states), np.array(actions)
+        xs, us = episode.observations, episode.actions.reshape(len(episode.rewards), -1)
+        env_return = episode.total
         feats = spec.features(torch.as_tensor(xs[:-1]))[:, spec.dyn_inputs].numpy()
         self.inputs.append(np.concatenate([feats, us], axis=1))
         self.targets.append(xs[1:] - xs[:-1])

@@ -26,6 +26,7 @@ with the discounted return that followed them (whether the value can be trusted)
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mbplan.agents.evaluation import episode_returns, play_episode
+from mbplan.agents.evaluation import Episode, episode_returns, play_episode
 from mbplan.agents.sac.agent import SAC
 from mbplan.agents.sac.config import SACConfig
 from mbplan.models import ProbabilisticEnsemble
@@ -223,6 +224,29 @@ class ValueMPC(SAC):
             cfg.planner, self.env.action_space, samples=cfg.samples, iterations=cfg.iterations,
             noise_std=cfg.noise_std, temperature=cfg.temperature, seed=seed, device=cfg.device,
         )  # fmt: skip
+
+    def evaluation_mpc(self, seed: int, optimism: float = 0.0) -> MPC:
+        """A fresh MPC controller of the run's settings over its evaluation model (the
+        evaluation env's simulator, or the learned ensemble), its planner, proposals and
+        sampler seeded with ``seed``; the value optimistic by ``optimism`` where above 0."""
+        gen = torch.Generator(device=self.config.device).manual_seed(seed)
+        sim = self.eval_sim if self.sim is not None else None
+        return self._make_mpc(self.make_planner(seed), sim, gen, seed, optimism=optimism)
+
+    def play_mpc(self, mpc: MPC, start: int) -> Episode:
+        """One episode of ``mpc`` on the evaluation env from its reset with seed ``start``."""
+        state = self.eval_sim.get_state if self.sim is not None else None  # the ensemble plans from obs
+        return play_episode(self.eval_env, mpc.act, start, on_reset=mpc.reset, state=state)
+
+    def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
+        """``episodes`` episodes of the value-guided MPC controller as it stands, each with
+        a fresh controller (planner seeds ``seed + 90 000 + i``, as
+        ``benchmarks/vmpc_play.py`` plays them), from the evaluation starts ``seed, seed + 1,
+        ...`` (the run's own by default), each played as the iterator is advanced. Nothing
+        is stored or written."""
+        start = self.eval_seed if seed is None else seed
+        seeds = [self.config.seed + 90_000 + i for i in range(episodes)]
+        return (self.play_mpc(self.evaluation_mpc(s), start + i) for i, s in enumerate(seeds))
 
     def _make_mpc(
         self,

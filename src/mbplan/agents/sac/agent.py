@@ -14,6 +14,7 @@ import dataclasses
 import math
 import sys
 import time
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 from types import FrameType
@@ -23,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from mbplan.agents.evaluation import episode_returns, play_episode
+from mbplan.agents.evaluation import Episode, episode_returns, play_episode
 from mbplan.agents.sac.config import SACConfig
 from mbplan.agents.sac.learners import make_learner
 from mbplan.buffer import ReplayBuffer
@@ -277,6 +278,18 @@ class SAC:
         """The updates after one env step: ``gradient_steps`` on replay batches."""
         for _ in range(self.config.gradient_steps):
             self.learner.update(self.buffer.sample(self.config.batch_size))
+
+    def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
+        """``episodes`` episodes of the deterministic policy as it stands on the evaluation
+        env, from the starts ``seed, seed + 1, ...`` (the run's evaluation starts by
+        default, so the first ``eval_episodes`` are an evaluation's), each played as the
+        iterator is advanced. Nothing is stored."""
+        start = self.eval_seed if seed is None else seed
+
+        def act(o: np.ndarray) -> np.ndarray:
+            return self.scale(self.learner.act(o, deterministic=True))
+
+        return (play_episode(self.eval_env, act, start + i) for i in range(episodes))
 
     def _evaluate(self) -> None:
         cfg = self.config

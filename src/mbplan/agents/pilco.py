@@ -377,11 +377,14 @@ class PILCO:
         return Episode(np.array(states), np.array(rewards), bool(terminated), env_return, np.array(actions))
 
     def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
-        """``episodes`` trials of the policy as it stands, their starts drawn from the
-        task's start distribution with seeds ``seed, seed + 1, ...`` (``10 000 + 100 x`` the
-        run's seed by default), each played as the iterator is advanced; nothing is added to
-        the data. ``observations`` are the
-        states PILCO controls (e.g. the pendulum's angle and velocity), ``(T + 1, state_dim)``."""
+        """``episodes`` trials of the policy as it stands, each played as the iterator is
+        advanced; nothing is added to the data.
+
+        Their starts are drawn from the task's start distribution with the seeds ``seed,
+        seed + 1, ...`` (``10 000 + 100 x`` the run's seed by default). Each episode's
+        ``observations`` are the states PILCO controls (e.g. the pendulum's angle and
+        velocity), ``(T + 1, state_dim)``.
+        """
         start = 10_000 + 100 * self.config.seed if seed is None else seed
         return (self._play(False, np.random.default_rng(start + i)) for i in range(episodes))
 

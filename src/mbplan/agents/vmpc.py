@@ -239,11 +239,13 @@ class ValueMPC(SAC):
         return play_episode(self.eval_env, mpc.act, start, on_reset=mpc.reset, state=state)
 
     def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
-        """``episodes`` episodes of the value-guided MPC controller as it stands, each with
-        a fresh controller (planner seeds ``seed + 90 000 + i``, as
-        ``benchmarks/vmpc_play.py`` plays them), from the evaluation starts ``seed, seed + 1,
-        ...`` (the run's own by default), each played as the iterator is advanced. Nothing
-        is stored or written."""
+        """``episodes`` episodes of the value-guided MPC controller as it stands, each played
+        as the iterator is advanced; nothing is stored or written.
+
+        Episode ``i`` starts from the env's reset with seed ``seed + i`` (the run's
+        evaluation starts by default) under a fresh controller (:meth:`evaluation_mpc`)
+        seeded with the run's seed + 90 000 + ``i``, as ``benchmarks/vmpc_play.py`` plays.
+        """
         start = self.eval_seed if seed is None else seed
         seeds = [self.config.seed + 90_000 + i for i in range(episodes)]
         return (self.play_mpc(self.evaluation_mpc(s), start + i) for i, s in enumerate(seeds))

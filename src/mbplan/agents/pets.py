@@ -267,10 +267,8 @@ class PETS:
         """Restore the newest usable checkpoint; returns whether one was found.
 
         Args:
-            read_only: read the run without continuing it (to play or inspect a trained
-                agent): ``progress.csv`` and ``summary.json`` are left as they are. By
-                default the load is a resume, which drops the rows after the checkpoint
-                and the summary of a finished run.
+            read_only: leave the run's files as they are (:func:`~mbplan.agents.load_trained`);
+                by default the load is a resume, which trims them to the checkpoint.
 
         Raises:
             RunError: settings or command differ from the checkpoint's, or no

@@ -160,10 +160,8 @@ class SAC:
         """Restore the newest usable checkpoint; False if none.
 
         Args:
-            read_only: read the run without continuing it (to play or inspect a trained
-                agent): ``progress.csv`` and ``summary.json`` are left as they are. By
-                default the load is a resume, which drops the rows after the checkpoint
-                and the summary of a finished run.
+            read_only: leave the run's files as they are (:func:`~mbplan.agents.load_trained`);
+                by default the load is a resume, which trims them to the checkpoint.
 
         Raises:
             RunError: the checkpoint was written with other settings or by another

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,3 +179,38 @@ def test_mbplan_eval_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
         assert stop.value.code == 2
         err = capsys.readouterr().err.strip()
         assert words in err and "\n" not in err and "Traceback" not in err
+
+
+def test_a_run_on_the_users_own_task_is_evaluated_in_a_fresh_process(tmp_path) -> None:
+    # config.json holds only the task's id; the `--env module:attr` of run.json brings it back
+    root = Path(__file__).parents[2]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(root)}
+
+    def mbplan(*argv: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "mbplan.cli", *argv]
+        return subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=300)
+
+    run = tmp_path / "run"
+    trained = mbplan("train", "sac", "--env", "examples.point_mass:TASK", "--steps", "120",
+                     "--learning-starts", "60", "--eval-every", "60", "--eval-episodes", "1", "--max-steps",
+                     "30", "--hidden", "16", "16", "--out", str(run), "--quiet")  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    got = mbplan("eval", str(run), "--episodes", "1")
+    assert got.returncode == 0, got.stderr
+    assert "`mbplan train sac` at 120 env steps" in got.stdout and "1 episodes: mean return" in got.stdout
+    final = float(csv_rows(run)[-1]["eval_return"])
+    assert float(got.stdout.split("episode 0: return ")[1].split(",")[0]) == pytest.approx(final, abs=0.05)
+    moved = tmp_path / "elsewhere"  # where the module does not import, one line says so
+    moved.mkdir()
+    got = subprocess.run([sys.executable, "-m", "mbplan.cli", "eval", str(run)], cwd=moved,
+                         env={**env, "PYTHONPATH": str(root / "src")}, capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert got.returncode == 2
+    assert "was trained on a task of your own" in got.stderr
+    assert "cannot import 'examples.point_mass'" in got.stderr
+    assert "Traceback" not in got.stderr
+
+
+def csv_rows(run) -> list[dict[str, str]]:
+    with (run / "progress.csv").open(newline="") as f:
+        return list(csv.DictReader(f))

@@ -31,6 +31,7 @@ from mbplan.agents.pilco import PILCO, PILCOConfig
 from mbplan.agents.sac import SAC, SACConfig
 from mbplan.agents.vmpc import ValueMPC, ValueMPCConfig
 from mbplan.runs import RUN_FILE, RunDir, RunError
+from mbplan.tasks import load_reference
 from mbplan.tasks.base import Task
 
 #: The agent and config class of each training command's runs.
@@ -75,6 +76,27 @@ def trained_config(run: str | Path, config_cls: type[Any], **overrides: Any) -> 
         raise RunError(f"{path}: {err}") from None
 
 
+def _register_users_task(folder: Path) -> None:
+    """Import the user's task a run was trained on with ``--env module:attr``: its
+    ``config.json`` holds only the task's id, which a new process does not know yet.
+
+    Raises:
+        RunError: the module does not import here (the message says which and why).
+    """
+    try:
+        argv = json.loads((folder / RUN_FILE).read_text()).get("argv", [])
+    except (ValueError, AttributeError):
+        return
+    refs = [b for a, b in zip(argv, argv[1:], strict=False) if a == "--env"]
+    refs += [a.partition("=")[2] for a in argv if a.startswith("--env=")]
+    for ref in refs:
+        if ":" in ref:
+            try:
+                load_reference(ref)
+            except ValueError as err:
+                raise RunError(f"{folder} was trained on a task of your own: {err}") from None
+
+
 def load_trained(
     run: str | Path, *, device: str | None = None, task: Task | None = None, quiet: bool = True
 ) -> PETS | PILCO | SAC:
@@ -87,8 +109,9 @@ def load_trained(
     Args:
         run: the run folder (``--out`` of ``mbplan train ALGO``).
         device: where to put the networks (``"cpu"``, ``"cuda"``); the run's own by default.
-        task: the task of a run on a user's own task (the ``--env module:attr`` a run
-            was trained with), when its module is not imported in this process.
+        task: the task of a run on a user's own task. Without it, a run trained with
+            ``--env module:attr`` imports that module again (from the working directory
+            or the path, as the training command did).
         quiet: no progress lines.
 
     Raises:
@@ -108,6 +131,8 @@ def load_trained(
     kwargs: dict[str, Any] = {"quiet": quiet}
     if task is not None:
         kwargs["task"] = task
+    else:
+        _register_users_task(folder.path)
     try:
         agent = agent_cls(config, folder.path, **kwargs)
     except (ValueError, gym.error.Error) as err:  # e.g. a user's env not registered here

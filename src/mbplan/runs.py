@@ -65,11 +65,13 @@ def mbplan_version() -> str:
         return "unknown"
 
 
-def check_out(path: str | Path) -> Path:
+def check_out(path: str | Path, writable: bool = True) -> Path:
     """Check that ``path`` can be a run folder, before any work is done.
 
     It may exist as a folder, or not yet exist below a writable folder; a file in its
-    place or on the way to it, or a folder it cannot write, is refused.
+    place or on the way to it, or (``writable``) a folder it cannot write, is refused.
+    A run that is only read (:func:`mbplan.agents.load_trained`) may lie in a folder
+    this process cannot write.
 
     Raises:
         RunError: naming the path and the reason.
@@ -84,7 +86,7 @@ def check_out(path: str | Path) -> Path:
         probe = probe.parent
     if not probe.is_dir():
         raise RunError(f"--out {path}: {probe} is not a folder, so none can be made there")
-    if not os.access(probe, os.W_OK | os.X_OK):
+    if writable and not os.access(probe, os.W_OK | os.X_OK):
         raise RunError(f"--out {path}: {probe} is not writable")
     return path
 
@@ -254,7 +256,7 @@ class RunDir:
     """
 
     def __init__(self, path: str | Path, *, tensorboard: bool = False) -> None:
-        self.path = check_out(path)
+        self.path = check_out(path, writable=False)  # writing is checked by claim(), before any work
         self._progress_fields: list[str] | None = None
         self._rows = 0
         self._writer: Any = None
@@ -300,9 +302,10 @@ class RunDir:
             dry_run: only check; nothing is created or written.
 
         Raises:
-            RunError: the folder holds something else or another command's run; the
-                message names what is there.
+            RunError: the folder cannot be written, or holds something else or another
+                command's run; the message names what is there.
         """
+        check_out(self.path)  # writable, or refused in one line
         owner = self.owner() if self.path.is_dir() else None
         entries = sorted(p.name for p in self.path.iterdir()) if self.path.is_dir() else []
         if resume and owner is None and entries:

@@ -214,3 +214,15 @@ def test_a_run_on_the_users_own_task_is_evaluated_in_a_fresh_process(tmp_path) -
 def csv_rows(run) -> list[dict[str, str]]:
     with (run / "progress.csv").open(newline="") as f:
         return list(csv.DictReader(f))
+
+
+def test_a_run_in_a_folder_this_process_cannot_write_is_read_but_not_continued(tmp_path, monkeypatch) -> None:
+    # a run shared on a read-only mount (simulated: root may write anywhere, so os.access is patched)
+    run = tmp_path / "run"
+    _train("sac", run)
+    writable = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == run else writable(p, mode))
+    agent = load_trained(run)
+    assert isinstance(agent, SAC) and agent.steps == 200
+    with pytest.raises(RunError, match=f"--out {run}: {run} is not writable"):
+        agent.train(resume=True)

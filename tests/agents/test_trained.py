@@ -51,8 +51,23 @@ def _train(name: str, out):
     return agent
 
 
+@pytest.fixture(scope="module")
+def _sac_once(tmp_path_factory):
+    run = tmp_path_factory.mktemp("sac") / "run"
+    _train("sac", run)
+    return run
+
+
+@pytest.fixture
+def sac_run(_sac_once, tmp_path):
+    """A finished tiny SAC run of its own (a copy of one trained once for the module)."""
+    return Path(shutil.copytree(_sac_once, tmp_path / "sac_run"))
+
+
 @pytest.mark.parametrize("name", sorted(CLASSES))
-def test_a_finished_run_loads_as_it_was_trained_and_is_left_byte_for_byte(name, tmp_path) -> None:
+def test_a_finished_run_loads_as_trained_plays_in_mbplan_eval_and_is_left_byte_for_byte(
+    name, tmp_path, capsys
+) -> None:
     torch.set_num_threads(1)
     run = tmp_path / "run"
     trained = _train(name, run)
@@ -69,12 +84,27 @@ def test_a_finished_run_loads_as_it_was_trained_and_is_left_byte_for_byte(name, 
         assert len(agent.buffer) == len(trained.buffer)
     assert _files(run) == before
 
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{run}: `mbplan train {name}` at ")
+    assert [line.split(":")[0] for line in lines[1:3]] == ["episode 0", "episode 1"]
+    assert lines[3].startswith("2 episodes: mean return ")
+    assert _files(run) == before
+    if isinstance(trained, SAC) and not isinstance(trained, ValueMPC):
+        # the policy from the run's evaluation starts: the first episodes are its last evaluation
+        first = float(lines[1].split("return ")[1].split(",")[0])
+        assert first == pytest.approx(trained.evals[-1][1], abs=0.05)
+    if isinstance(agent, PILCO):  # a played trial is not data
+        n = len(agent.inputs)
+        list(agent.play_episodes(2))
+        assert len(agent.inputs) == n
 
-def test_a_run_still_being_written_keeps_the_rows_after_its_checkpoint(tmp_path) -> None:
+
+def test_a_run_still_being_written_keeps_the_rows_after_its_checkpoint(sac_run) -> None:
     # a run killed (or still going) past its last checkpoint has rows the checkpoint does not
     # hold: a resume drops them, a read must not
-    run = tmp_path / "run"
-    _train("sac", run)
+    run = sac_run
     (run / "summary.json").unlink()
     with (run / "progress.csv").open("a", newline="") as f:
         header = next(csv.reader((run / "progress.csv").open()))
@@ -85,9 +115,8 @@ def test_a_run_still_being_written_keeps_the_rows_after_its_checkpoint(tmp_path)
     assert _files(run) == before
 
 
-def test_the_loaded_agent_acts_and_resumes_as_the_command_would(tmp_path) -> None:
-    run = tmp_path / "run"
-    _train("sac", run)
+def test_the_loaded_agent_acts_and_resumes_as_the_command_would(sac_run) -> None:
+    run = sac_run
     agent = load_trained(run)
     assert isinstance(agent, SAC)
     obs, _ = agent.eval_env.reset(seed=0)
@@ -99,15 +128,14 @@ def test_the_loaded_agent_acts_and_resumes_as_the_command_would(tmp_path) -> Non
     assert summary["env_steps"] == 240
 
 
-def test_what_is_not_a_trained_run_is_refused_in_one_line(tmp_path) -> None:
+def test_what_is_not_a_trained_run_is_refused_in_one_line(tmp_path, sac_run) -> None:
     with pytest.raises(RunError, match="no run.json, so not an mbplan run"):
         load_trained(tmp_path)
     assert main(["plan", "--env", "Pendulum-v1", "--episodes", "1", "--max-steps", "3", "--out",
                  str(tmp_path / "plan"), "--quiet"]) == 0  # fmt: skip
     with pytest.raises(RunError, match=r"holds a `mbplan plan` run, not a trained agent"):
         load_trained(tmp_path / "plan")
-    run = tmp_path / "run"
-    _train("sac", run)
+    run = sac_run
     empty = tmp_path / "started"
     shutil.copytree(run, empty)
     shutil.rmtree(empty / "checkpoint")
@@ -125,31 +153,7 @@ def test_what_is_not_a_trained_run_is_refused_in_one_line(tmp_path) -> None:
         load_trained(newer)
 
 
-@pytest.mark.parametrize("name", sorted(CLASSES))
-def test_mbplan_eval_plays_the_trained_controller_and_leaves_the_run(name, tmp_path, capsys) -> None:
-    torch.set_num_threads(1)
-    run = tmp_path / "run"
-    trained = _train(name, run)
-    before = _files(run)
-    capsys.readouterr()
-    assert main(["eval", str(run), "--episodes", "2"]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith(f"{run}: `mbplan train {name}` at ")
-    assert [line.split(":")[0] for line in lines[1:3]] == ["episode 0", "episode 1"]
-    assert lines[3].startswith("2 episodes: mean return ")
-    assert _files(run) == before
-    if isinstance(trained, SAC) and not isinstance(trained, ValueMPC):
-        # the policy from the run's evaluation starts: the first episodes are its last evaluation
-        first = float(lines[1].split("return ")[1].split(",")[0])
-        assert first == pytest.approx(trained.evals[-1][1], abs=0.05)
-    if isinstance(trained, PILCO):  # a played trial is not data
-        agent = load_trained(run)
-        n = len(agent.inputs)
-        list(agent.play_episodes(2))
-        assert len(agent.inputs) == n
-
-
-def test_the_episodes_come_from_the_starts_asked_for(tmp_path) -> None:
+def test_the_episodes_come_from_the_starts_asked_for(tmp_path, sac_run) -> None:
     run = tmp_path / "run"
     _train("pets", run)
     agent = load_trained(run)
@@ -158,17 +162,14 @@ def test_the_episodes_come_from_the_starts_asked_for(tmp_path) -> None:
     # a fresh load holds the checkpoint's planner state: the same MPC from the same starts
     assert played == load_trained(run).evaluate(2, seed=500)
     assert played != load_trained(run).evaluate(2, seed=600)
-    sac = tmp_path / "sac"
-    _train("sac", sac)
-    policy = load_trained(sac)
+    policy = load_trained(sac_run)
     a, b = list(policy.play_episodes(2, seed=7)), list(policy.play_episodes(2, seed=7))
     np.testing.assert_array_equal(a[1].observations, b[1].observations)
     assert not np.array_equal(a[0].observations[0], a[1].observations[0])
 
 
-def test_mbplan_eval_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
-    run = tmp_path / "run"
-    _train("sac", run)
+def test_mbplan_eval_refuses_bad_input_in_one_line(tmp_path, sac_run, capsys) -> None:
+    run = sac_run
     for argv, words in (
         (["eval", str(run), "--episodes", "0"], "expected an integer >= 1, got 0"),
         (["eval", str(run), "--episodes", "many"], "expected an integer, got 'many'"),
@@ -216,10 +217,9 @@ def csv_rows(run) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def test_a_run_in_a_folder_this_process_cannot_write_is_read_but_not_continued(tmp_path, monkeypatch) -> None:
+def test_a_run_in_a_folder_this_process_cannot_write_is_read_but_not_continued(sac_run, monkeypatch) -> None:
     # a run shared on a read-only mount (simulated: root may write anywhere, so os.access is patched)
-    run = tmp_path / "run"
-    _train("sac", run)
+    run = sac_run
     writable = os.access
     monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == run else writable(p, mode))
     agent = load_trained(run)

@@ -487,7 +487,7 @@ def run_eval_command(args: argparse.Namespace) -> dict[str, Any]:
     device = _check_device(args.device) if args.device else None
     try:
         agent = load_trained(args.run, device=device)
-        command = RunDir(args.run).owner()
+        command = agent.command  # the run.json command load_trained chose the agent by
         if not args.quiet:
             print(f"{args.run}: `mbplan {command}` at {_trained_for(agent)}", flush=True)
         returns, lengths = [], []

@@ -25,13 +25,30 @@ def test_a_given_value_is_kept_whatever_the_machine(monkeypatch):
     monkeypatch.setenv("PATH", "/nonexistent")
     monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": "AMX")
     for value in (True, False):
-        assert choose_compile(value, saving_s=0.0, kind="rollout", work="1 plan") == Choice(value, "as given")
         assert choose_bfloat16(value) == Choice(value, "as given")
+    assert choose_compile(False, saving_s=0.0, kind="rollout", work="1 plan") == Choice(False, "as given")
+    # compile forced where there is no compiler stays on (it falls back at run time), and says so
+    forced_compile = choose_compile(True, saving_s=1e6, kind="rollout", work="1 plan")
+    assert forced_compile.value and forced_compile.given and "no C++ compiler" in forced_compile.why
     # bfloat16 forced where it is emulated stays on, and says what that costs
     monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
     forced = choose_bfloat16(True)
     assert forced.value and forced.given and "emulated, expect them slower than float32" in forced.why
     assert choose_bfloat16(False) == Choice(False, "as given")
+
+
+def test_compile_given_where_it_does_not_repay_says_so_in_one_line(capsys):
+    if speed.compiler_missing() is not None:
+        pytest.skip("no C++ compiler here")
+    slow = choose_compile(True, saving_s=1.0, kind="rollout", work="200 plans")
+    assert slow.value and slow.given
+    assert slow.why == (
+        "as given, but 200 plans save ~1 s against ~10 s of compiling: expect the run slower than eager (--no-compile)"
+    )
+    assert choose_compile(True, saving_s=1e3, kind="rollout", work="9 000 plans") == Choice(True, "as given")
+    speed.announce({"compile": slow, "bfloat16": Choice(False, "as given")})
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"mbplan: compile: on ({slow.why})"]
 
 
 def test_auto_compiles_only_a_run_long_enough_to_repay_it():

@@ -43,6 +43,8 @@ __all__ = [
     "announce",
     "lines",
     "bfloat16_hardware",
+    "cpu_description",
+    "cpu_kind",
     "choose_bfloat16",
     "choose_compile",
     "compiler_missing",
@@ -106,6 +108,50 @@ def bfloat16_hardware(device: str | torch.device = "cpu") -> str | None:
     return None
 
 
+def cpu_kind() -> str:
+    """The widest vector extension this CPU's products use: ``"AMX"``, ``"AVX-512"``,
+    ``"AVX2"`` or what PyTorch reports (``"DEFAULT"``, ``"NEON"``, ...).
+
+    Speed figures are only comparable within one kind (and, across vendors, one CPU
+    model): the same command runs 2-3x apart between an AMX Xeon and an AVX2 EPYC.
+    """
+    if bfloat16_hardware("cpu") == "AMX":
+        return "AMX"
+    capability = torch.backends.cpu.get_cpu_capability()
+    return {"AVX512": "AVX-512", "AVX2": "AVX2"}.get(capability, capability)
+
+
+def cpu_description() -> dict[str, str]:
+    """This CPU as a speed figure records it: model name, vendor family and model, and
+    :func:`cpu_kind` (Linux's ``/proc/cpuinfo``; ``platform`` elsewhere).
+
+    The family and model tell apart CPUs that share a model name: a 2-core "AMD EPYC"
+    of family 23 model 1 (Zen 1, whose AVX2 products run as two 128-bit halves) multiplies
+    float32 at ~55 GFLOPS, one of a later family at ~130 (BENCHMARKS.md).
+    """
+    import platform
+
+    info: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "cpu family", "model") and key not in info:
+                    info[key] = value.strip()
+                if not line.strip() and info:
+                    break
+    except OSError:
+        pass
+    name = info.get("model name") or platform.processor() or platform.machine()
+    return {
+        "cpu": name,
+        "cpu_family_model": f"{info.get('cpu family', '?')}/{info.get('model', '?')}",
+        "cpu_kind": cpu_kind(),
+        "threads": str(torch.get_num_threads()),
+    }
+
+
 def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> Choice:
     """bfloat16 as given, or (None) on where the hardware runs it natively.
 
@@ -134,6 +180,9 @@ def choose_compile(
 ) -> Choice:
     """``torch.compile`` as given, or (None) on when it is expected to pay.
 
+    Given on where it cannot run or is not expected to pay, the choice says so (and so is
+    announced), as :func:`choose_bfloat16` does for emulated bfloat16.
+
     Args:
         value: the setting (None: auto).
         saving_s: the seconds compiling is expected to save over the run.
@@ -141,12 +190,17 @@ def choose_compile(
         work: the run's work in words, for the reason (``"2 000 plans"``).
         device: where the run computes.
     """
-    if value is not None:
-        return Choice(bool(value), "as given")
     missing = compiler_missing(device)
+    cost = COMPILE_SECONDS[kind]
+    if value is not None:
+        if value and missing is not None:
+            return Choice(True, f"as given, but {missing}: it will run eagerly after one line")
+        if value and saving_s < cost:
+            why = f"as given, but {work} save ~{saving_s:.0f} s against ~{cost:.0f} s of compiling"
+            return Choice(True, f"{why}: expect the run slower than eager (--no-compile)")
+        return Choice(bool(value), "as given")
     if missing is not None:
         return Choice(False, f"auto: {missing}, so eager")
-    cost = COMPILE_SECONDS[kind]
     verdict = "on" if saving_s >= cost else "off"
     return Choice(
         saving_s >= cost,

@@ -30,7 +30,7 @@ from mbplan.plotting import plot_episodes, write_trajectory
 from mbplan.rollout import RolloutCost, SequenceRolloutCost
 from mbplan.runs import RunDir
 from mbplan.settings import SettingError, check_settings, device_setting, setting
-from mbplan.speed import Choice, announce, choose_compile, rollout_saving_s
+from mbplan.speed import Choice, announce, choose_compile, cpu_description, rollout_saving_s
 from mbplan.speed import lines as speed_lines
 from mbplan.tasks import MUJOCO_TASKS, MujocoTask, Task, make_task
 from mbplan.tasks.base import signals_for
@@ -282,6 +282,7 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         trajectory="trajectory.csv",
     )
     summary["speed"] = speed_lines(speed)
+    summary["cpu"] = cpu_description()  # which kind of CPU the times were measured on
     if video_files:
         summary["videos"] = video_files
     if sim is not None:

@@ -51,7 +51,7 @@ from mbplan.runs import (
     stop_signals,
 )
 from mbplan.settings import check_settings, device_setting, setting
-from mbplan.speed import Choice, announce, choose_bfloat16
+from mbplan.speed import Choice, announce, choose_bfloat16, cpu_description
 from mbplan.speed import lines as speed_lines
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
@@ -480,6 +480,7 @@ class PETS:
             wall_s=self.wall_s,
             **self._learned_row(),
             speed=speed_lines(self.speed),
+            cpu=cpu_description(),
         )
         if self.videos is not None and self.videos.enabled:
             self.videos.join(env_fps(self.env))

@@ -39,7 +39,7 @@ from mbplan.runs import (
     save_state,
     stop_signals,
 )
-from mbplan.speed import Choice, announce
+from mbplan.speed import Choice, announce, cpu_description
 from mbplan.speed import lines as speed_lines
 from mbplan.tasks import Task, find_task
 from mbplan.video import EpisodeVideos, env_fps, recording_env
@@ -358,6 +358,7 @@ class SAC:
             s_per_env_step=self.wall_s / max(1, self.steps),
             **self._progress_extra(),
             speed=speed_lines(self.speed),
+            cpu=cpu_description(),
         )
         if self.videos is not None and self.videos.enabled:
             self.videos.join(env_fps(self.eval_env))

@@ -22,7 +22,9 @@ Run: ``python benchmarks/mbpo.py --env InvertedPendulum-v5 --steps 3000 --seeds 
 --sac-results runs/bench_sac_ip/results.json [--level 1000] [--out runs/bench_mbpo]``;
 ``--speed --env Hopper-v5`` only times 500 env steps at G = 20 after 1 000 random ones
 (a refit and 100 000-state rollouts every 250 steps), split into SAC updates, model
-work and the rest. Runs go one after another; two at once on a 2-core machine only
+work and the rest; ``--record FILE`` adds the floor (the updates' matrix products alone at
+the run's sizes, timed in the same process) and appends both to a CSV
+(``benchmarks/records.py``). Runs go one after another; two at once on a 2-core machine only
 with ``OMP_NUM_THREADS=1`` each (two multi-threaded torch jobs slow each other ~40×).
 """
 
@@ -82,6 +84,7 @@ def speed(
     out: Path,
     compile: bool | None = False,
     bfloat16: bool | None = False,
+    record: str | None = None,
 ) -> None:
     """Seconds per env step at G = 20 once learning runs, with where the time goes
     (``compile``: the SAC update compiled before the clock starts; ``bfloat16``:
@@ -117,6 +120,28 @@ def speed(
     print(f"{env}: {per_step:.3f} s per env step at G=20 over {learning_steps} learning steps "
           f"({ms_update:.1f} ms per SAC update; SAC updates {100 * sac:.0f}%, model refits and "
           f"rollouts {100 * model:.0f}%, the rest {100 * (1 - sac - model):.0f}%)", flush=True)  # fmt: skip
+    if record is not None:
+        # the floor: the updates' matrix products alone at this run's sizes, timed in this process
+        from records import append_rows
+        from sac_update import Learner, Products, batches, ms_per_update
+
+        obs_dim, act_dim = agent.obs_dim, agent.act_dim
+        fresh = type(agent.learner)(obs_dim, act_dim, agent.config, seed)
+        products = Products(Learner(fresh, batches(20, seed, obs_dim, act_dim)))
+        ms_per_update(products, 10)
+        products_ms = float(np.median([ms_per_update(products, 10) for _ in range(5)]))
+        g = cfg.gradient_steps
+        floor_s = g * products_ms / 1e3
+        ratio = per_step / floor_s
+        print(f"{env}: the updates' products alone {products_ms:.1f} ms, so {floor_s:.3f} s per env step "
+              f"at G = {g}: the step is {ratio:.2f}x that floor", flush=True)  # fmt: skip
+        speed = "; ".join(c.line(k) for k, c in agent.speed.items())
+        row = dict(what=f"MBPO env step, {env}, speed protocol", figure=f"s per env step ({speed})",
+                   ms=f"{1e3 * per_step:.1f}", floor_ms=f"{1e3 * floor_s:.1f}", ratio=f"{ratio:.2f}",
+                   gflops=f"{products.flop / products_ms / 1e6:.0f}")  # fmt: skip
+        settings = (f"1 000 random steps, {learning_steps} at G = {g}; SAC updates {100 * sac:.0f}%, "
+                    f"model {100 * model:.0f}%")  # fmt: skip
+        append_rows(record, [row], settings=settings, dtype="float32")
 
 
 def run_sac(env: str, steps: int, seed: int, every: int, episodes: int, out: Path) -> dict[str, Any]:
@@ -169,6 +194,9 @@ def main() -> None:
         "--defaults", action="store_true", help="with --speed: compile and bfloat16 left to auto (no flags)"
     )
     p.add_argument("--bfloat16", action="store_true", help="the SAC update's hidden products in bfloat16")
+    p.add_argument(
+        "--record", default=None, help="with --speed: the step and its floor, appended to this CSV"
+    )
     args = p.parse_args()
     if args.speed:
         speed(
@@ -178,6 +206,7 @@ def main() -> None:
             args.out,
             compile=None if args.defaults else args.compile,
             bfloat16=None if args.defaults else args.bfloat16,
+            record=args.record,
         )
         return
     if args.sac_results is not None and args.sac_steps is not None:

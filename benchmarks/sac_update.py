@@ -17,9 +17,15 @@ networks), interleaved round by round so drift on a shared machine hits all alik
   the same transitions each step, which the others do not: ~0.1 ms here).
 
 Prints the median of each and the ratios. ``--profile`` adds a ``torch.profiler`` table
-of mbplan's update.
+of mbplan's update. ``--floor`` adds the update's floor on this CPU: the time its matrix
+products take (their own time in a ``torch.profiler`` trace of mbplan's eager update, at
+the update's shapes), what the rest of the update costs beyond them, and the floor of an
+env step of MBPO at ``--gradient-steps`` updates; ``--record FILE`` appends those figures
+to a CSV with the CPU, the command, date and commit. ``--env`` takes the sizes of another
+env (InvertedPendulum-v5: 4-D observations, 1-D actions).
 
-Run: ``python benchmarks/sac_update.py [--threads 2] [--rounds 11] [--profile]``.
+Run: ``python benchmarks/sac_update.py [--threads 2] [--rounds 11] [--profile] [--floor]
+[--env Hopper-v5] [--record benchmarks/data/floors.csv]``.
 """
 
 from __future__ import annotations
@@ -30,20 +36,28 @@ from typing import Any
 
 import numpy as np
 import torch
+from records import steal_jiffies, steal_pct
 
 from mbplan.agents.sac import AutogradSACLearner, SACConfig, SACLearner
 from mbplan.buffer import TransitionBatch
 
-OBS_DIM, ACT_DIM, BATCH = 11, 3, 256
+BATCH = 256
+OBS_DIM, ACT_DIM, ENV = 11, 3, "Hopper-v5"  # --env sets them
+#: The matrix products of an update: what its floor counts.
+PRODUCTS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", "aten::addbmm", "aten::linear")
 
 
-def batches(n: int, seed: int) -> list[TransitionBatch]:
+def batches(
+    n: int, seed: int, obs_dim: int | None = None, act_dim: int | None = None
+) -> list[TransitionBatch]:
+    """``n`` random batches of ``BATCH`` transitions (``obs_dim``, ``act_dim``: default --env's)."""
     rng = np.random.default_rng(seed)
+    nx, nu = obs_dim or OBS_DIM, act_dim or ACT_DIM
     return [
         TransitionBatch(
-            obs=rng.standard_normal((BATCH, OBS_DIM), dtype=np.float32),
-            action=rng.uniform(-1, 1, (BATCH, ACT_DIM)).astype(np.float32),
-            next_obs=rng.standard_normal((BATCH, OBS_DIM), dtype=np.float32),
+            obs=rng.standard_normal((BATCH, nx), dtype=np.float32),
+            action=rng.uniform(-1, 1, (BATCH, nu)).astype(np.float32),
+            next_obs=rng.standard_normal((BATCH, nx), dtype=np.float32),
             reward=rng.standard_normal(BATCH).astype(np.float32),
             terminated=np.zeros(BATCH, dtype=bool),
             truncated=np.zeros(BATCH, dtype=bool),
@@ -72,7 +86,7 @@ class SB3:
         from stable_baselines3 import SAC as SB3SAC
         from stable_baselines3.common.logger import configure
 
-        env = gym.make("Hopper-v5")
+        env = gym.make(ENV)
         self.model = SB3SAC("MlpPolicy", env, seed=seed, device="cpu", learning_starts=0)
         self.model.set_logger(configure(None, []))
         scale = env.action_space.high
@@ -102,8 +116,20 @@ def main() -> None:
     p.add_argument("--no-sb3", action="store_true", help="leave SB3 out")
     p.add_argument("--profile", action="store_true")
     p.add_argument("--no-compiled", action="store_true", help="leave the compiled variant out")
+    p.add_argument("--no-bf16", action="store_true", help="leave the bfloat16 variants out")
+    p.add_argument("--env", default="Hopper-v5", help="the env whose sizes the networks take")
+    p.add_argument(
+        "--floor", action="store_true", help="the update's products alone, and an MBPO step's floor"
+    )
+    p.add_argument("--gradient-steps", type=int, default=20, help="G, for the MBPO step's floor")
+    p.add_argument("--record", default=None, help="append the floor figures to this CSV")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    global OBS_DIM, ACT_DIM, ENV
+    import gymnasium as gym
+
+    shell = gym.make(args.env)
+    OBS_DIM, ACT_DIM, ENV = shell.observation_space.shape[0], shell.action_space.shape[0], args.env
     data = batches(50, args.seed)
     variants: dict[str, Any] = {
         "mbplan": Learner(SACLearner(OBS_DIM, ACT_DIM, SACConfig(compile=False), args.seed), data),
@@ -118,13 +144,18 @@ def main() -> None:
     }
     if args.no_compiled:
         del variants["mbplan-compiled"], variants["mbplan-compiled-bf16"]
+    if args.no_bf16:
+        variants = {k: v for k, v in variants.items() if "bf16" not in k}
     if not args.no_sb3:
         try:
             variants["sb3"] = SB3(data, args.seed)
         except ImportError:
             print("stable-baselines3 not installed (pip install -e '.[bench]'): SB3 left out")
+    if args.floor:
+        variants["products"] = Products(variants["mbplan"])
     for v in variants.values():
         ms_per_update(v, 20)  # warm up
+    before = steal_jiffies()
     times: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(args.rounds):
         for name, v in variants.items():
@@ -144,6 +175,73 @@ def main() -> None:
         with profiler.profile(activities=[profiler.ProfilerActivity.CPU]) as prof:
             ms_per_update(variants["mbplan"], 50)
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+    if args.floor:
+        flop = variants["products"].flop
+        floor(med, flop, steal_pct(before, steal_jiffies()), args)
+
+
+class Products:
+    """The matrix products of one mbplan update, alone: ``run(n)`` does ``n`` updates' worth.
+
+    The products and their shapes come from a ``torch.profiler`` trace of ``learner``'s
+    eager update; each is called as often per update as in the trace, on fresh contiguous
+    operands of its shapes (so no transposed view slows it): the update's arithmetic,
+    without the rest of its work. Timed in the rounds beside the variants.
+    """
+
+    def __init__(self, learner: Learner, n: int = 10) -> None:
+        from torch import profiler
+
+        learner.run(5)
+        with profiler.profile(activities=[profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
+            learner.run(n)
+        self.calls: list[tuple[Any, list[torch.Tensor], int]] = []
+        self.flop = 0.0  # per update
+        for e in prof.key_averages(group_by_input_shape=True):
+            if e.key not in PRODUCTS:
+                continue
+            shapes = [list(sh) for sh in e.input_shapes if isinstance(sh, list | tuple) and len(sh) > 0]
+            operands = [torch.randn(*sh) for sh in shapes]
+            count = round(e.count / n)
+            self.calls.append((getattr(torch.ops.aten, e.key.removeprefix("aten::")), operands, count))
+            a, b = operands[-2], operands[-1]  # the two factors (a bias comes first)
+            self.flop += count * 2 * a.numel() * b.shape[-1]
+
+    def run(self, n: int) -> None:
+        with torch.inference_mode():
+            for _ in range(n):
+                for op, operands, count in self.calls:
+                    for _ in range(count):
+                        op(*operands)
+
+
+def floor(med: dict[str, float], flop: float, steal: float, args: argparse.Namespace) -> None:
+    """The update against its matrix products alone, and an MBPO env step's floor at G updates."""
+    from records import append_rows
+
+    from mbplan.speed import cpu_description
+
+    update_ms, products = med["mbplan"], med["products"]
+    gflops = flop / (products * 1e-3) / 1e9
+    cpu = cpu_description()
+    g = args.gradient_steps
+    print(f"{cpu['cpu']} (family/model {cpu['cpu_family_model']}, {cpu['cpu_kind']}), {args.threads} threads")
+    print(f"floor: the update's products alone {products:.2f} ms ({gflops:.0f} GFLOPS); the update "
+          f"{update_ms:.2f} ms, {update_ms / products:.2f}x its products; steal {steal:.1f}%")  # fmt: skip
+    print(f"MBPO at G = {g}: the updates' floor {g * products:.0f} ms per env step "
+          f"({g * update_ms:.0f} ms as they run)")  # fmt: skip
+    if args.record:
+        settings = f"{args.env} sizes ({OBS_DIM} obs, {ACT_DIM} actions), 256-256 networks, batch {BATCH}"
+        rows = [
+            dict(what=f"SAC update ({name})", figure="update / its products alone", ms=f"{ms:.2f}",
+                 floor_ms=f"{products:.2f}", ratio=f"{ms / products:.2f}")
+            for name, ms in med.items() if name != "products"
+        ]  # fmt: skip
+        rows.append(dict(what=f"MBPO env step, {g} updates (eager)", figure="G x (update / products)",
+                         ms=f"{g * update_ms:.1f}", floor_ms=f"{g * products:.1f}",
+                         ratio=f"{update_ms / products:.2f}"))  # fmt: skip
+        append_rows(args.record, rows, settings=settings, dtype="float32 (bf16 rows: bfloat16)",
+                    steal_pct=f"{steal:.1f}", gflops=f"{gflops:.0f}")  # fmt: skip
 
 
 if __name__ == "__main__":

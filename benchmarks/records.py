@@ -1,0 +1,64 @@
+"""Speed figures as data: one CSV row per figure, with what a reader needs to trust it.
+
+Every row names what was timed and at which settings, the figure and its floor, the CPU
+(model name, vendor family/model, vector extensions, threads), the share of CPU time the
+hypervisor gave to others while it ran (``steal_pct``: a shared machine's slow spells hit
+every figure of the run alike, so read ratios, not absolute times, across runs), the
+command, the date and the commit. ``benchmarks/data/floors.csv`` holds them.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from mbplan.speed import cpu_description
+
+FIELDS = [
+    "what", "settings", "figure", "ms", "floor_ms", "ratio", "gflops", "dtype", "cpu", "cpu_family_model",
+    "cpu_kind", "threads", "steal_pct", "command", "date", "commit",
+]  # fmt: skip
+
+
+def commit() -> str:
+    """The checkout's short commit, or ``"?"``."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "?"
+    return out.stdout.strip()
+
+
+def steal_jiffies() -> tuple[int, int]:
+    """(steal, total) jiffies of all CPUs since boot (Linux; zeros elsewhere)."""
+    try:
+        with open("/proc/stat") as f:
+            values = [int(v) for v in f.readline().split()[1:]]
+    except OSError:
+        return 0, 0
+    return (values[7] if len(values) > 7 else 0), sum(values)
+
+
+def steal_pct(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """Percent of the CPU time between two :func:`steal_jiffies` readings that was stolen."""
+    return 100.0 * (after[0] - before[0]) / max(1, after[1] - before[1])
+
+
+def append_rows(path: str | Path, rows: list[dict[str, Any]], **common: Any) -> None:
+    """Append ``rows`` (each with ``common`` and this CPU's description) to the CSV ``path``."""
+    path = Path(path)
+    new = not path.exists()
+    command = "python benchmarks/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
+    base = dict(cpu_description(), command=command, date=datetime.date.today().isoformat(), commit=commit())
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS)
+        if new:
+            w.writeheader()
+        for row in rows:
+            w.writerow({**base, **common, **row})

@@ -13,7 +13,8 @@ Two settings:
   5 members of 200 x 3 hidden units with SiLU, 6 inputs and 8 outputs): 75 forwards on
   10 000 rows;
 - ``--env ID``: the step of ``mbplan train pets --env ID`` as typed (the task's PETS
-  defaults, iCEM's decaying population included): the planner is run once on a
+  defaults, iCEM's decaying population included, the particles this CPU's auto rule
+  takes unless ``--particles`` is given): the planner is run once on a
   counting objective to find how many candidates each call scores, and the network's
   sizes are the task's. ``--step`` then also times the step itself (``MPC.act`` of a
   PETS agent whose ensemble was fitted to one random episode) and prints its ratio to
@@ -44,7 +45,7 @@ import torch.nn.functional as F
 from models import median_ms  # benchmarks/models.py
 from records import append_rows, steal_jiffies, steal_pct
 
-from mbplan.speed import choose_bfloat16, cpu_description
+from mbplan.speed import choose_bfloat16, choose_particles, cpu_description
 
 #: mbrl-lib's cart-pole step: 500 candidates x 20 particles over 5 members, 5 x 15 forwards.
 CARTPOLE = dict(
@@ -52,15 +53,19 @@ CARTPOLE = dict(
 )
 
 
-def step_shapes(env: str, seed: int) -> tuple[dict, object]:
-    """The PETS step of ``mbplan train pets --env env`` as typed: members, particles, horizon,
-    the candidates each plan call scores (``{N: calls}``), the layers, and the agent's config."""
+def step_shapes(env: str, seed: int, particles: int | None = None) -> tuple[dict, object]:
+    """The PETS step of ``mbplan train pets --env env`` as typed: members, particles (auto on
+    this CPU unless given), horizon, the candidates each plan call scores (``{N: calls}``),
+    the layers, and the agent's config."""
+    import dataclasses
+
     from mbplan.agents import PETSConfig
     from mbplan.models.ensemble import ensemble_dynamics
     from mbplan.planners import make_planner
     from mbplan.tasks import make_task
 
-    cfg = PETSConfig.for_env(env, seed=seed)
+    cfg = PETSConfig.for_env(env, seed=seed, particles=particles)
+    cfg = dataclasses.replace(cfg, particles=int(choose_particles(cfg.particles, cfg.ensemble_size).value))
     task = make_task(env)
     envi = task.make_env()
     obs_dim, act_dim = envi.observation_space.shape[0], envi.action_space.shape[0]
@@ -162,6 +167,7 @@ def main() -> None:
     p.add_argument("--float32", action="store_true", help="in float32 instead of bfloat16")
     p.add_argument("--auto", action="store_true", help="in the dtype the run's auto rule picks on this CPU")
     p.add_argument("--step", action="store_true", help="also time the step itself (with --env)")
+    p.add_argument("--particles", type=int, default=None, help="P (with --env; default: the run's auto)")
     p.add_argument("--steps", type=int, default=5, help="steps timed per round with --step")
     p.add_argument("--rounds", type=int, default=3, help="rounds of floor (and step) alternated")
     p.add_argument("--record", default=None, help="append the figures to this CSV")
@@ -175,8 +181,9 @@ def main() -> None:
     if args.env is None:
         shapes, cfg, what = CARTPOLE, None, "PETS step, mbrl-lib cart-pole (CEM 500 x 5, P 20, H 15)"
     else:
-        shapes, cfg = step_shapes(args.env, args.seed)
-        what = f"PETS step, train pets --env {args.env} as typed"
+        shapes, cfg = step_shapes(args.env, args.seed, args.particles)
+        typed = "as typed" if args.particles is None else f"--particles {args.particles}"
+        what = f"PETS step, train pets --env {args.env} {typed}"
     cpu = cpu_description()
     print(f"{cpu['cpu']} (family/model {cpu['cpu_family_model']}, {cpu['cpu_kind']}), "
           f"{args.threads} threads, {dtype}, median of {args.repeats}")  # fmt: skip

@@ -3,6 +3,7 @@ recorded, kept on resume, and a failing compile falls back to eager."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -14,7 +15,8 @@ from mbplan import speed
 from mbplan.agents.mbpo import MBPOConfig
 from mbplan.agents.pets import PETS, PETSConfig
 from mbplan.agents.sac import SACConfig
-from mbplan.speed import Choice, Compiled, choose_bfloat16, choose_compile, rollout_saving_s
+from mbplan.runs import RunError
+from mbplan.speed import Choice, Compiled, choose_bfloat16, choose_compile, choose_particles, rollout_saving_s
 
 from .agents.test_pets import TINY
 
@@ -43,7 +45,8 @@ def test_compile_given_where_it_does_not_repay_says_so_in_one_line(capsys):
     slow = choose_compile(True, saving_s=1.0, kind="rollout", work="200 plans")
     assert slow.value and slow.given
     assert slow.why == (
-        "as given, but 200 plans save ~1 s against ~10 s of compiling: expect the run slower than eager (--no-compile)"
+        "as given, but 200 plans save ~1 s against ~10 s of compiling: "
+        "expect the run slower than eager (--no-compile)"
     )
     assert choose_compile(True, saving_s=1e3, kind="rollout", work="9 000 plans") == Choice(True, "as given")
     speed.announce({"compile": slow, "bfloat16": Choice(False, "as given")})
@@ -145,8 +148,51 @@ def test_pets_records_its_choice_and_a_resume_keeps_it(tmp_path, monkeypatch):
     resumed = PETS(auto, tmp_path / "run", quiet=True)
     summary = resumed.train(resume=True)  # auto is not a changed setting: the run keeps float32
     assert resumed.config.bfloat16 is False and resumed.ensemble.inference_dtype is None
-    assert summary["speed"] == {"bfloat16": "bfloat16: off (auto: as the run was started)"}
+    assert summary["speed"] == {
+        "bfloat16": "bfloat16: off (auto: as the run was started)",
+        "particles": "particles: 4 (as given)",
+    }
     assert json.loads((tmp_path / "run" / "config.json").read_text())["bfloat16"] is False
+
+
+def test_particles_auto_follow_what_the_device_multiplies(monkeypatch):
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
+    assert choose_particles(None, members=5) == Choice(
+        5, "auto: this CPU multiplies in float32, one per member (--particles 20: the paper's)"
+    )
+    assert choose_particles(None, members=40).value == 20  # never more than the paper's
+    assert choose_particles(7, members=5) == Choice(7, "as given")
+    assert choose_particles(None, members=5).line("particles").startswith("particles: 5 (auto: ")
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": "AMX")
+    assert choose_particles(None, members=5) == Choice(
+        20, "auto: AMX multiplies fast, the PETS paper's count"
+    )
+    assert choose_particles(3, members=5) == Choice(3, "as given")
+
+
+def test_pets_particles_auto_is_recorded_and_a_resume_keeps_them(tmp_path, monkeypatch):
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
+    tiny = {k: v for k, v in TINY.items() if k != "particles"}
+    cfg = PETSConfig.for_env("Pendulum-v1", **{**tiny, "max_steps": 10, "episodes": 2, "ensemble_size": 3})
+    assert cfg.particles is None  # auto
+    first = PETS(cfg, tmp_path / "run", quiet=True)
+    assert first.config.particles == first.sampler.num_particles == 3  # one per member on float32
+    first.train()
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["particles"] == 3
+    # the same run resumed where the hardware multiplies fast keeps its 3 particles
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": "AMX")
+    more = dataclasses.replace(cfg, episodes=3, bfloat16=False)
+    assert PETS(more, tmp_path / "other", quiet=True).config.particles == 20
+    resumed = PETS(more, tmp_path / "run", quiet=True)
+    summary = resumed.train(resume=True)
+    assert resumed.config.particles == resumed.sampler.num_particles == 3
+    assert summary["speed"]["particles"] == "particles: 3 (auto: as the run was started)"
+    assert summary["episodes"] == 3
+    # given on resume, a different count is a changed setting
+    with pytest.raises(RunError, match="particles"):
+        PETS(dataclasses.replace(more, episodes=4, particles=5), tmp_path / "run", quiet=True).train(
+            resume=True
+        )
 
 
 def test_plan_says_and_records_what_auto_chose(tmp_path):

@@ -18,6 +18,10 @@ user are kept as they are (``--compile``, ``--no-compile``, ``--bfloat16``,
 - **bfloat16** (the networks' products in bfloat16 with float32 accumulation) pays where
   the hardware does it natively: AMX or AVX-512 BF16 on the CPU, or a CUDA device with
   bfloat16 support. Elsewhere it is emulated and slower, so the run stays in float32.
+- **PETS's particles** (:func:`choose_particles`): the paper's 20 per sequence where the
+  ensemble's products are fast (native bfloat16, or a GPU), one per member where a CPU
+  multiplies them in float32, which is 4x less arithmetic at the same return (measured on
+  Pendulum, BENCHMARKS.md).
 
 :class:`Compiled` is the fallback at run time: a ``torch.compile`` that fails (a broken
 toolchain, an operator inductor cannot lower) runs the function eagerly from then on,
@@ -47,6 +51,7 @@ __all__ = [
     "cpu_kind",
     "choose_bfloat16",
     "choose_compile",
+    "choose_particles",
     "compiler_missing",
     "rollout_saving_s",
     "sac_update_saving_s",
@@ -63,12 +68,12 @@ class Choice:
     """A speed setting's value and why it was chosen.
 
     Attributes:
-        value: on or off.
+        value: on or off (a count for :func:`choose_particles`).
         why: one clause for the run's line and ``run.json``, e.g.
             ``"auto: on, 2 000 plans save ~12 s against ~10 s of compiling"``.
     """
 
-    value: bool
+    value: bool | int
     why: str
 
     @property
@@ -77,8 +82,9 @@ class Choice:
         return self.why.startswith("as given")
 
     def line(self, name: str) -> str:
-        """``"compile: on (why)"``."""
-        return f"{name}: {'on' if self.value else 'off'} ({self.why})"
+        """``"compile: on (why)"`` (``"particles: 5 (why)"`` for a count)."""
+        shown = ("on" if self.value else "off") if isinstance(self.value, bool) else str(self.value)
+        return f"{name}: {shown} ({self.why})"
 
 
 def compiler_missing(device: str | torch.device = "cpu") -> str | None:
@@ -168,6 +174,35 @@ def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> C
     if hw is None:
         return Choice(False, "auto: this device has no native bfloat16 (AMX, AVX-512 BF16 or CUDA)")
     return Choice(True, f"auto: {hw} runs bfloat16 products natively")
+
+
+#: PETS's particles per sequence where the ensemble's products are fast (the PETS paper's).
+PAPER_PARTICLES = 20
+
+
+def choose_particles(value: int | None, members: int, device: str | torch.device = "cpu") -> Choice:
+    """PETS's particles per action sequence as given, or (None) by what the device multiplies.
+
+    Where bfloat16 is native (AMX, AVX-512 BF16, CUDA) a run keeps the PETS paper's 20. On a
+    CPU without it the ensemble's products run in float32, and at 20 particles they alone
+    take ~0.48 s of each Pendulum planning step on a 2-core AVX2 EPYC (BENCHMARKS.md);
+    there the run takes one particle per member (TS-inf still gives every member a
+    trajectory, so the members' disagreement still reaches the cost), 4x less arithmetic
+    with five members, with the same returns on three seeds of Pendulum-v1.
+
+    Args:
+        value: the setting (None: auto).
+        members: the ensemble's members E.
+        device: where the run computes.
+    """
+    if value is not None:
+        return Choice(int(value), "as given")
+    hw = bfloat16_hardware(device)
+    if hw is not None or torch.device(device).type == "cuda":
+        return Choice(PAPER_PARTICLES, f"auto: {hw or 'the GPU'} multiplies fast, the PETS paper's count")
+    fewer = min(PAPER_PARTICLES, members)
+    why = f"auto: this CPU multiplies in float32, one per member (--particles {PAPER_PARTICLES}: the paper's)"
+    return Choice(fewer, why)
 
 
 def choose_compile(

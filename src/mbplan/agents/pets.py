@@ -51,7 +51,7 @@ from mbplan.runs import (
     stop_signals,
 )
 from mbplan.settings import check_settings, device_setting, setting
-from mbplan.speed import Choice, announce, choose_bfloat16, cpu_description
+from mbplan.speed import Choice, announce, choose_bfloat16, choose_particles, cpu_description
 from mbplan.speed import lines as speed_lines
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
@@ -64,7 +64,9 @@ from mbplan.video import EpisodeVideos, env_fps, recording_env
 #: the PETS paper's CEM (500 x 5) solved, at 0.24-0.28 s per step against 0.72 s
 #: (BENCHMARKS.md), and every PETS figure since was made with it; ``--planner cem
 #: --population 500`` is the paper's. Where the PETS paper gives another setting (5 CEM
-#: iterations, 10% elites, 20 particles, 5 members) it is used; horizons are chosen
+#: iterations, 10% elites, 20 particles, 5 members) it is used (the particles where the
+#: device multiplies fast: a CPU without native bfloat16 takes one per member,
+#: ``mbplan.speed.choose_particles``); horizons are chosen
 #: for these envs' time steps (the cart-pole here steps 0.1 s, PETS's 0.05 s). With
 #: 40-step episodes the data are few, and a holdout patience of 5 epochs stopped the
 #: refits long before the model was good (the cart-pole never rose in 10 episodes);
@@ -94,7 +96,9 @@ class PETSConfig:
         population: CEM's N (MPPI's samples).
         iterations: planner iterations per step.
         elite_fraction: CEM's K / N.
-        particles: P per action sequence.
+        particles: P per action sequence; unset (auto; None from Python): the PETS paper's 20
+            where the device runs bfloat16 natively (or is a GPU), one per member on a CPU
+            that multiplies in float32 (mbplan.speed.choose_particles).
         ensemble_size: members E.
         hidden: width of the members' hidden layers.
         depth: number of hidden layers.
@@ -132,7 +136,7 @@ class PETSConfig:
     population: int = setting(200, low=2)
     iterations: int = setting(5, low=1)
     elite_fraction: float = setting(0.1, low=0.0, low_open=True, high=1.0)
-    particles: int = setting(20, low=1)
+    particles: int | None = setting(None, low=1)
     ensemble_size: int = setting(5, low=1)
     hidden: int = setting(200, low=1)
     depth: int = setting(3, low=1)
@@ -187,8 +191,13 @@ class PETS:
     def __init__(
         self, config: PETSConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
-        self.speed = {"bfloat16": choose_bfloat16(config.bfloat16, config.device)}  # auto settled
-        config = dataclasses.replace(config, bfloat16=self.speed["bfloat16"].value)
+        self.speed = {  # auto settled
+            "bfloat16": choose_bfloat16(config.bfloat16, config.device),
+            "particles": choose_particles(config.particles, config.ensemble_size, config.device),
+        }
+        config = dataclasses.replace(
+            config, bfloat16=self.speed["bfloat16"].value, particles=int(self.speed["particles"].value)
+        )
         self.config = config
         self.quiet = quiet
         self.task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
@@ -283,6 +292,8 @@ class PETS:
         mine = dataclasses.asdict(self.config)
         if not self.speed["bfloat16"].given:  # left to auto, a resumed run keeps what it chose
             mine["bfloat16"] = bool(state["config"].get("bfloat16", False))
+        if not self.speed["particles"].given:
+            mine["particles"] = int(state["config"].get("particles", 20))
         diff = changed_settings(state["config"], mine, free=free, legacy=self.LEGACY_SETTINGS)
         if diff:
             raise RunError(f"--resume with settings that differ from the checkpoint's: {diff}")
@@ -290,6 +301,10 @@ class PETS:
             self.config = dataclasses.replace(self.config, bfloat16=mine["bfloat16"])
             self.ensemble.set_inference_dtype(torch.bfloat16 if mine["bfloat16"] else None)
             self.speed["bfloat16"] = Choice(mine["bfloat16"], "auto: as the run was started")
+        if mine["particles"] != self.config.particles:
+            self.config = dataclasses.replace(self.config, particles=mine["particles"])
+            self.sampler.num_particles = 1 if self.config.propagation == "mean" else mine["particles"]
+            self.speed["particles"] = Choice(mine["particles"], "auto: as the run was started")
         buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
         self.buffer = buffer
         self.ensemble.restore(state["ensemble"])

@@ -36,7 +36,7 @@ import shutil
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import torch
 
@@ -63,8 +63,11 @@ __all__ = [
 COMPILE_SECONDS: dict[str, float] = {"rollout": 10.0, "sac update": 15.0}
 
 
+T = TypeVar("T", bool, int)
+
+
 @dataclass(frozen=True)
-class Choice:
+class Choice(Generic[T]):
     """A speed setting's value and why it was chosen.
 
     Attributes:
@@ -73,7 +76,7 @@ class Choice:
             ``"auto: on, 2 000 plans save ~12 s against ~10 s of compiling"``.
     """
 
-    value: bool | int
+    value: T
     why: str
 
     @property
@@ -158,7 +161,7 @@ def cpu_description() -> dict[str, str]:
     }
 
 
-def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> Choice:
+def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> Choice[bool]:
     """bfloat16 as given, or (None) on where the hardware runs it natively.
 
     Forced on where the hardware has no native bfloat16, the choice says so (and so is
@@ -180,7 +183,7 @@ def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> C
 PAPER_PARTICLES = 20
 
 
-def choose_particles(value: int | None, members: int, device: str | torch.device = "cpu") -> Choice:
+def choose_particles(value: int | None, members: int, device: str | torch.device = "cpu") -> Choice[int]:
     """PETS's particles per action sequence as given, or (None) by what the device multiplies.
 
     Where bfloat16 is native (AMX, AVX-512 BF16, CUDA) a run keeps the PETS paper's 20. On a
@@ -212,7 +215,7 @@ def choose_compile(
     kind: str,
     work: str,
     device: str | torch.device = "cpu",
-) -> Choice:
+) -> Choice[bool]:
     """``torch.compile`` as given, or (None) on when it is expected to pay.
 
     Given on where it cannot run or is not expected to pay, the choice says so (and so is

@@ -191,7 +191,7 @@ class PETS:
     def __init__(
         self, config: PETSConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
-        self.speed = {  # auto settled
+        self.speed: dict[str, Choice[Any]] = {  # auto settled
             "bfloat16": choose_bfloat16(config.bfloat16, config.device),
             "particles": choose_particles(config.particles, config.ensemble_size, config.device),
         }
@@ -231,7 +231,7 @@ class PETS:
         self.sampler = TrajectorySampler(
             self.model,
             self.task.cost,
-            num_particles=config.particles,
+            num_particles=int(self.speed["particles"].value),
             propagation=config.propagation,
             risk=config.risk,
             terminated=self.task.terminated if self.task.can_terminate else None,

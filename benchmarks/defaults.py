@@ -188,11 +188,16 @@ def main() -> None:
     p.add_argument("--skip", default=None, help="with --readme: leave out the commands this regex finds")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args()
+    from records import commit
+
+    from mbplan.speed import cpu_description
+
     machine = dict(
         python=platform.python_version(),
         torch=torch.__version__,
-        threads=torch.get_num_threads(),
-        cpu=platform.processor() or platform.machine(),
+        **cpu_description(),  # model, family/model, AMX / AVX-512 / AVX2, threads
+        date=time.strftime("%Y-%m-%d"),
+        commit=commit(),
     )
     print(f"machine: {machine}")
     results: dict[str, Any] = dict(machine=machine)

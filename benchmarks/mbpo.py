@@ -23,7 +23,8 @@ Run: ``python benchmarks/mbpo.py --env InvertedPendulum-v5 --steps 3000 --seeds 
 ``--speed --env Hopper-v5`` only times 500 env steps at G = 20 after 1 000 random ones
 (a refit and 100 000-state rollouts every 250 steps), split into SAC updates, model
 work and the rest; ``--record FILE`` adds the floor (the updates' matrix products alone at
-the run's sizes, timed in the same process) and appends both to a CSV
+the run's sizes, timed in the same process, plus the products' share of one more model
+round applied to the model's seconds) and appends both to a CSV
 (``benchmarks/records.py``). Runs go one after another; two at once on a 2-core machine only
 with ``OMP_NUM_THREADS=1`` each (two multi-threaded torch jobs slow each other ~40×).
 """
@@ -121,27 +122,68 @@ def speed(
           f"({ms_update:.1f} ms per SAC update; SAC updates {100 * sac:.0f}%, model refits and "
           f"rollouts {100 * model:.0f}%, the rest {100 * (1 - sac - model):.0f}%)", flush=True)  # fmt: skip
     if record is not None:
-        # the floor: the updates' matrix products alone at this run's sizes, timed in this process
-        from records import append_rows
-        from sac_update import Learner, Products, batches, ms_per_update
+        model_floor_s = model_floor(agent, summary["model_s"] - float(start["model_s"]), learning_steps)
+        update_floor(agent, cfg, seed, per_step, sac, model, learning_steps, model_floor_s, record)
 
-        obs_dim, act_dim = agent.obs_dim, agent.act_dim
-        fresh = type(agent.learner)(obs_dim, act_dim, agent.config, seed)
-        products = Products(Learner(fresh, batches(20, seed, obs_dim, act_dim)))
-        ms_per_update(products, 10)
-        products_ms = float(np.median([ms_per_update(products, 10) for _ in range(5)]))
-        g = cfg.gradient_steps
-        floor_s = g * products_ms / 1e3
-        ratio = per_step / floor_s
-        print(f"{env}: the updates' products alone {products_ms:.1f} ms, so {floor_s:.3f} s per env step "
-              f"at G = {g}: the step is {ratio:.2f}x that floor", flush=True)  # fmt: skip
-        speed = "; ".join(c.line(k) for k, c in agent.speed.items())
-        row = dict(what=f"MBPO env step, {env}, speed protocol", figure=f"s per env step ({speed})",
-                   ms=f"{1e3 * per_step:.1f}", floor_ms=f"{1e3 * floor_s:.1f}", ratio=f"{ratio:.2f}",
-                   gflops=f"{products.flop / products_ms / 1e6:.0f}")  # fmt: skip
-        settings = (f"1 000 random steps, {learning_steps} at G = {g}; SAC updates {100 * sac:.0f}%, "
-                    f"model {100 * model:.0f}%")  # fmt: skip
-        append_rows(record, [row], settings=settings, dtype="float32")
+
+def model_floor(agent: MBPO, model_s: float, learning_steps: int) -> float:
+    """Seconds per env step the model's work (refits and rollouts) cannot go below: the
+    matrix products' share of one more round (refit and rollout at the buffer the run
+    ended with, timed, then repeated from the same weights under a profiler for the
+    products' shapes), applied to the model seconds the protocol measured."""
+    import copy
+
+    from sac_update import Products, ms_per_update
+
+    snap, fits = copy.deepcopy(agent.ensemble.checkpoint()), agent.model_fits  # (its tensors are live)
+
+    def round_() -> None:
+        agent._fit_model()
+        agent._rollout()
+
+    t0 = time.perf_counter()
+    round_()
+    wall_ms = 1e3 * (time.perf_counter() - t0)
+    agent.ensemble.restore(snap)
+    agent.model_fits = fits
+    products = Products.of(round_)
+    products_ms = float(np.median([ms_per_update(products, 1) for _ in range(3)]))
+    share = products_ms / wall_ms
+    print(f"{agent.config.env}: one model round {wall_ms / 1e3:.2f} s, its products alone "
+          f"{products_ms / 1e3:.2f} s ({100 * share:.0f}%, {products.flop / products_ms / 1e6:.0f} GFLOPS); "
+          f"so the protocol's model work has a floor of {1e3 * share * model_s / learning_steps:.1f} ms "
+          f"per env step", flush=True)  # fmt: skip
+    return share * model_s / learning_steps
+
+
+def update_floor(agent: MBPO, cfg: MBPOConfig, seed: int, per_step: float, sac: float, model: float,
+                 learning_steps: int, model_floor_s: float, record: str) -> None:  # fmt: skip
+    """The updates' floor (their matrix products alone at the run's sizes, timed in this
+    process) plus the model's, against the measured env step; appended to ``record``."""
+    from records import append_rows
+    from sac_update import Learner, Products, batches, ms_per_update
+
+    env = cfg.env
+    obs_dim, act_dim = agent.obs_dim, agent.act_dim
+    fresh = type(agent.learner)(obs_dim, act_dim, agent.config, seed)
+    products = Products(Learner(fresh, batches(20, seed, obs_dim, act_dim)))
+    ms_per_update(products, 10)
+    products_ms = float(np.median([ms_per_update(products, 10) for _ in range(5)]))
+    g = cfg.gradient_steps
+    updates_floor_s = g * products_ms / 1e3
+    floor_s = updates_floor_s + model_floor_s
+    ratio = per_step / floor_s
+    print(f"{env}: the updates' products alone {products_ms:.1f} ms, so {updates_floor_s:.3f} s per env "
+          f"step at G = {g}, {floor_s:.3f} s with the model's: the step is {ratio:.2f}x that floor "
+          f"({per_step / updates_floor_s:.2f}x the updates' alone)", flush=True)  # fmt: skip
+    speed = "; ".join(c.line(k) for k, c in agent.speed.items())
+    row = dict(what=f"MBPO env step, {env}, speed protocol", figure=f"s per env step ({speed})",
+               ms=f"{1e3 * per_step:.1f}", floor_ms=f"{1e3 * floor_s:.1f}", ratio=f"{ratio:.2f}",
+               gflops=f"{products.flop / products_ms / 1e6:.0f}")  # fmt: skip
+    settings = (f"1 000 random steps, {learning_steps} at G = {g}; SAC updates {100 * sac:.0f}%, "
+                f"model {100 * model:.0f}%; floor: updates {1e3 * updates_floor_s:.1f} ms + model "
+                f"{1e3 * model_floor_s:.1f} ms")  # fmt: skip
+    append_rows(record, [row], settings=settings, dtype="float32")
 
 
 def run_sac(env: str, steps: int, seed: int, every: int, episodes: int, out: Path) -> dict[str, Any]:

@@ -44,7 +44,10 @@ from mbplan.buffer import TransitionBatch
 BATCH = 256
 OBS_DIM, ACT_DIM, ENV = 11, 3, "Hopper-v5"  # --env sets them
 #: The matrix products of an update: what its floor counts.
-PRODUCTS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", "aten::addbmm", "aten::linear")
+#: (``aten::linear`` and ``aten::matmul`` call these, so are not counted twice.)
+PRODUCTS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", "aten::addbmm")
+#: How many tensor operands each takes (an ``out=`` tensor in a trace comes after them).
+OPERANDS = {"aten::mm": 2, "aten::bmm": 2, "aten::addmm": 3, "aten::baddbmm": 3, "aten::addbmm": 3}
 
 
 def batches(
@@ -181,28 +184,40 @@ def main() -> None:
 
 
 class Products:
-    """The matrix products of one mbplan update, alone: ``run(n)`` does ``n`` updates' worth.
+    """The matrix products of some work, alone: ``run(n)`` does ``n`` times the work's products.
 
-    The products and their shapes come from a ``torch.profiler`` trace of ``learner``'s
-    eager update; each is called as often per update as in the trace, on fresh contiguous
-    operands of its shapes (so no transposed view slows it): the update's arithmetic,
-    without the rest of its work. Timed in the rounds beside the variants.
+    The products and their shapes come from a ``torch.profiler`` trace of the work (``learner``'s
+    eager update, or with :meth:`of` any function); each is called as often per unit of work
+    as in the trace, on fresh contiguous operands of its shapes (so no transposed view slows
+    it): the work's arithmetic, without the rest of it. Timed in the rounds beside the
+    variants.
     """
 
-    def __init__(self, learner: Learner, n: int = 10) -> None:
+    def __init__(self, learner: Learner | None = None, n: int = 10) -> None:
+        self.calls: list[tuple[Any, list[torch.Tensor], int]] = []
+        self.flop = 0.0  # per unit of work
+        if learner is not None:
+            learner.run(5)
+            self._trace(lambda: learner.run(n), n)
+
+    @classmethod
+    def of(cls, work: Any) -> Products:
+        """The products of one call of ``work()``."""
+        products = cls()
+        products._trace(work, 1)
+        return products
+
+    def _trace(self, work: Any, n: int) -> None:
         from torch import profiler
 
-        learner.run(5)
         with profiler.profile(activities=[profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
-            learner.run(n)
-        self.calls: list[tuple[Any, list[torch.Tensor], int]] = []
-        self.flop = 0.0  # per update
+            work()
         for e in prof.key_averages(group_by_input_shape=True):
             if e.key not in PRODUCTS:
                 continue
             shapes = [list(sh) for sh in e.input_shapes if isinstance(sh, list | tuple) and len(sh) > 0]
-            operands = [torch.randn(*sh) for sh in shapes]
-            count = round(e.count / n)
+            operands = [torch.randn(*sh) for sh in shapes[: OPERANDS[e.key]]]
+            count = max(1, round(e.count / n))
             self.calls.append((getattr(torch.ops.aten, e.key.removeprefix("aten::")), operands, count))
             a, b = operands[-2], operands[-1]  # the two factors (a bias comes first)
             self.flop += count * 2 * a.numel() * b.shape[-1]

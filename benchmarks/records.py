@@ -4,7 +4,8 @@ Every row names what was timed and at which settings, the figure and its floor, 
 (model name, vendor family/model, vector extensions, threads), the share of CPU time the
 hypervisor gave to others while it ran (``steal_pct``: a shared machine's slow spells hit
 every figure of the run alike, so read ratios, not absolute times, across runs), the
-command, the date and the commit. ``benchmarks/data/floors.csv`` holds them.
+command, the date and the commit. ``benchmarks/data/floors.csv`` holds them. Run alone
+(``python benchmarks/records.py``), it prints what a row here would record of this machine.
 """
 
 from __future__ import annotations
@@ -62,3 +63,16 @@ def append_rows(path: str | Path, rows: list[dict[str, Any]], **common: Any) -> 
             w.writeheader()
         for row in rows:
             w.writerow({**base, **common, **row})
+
+
+def main() -> None:
+    """Print what a row recorded on this machine would say of it (the CPU, date, commit)."""
+    import argparse
+
+    argparse.ArgumentParser(description=main.__doc__).parse_args()
+    machine = dict(cpu_description(), date=datetime.date.today().isoformat(), commit=commit())
+    print(", ".join(f"{k}: {v}" for k, v in machine.items()))
+
+
+if __name__ == "__main__":
+    main()

@@ -28,3 +28,25 @@ def test_the_script_imports(name, monkeypatch) -> None:
     module = importlib.import_module(name)
     assert callable(getattr(module, "main", None)), f"benchmarks/{name}.py has no main()"
     sys.modules.pop(name, None)
+
+
+def test_floor_rows_are_tabled_per_cpu(tmp_path, monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    records, tables = importlib.import_module("records"), importlib.import_module("tables")
+    path = tmp_path / "floors.csv"
+    monkeypatch.setattr(sys, "argv", ["benchmarks/x.py", "--record", str(path)])
+    records.append_rows(path, [dict(what="step A", ms="2.0", floor_ms="1.0", ratio="2.00")], dtype="float32")
+    monkeypatch.setattr(
+        records, "cpu_description",
+        lambda: dict(cpu="Other CPU", cpu_family_model="9/9", cpu_kind="AMX", threads="2"),
+    )  # fmt: skip
+    records.append_rows(path, [dict(what="step B", ms="1.0", floor_ms="0.9", ratio="1.11")], dtype="bfloat16")
+    text = tables.floors_table(path)
+    assert text.count("| what | figure |") == 2  # one table per CPU
+    assert "**Other CPU, family/model 9/9 (AMX), 2 threads**" in text
+    a, b = text.index("step A"), text.index("step B")
+    assert a < text.index("**Other CPU") < b
+    assert "\n1. `python benchmarks/x.py --record" in text and "\n2. " not in text  # one command, once
+    assert records.steal_pct((10, 1000), (15, 1100)) == 5.0
+    for name in ("records", "tables"):
+        sys.modules.pop(name, None)

@@ -155,6 +155,18 @@ def test_pets_records_its_choice_and_a_resume_keeps_it(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "run" / "config.json").read_text())["bfloat16"] is False
 
 
+def test_the_cpu_is_named_by_its_widest_products(monkeypatch):
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
+    for capability, kind in (("AVX2", "AVX2"), ("AVX512", "AVX-512"), ("DEFAULT", "DEFAULT")):
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=capability: c)
+        assert speed.cpu_kind() == kind
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": "AMX")
+    assert speed.cpu_kind() == "AMX"
+    described = speed.cpu_description()
+    assert set(described) == {"cpu", "cpu_family_model", "cpu_kind", "threads"}
+    assert described["cpu_kind"] == "AMX" and described["threads"] == str(torch.get_num_threads())
+
+
 def test_particles_auto_follow_what_the_device_multiplies(monkeypatch):
     monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
     assert choose_particles(None, members=5) == Choice(
@@ -187,6 +199,7 @@ def test_pets_particles_auto_is_recorded_and_a_resume_keeps_them(tmp_path, monke
     summary = resumed.train(resume=True)
     assert resumed.config.particles == resumed.sampler.num_particles == 3
     assert summary["speed"]["particles"] == "particles: 3 (auto: as the run was started)"
+    assert summary["cpu"] == speed.cpu_description()  # the CPU the times were measured on
     assert summary["episodes"] == 3
     # given on resume, a different count is a changed setting
     with pytest.raises(RunError, match="particles"):
@@ -211,6 +224,7 @@ def test_plan_says_and_records_what_auto_chose(tmp_path):
     assert json.loads((tmp_path / "auto" / "config.json").read_text())["compile"] is False
     summary = json.loads((tmp_path / "auto" / "summary.json").read_text())
     assert summary["speed"]["compile"] == line.removeprefix("mbplan: ")
+    assert summary["cpu"]["cpu_kind"] == speed.cpu_kind() and summary["cpu"]["cpu"]
     given = plan(tmp_path / "given", "--no-compile")
     assert "compile" not in given.stderr
     assert json.loads((tmp_path / "given" / "summary.json").read_text())["speed"]["compile"] == (

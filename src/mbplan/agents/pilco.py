@@ -54,6 +54,7 @@ from mbplan.runs import (
     stop_signals,
 )
 from mbplan.settings import check_settings, setting
+from mbplan.speed import cpu_description
 from mbplan.tasks import Task, make_task
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
@@ -604,6 +605,7 @@ class PILCO:
             gp_s=[r.gp_s for r in self.records],
             opt_s=[r.opt_s for r in self.records],
             trials=len(self.records) - 1,
+            cpu=cpu_description(),  # which kind of CPU the times were measured on
         )
         self.run.write_summary(summary)
         return summary

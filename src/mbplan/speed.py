@@ -21,7 +21,7 @@ user are kept as they are (``--compile``, ``--no-compile``, ``--bfloat16``,
 - **PETS's particles** (:func:`choose_particles`): the paper's 20 per sequence where the
   ensemble's products are fast (native bfloat16, or a GPU), one per member where a CPU
   multiplies them in float32, which is 4x less arithmetic at the same return (measured on
-  Pendulum, BENCHMARKS.md).
+  Pendulum and the cart-pole swing-up, BENCHMARKS.md).
 
 :class:`Compiled` is the fallback at run time: a ``torch.compile`` that fails (a broken
 toolchain, an operator inductor cannot lower) runs the function eagerly from then on,
@@ -191,7 +191,8 @@ def choose_particles(value: int | None, members: int, device: str | torch.device
     take ~0.48 s of each Pendulum planning step on a 2-core AVX2 EPYC (BENCHMARKS.md);
     there the run takes one particle per member (TS-inf still gives every member a
     trajectory, so the members' disagreement still reaches the cost), 4x less arithmetic
-    with five members, with the same returns on three seeds of Pendulum-v1.
+    with five members, with the same returns on three seeds of Pendulum-v1 and the
+    cart-pole swing-up solved on 5 of 5 seeds, as early as at 20.
 
     Args:
         value: the setting (None: auto).

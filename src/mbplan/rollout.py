@@ -299,12 +299,10 @@ class TrajectorySampler(Rollout):
         self.discount = check_discount(discount)
         if propagation not in PROPAGATIONS:
             raise ValueError(f"unknown propagation {propagation!r}; choose one of {PROPAGATIONS}")
-        if int(num_particles) < 1:
-            raise ValueError(f"num_particles must be at least 1, got {num_particles}")
+        self.propagation = propagation
+        self.num_particles = num_particles
         self.model = model
         self.cost = cost
-        self.num_particles = 1 if propagation == "mean" else int(num_particles)
-        self.propagation = propagation
         self.risk = float(risk)
         self.terminal_cost = terminal_cost
         self.terminated = terminated
@@ -314,6 +312,17 @@ class TrajectorySampler(Rollout):
         self.generator = generator
         #: The particles' cost std of the cheapest sequence of the last call (NaN before one).
         self.last_particle_std = math.nan
+
+    @property
+    def num_particles(self) -> int:
+        """P per sequence (always 1 under ``"mean"``, which follows one trajectory)."""
+        return self._num_particles
+
+    @num_particles.setter
+    def num_particles(self, value: int) -> None:
+        if int(value) < 1:
+            raise ValueError(f"num_particles must be at least 1, got {value}")
+        self._num_particles = 1 if self.propagation == "mean" else int(value)
 
     def _randn_like(self, t: Tensor) -> Tensor:
         return torch.randn(t.shape, generator=self.generator, dtype=t.dtype).to(t.device)

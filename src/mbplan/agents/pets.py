@@ -195,9 +195,8 @@ class PETS:
             "bfloat16": choose_bfloat16(config.bfloat16, config.device),
             "particles": choose_particles(config.particles, config.ensemble_size, config.device),
         }
-        config = dataclasses.replace(
-            config, bfloat16=self.speed["bfloat16"].value, particles=int(self.speed["particles"].value)
-        )
+        particles = int(self.speed["particles"].value)
+        config = dataclasses.replace(config, bfloat16=self.speed["bfloat16"].value, particles=particles)
         self.config = config
         self.quiet = quiet
         self.task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
@@ -231,7 +230,7 @@ class PETS:
         self.sampler = TrajectorySampler(
             self.model,
             self.task.cost,
-            num_particles=int(self.speed["particles"].value),
+            num_particles=particles,
             propagation=config.propagation,
             risk=config.risk,
             terminated=self.task.terminated if self.task.can_terminate else None,
@@ -303,7 +302,7 @@ class PETS:
             self.speed["bfloat16"] = Choice(mine["bfloat16"], "auto: as the run was started")
         if mine["particles"] != self.config.particles:
             self.config = dataclasses.replace(self.config, particles=mine["particles"])
-            self.sampler.num_particles = 1 if self.config.propagation == "mean" else mine["particles"]
+            self.sampler.num_particles = mine["particles"]
             self.speed["particles"] = Choice(mine["particles"], "auto: as the run was started")
         buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
         self.buffer = buffer

@@ -188,17 +188,10 @@ def main() -> None:
     p.add_argument("--skip", default=None, help="with --readme: leave out the commands this regex finds")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args()
-    from records import commit
+    import records
 
-    from mbplan.speed import cpu_description
-
-    machine = dict(
-        python=platform.python_version(),
-        torch=torch.__version__,
-        **cpu_description(),  # model, family/model, AMX / AVX-512 / AVX2, threads
-        date=time.strftime("%Y-%m-%d"),
-        commit=commit(),
-    )
+    # the CPU's model, family/model, AMX / AVX-512 / AVX2 and threads, the date, the commit
+    machine = dict(python=platform.python_version(), torch=torch.__version__, **records.machine())
     print(f"machine: {machine}")
     results: dict[str, Any] = dict(machine=machine)
     with tempfile.TemporaryDirectory() as tmp:

@@ -51,12 +51,17 @@ def steal_pct(before: tuple[int, int], after: tuple[int, int]) -> float:
     return 100.0 * (after[0] - before[0]) / max(1, after[1] - before[1])
 
 
+def machine() -> dict[str, str]:
+    """This machine as a record names it: :func:`mbplan.speed.cpu_description`, date, commit."""
+    return dict(cpu_description(), date=datetime.date.today().isoformat(), commit=commit())
+
+
 def append_rows(path: str | Path, rows: list[dict[str, Any]], **common: Any) -> None:
     """Append ``rows`` (each with ``common`` and this CPU's description) to the CSV ``path``."""
     path = Path(path)
     new = not path.exists()
     command = "python benchmarks/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
-    base = dict(cpu_description(), command=command, date=datetime.date.today().isoformat(), commit=commit())
+    base = dict(machine(), command=command)
     with path.open("a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=FIELDS)
         if new:
@@ -70,8 +75,7 @@ def main() -> None:
     import argparse
 
     argparse.ArgumentParser(description=main.__doc__).parse_args()
-    machine = dict(cpu_description(), date=datetime.date.today().isoformat(), commit=commit())
-    print(", ".join(f"{k}: {v}" for k, v in machine.items()))
+    print(", ".join(f"{k}: {v}" for k, v in machine().items()))
 
 
 if __name__ == "__main__":

@@ -18,8 +18,9 @@ networks), interleaved round by round so drift on a shared machine hits all alik
 
 Prints the median of each and the ratios. ``--profile`` adds a ``torch.profiler`` table
 of mbplan's update. ``--floor`` adds the update's floor on this CPU: the time its matrix
-products take (their own time in a ``torch.profiler`` trace of mbplan's eager update, at
-the update's shapes), what the rest of the update costs beyond them, and the floor of an
+products take (those of a ``torch.profiler`` trace of mbplan's eager update, re-run alone
+on fresh operands of their shapes: :class:`Products`), what the rest of the update costs
+beyond them, and the floor of an
 env step of MBPO at ``--gradient-steps`` updates; ``--record FILE`` appends those figures
 to a CSV with the CPU, the command, date and commit. ``--env`` takes the sizes of another
 env (InvertedPendulum-v5: 4-D observations, 1-D actions).

@@ -136,7 +136,7 @@ def cpu_description() -> dict[str, str]:
 
     The family and model tell apart CPUs that share a model name: a 2-core "AMD EPYC"
     of family 23 model 1 (Zen 1, whose AVX2 products run as two 128-bit halves) multiplies
-    float32 at ~55 GFLOPS, one of a later family at ~130 (BENCHMARKS.md).
+    float32 at 29-39 GFLOPS on 2 cores, one of family 25 (Zen 3) at 115-140 (BENCHMARKS.md).
     """
     import platform
 

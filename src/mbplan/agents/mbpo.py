@@ -190,7 +190,11 @@ class MBPO(SAC):
         quiet: no per-evaluation lines.
     """
 
-    name = "MBPO"
+    name = "mbpo"
+    label = "MBPO"
+    config_class = MBPOConfig
+    help = "SAC on short branched rollouts of a probabilistic ensemble"
+    cli_defaults = {"reward": "auto"}
     # settings older runs were made with before the setting existed
     LEGACY_SETTINGS = {
         **SAC.LEGACY_SETTINGS,
@@ -346,9 +350,11 @@ class MBPO(SAC):
             self.learner.update(batches.apply(lambda a, i=i: a[i]))
 
     # ------------------------------------------------------------ checkpoints
-    def _extra_state(self, folder: Path) -> dict[str, Any]:
+    def checkpoint_state(self, folder: Path) -> dict[str, Any]:
+        """SAC's, with the ensemble, the model buffer (a file) and the model's counters."""
         self.model_buffer.save(folder / "model_buffer.npz")
         return dict(
+            super().checkpoint_state(folder),
             ensemble=self.ensemble.checkpoint(),
             model_rng=self.model_rng.get_state(),
             k=self.k,
@@ -358,14 +364,16 @@ class MBPO(SAC):
             **({"learned_task": self.task.state_dict()} if isinstance(self.task, LearnedTask) else {}),
         )
 
-    def _read_extra(self, folder: Path, state: dict[str, Any]) -> Any:
-        return read_file(folder / "model_buffer.npz", ReplayBuffer.load)
+    def read_checkpoint_files(self, folder: Path, state: dict[str, Any]) -> dict[str, ReplayBuffer]:
+        files = super().read_checkpoint_files(folder, state)
+        return {**files, "model_buffer": read_file(folder / "model_buffer.npz", ReplayBuffer.load)}
 
-    def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
+    def restore_checkpoint(self, state: dict[str, Any], files: dict[str, ReplayBuffer]) -> None:
+        super().restore_checkpoint(state, files)
         self.ensemble.restore(state["ensemble"])
         self.model_rng.set_state(state["model_rng"])
         self.k = int(state["k"])
-        self.model_buffer = extra
+        self.model_buffer = files["model_buffer"]
         self.model_fits = int(state["model_fits"])
         self.holdout_mse = float(state["holdout_mse"])
         self.model_s = float(state["model_s"])

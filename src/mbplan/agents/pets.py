@@ -21,38 +21,25 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
 import torch
 
 from mbplan.agents.evaluation import Episode, play_episode
+from mbplan.agents.loop import RunLoop
 from mbplan.buffer import ReplayBuffer
 from mbplan.models.ensemble import ensemble_dynamics
 from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
 from mbplan.rollout import PROPAGATIONS, TrajectorySampler
-from mbplan.runs import (
-    RunDir,
-    RunError,
-    changed_settings,
-    check_command,
-    load_state,
-    mbplan_version,
-    read_file,
-    save_state,
-    stop_signals,
-)
+from mbplan.runs import read_file
 from mbplan.settings import check_settings, device_setting, setting
-from mbplan.speed import Choice, announce, choose_bfloat16, choose_particles, cpu_description
-from mbplan.speed import lines as speed_lines
+from mbplan.speed import Choice, choose_bfloat16, choose_particles
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
 from mbplan.training import STOP_ON
@@ -170,11 +157,7 @@ class PETSConfig:
         return cls(env=env_id, **values)
 
 
-class _Interrupted(Exception):
-    pass
-
-
-class PETS:
+class PETS(RunLoop):
     """A PETS run writing to ``out``.
 
     Args:
@@ -183,35 +166,37 @@ class PETS:
         quiet: no per-episode lines.
     """
 
-    #: Settings added after checkpoints were written, with the value their code had.
-    LEGACY_SETTINGS: dict[str, Any] = {"stop_on": "nll", "reward": "task", "risk": 0.0, "holdout_ratio": 0.1}
-    #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
-    command = "train pets"
+    name = "pets"
+    label = "PETS"
+    config_class = PETSConfig
+    help = "probabilistic ensemble + trajectory sampling + CEM inside MPC"
+    cli_defaults = {"reward": "auto"}
+    FREE_SETTINGS = ("episodes", "device", "tensorboard", "video", "video_every")
+    LEGACY_SETTINGS = {"stop_on": "nll", "reward": "task", "risk": 0.0, "holdout_ratio": 0.1,
+                       "bfloat16": False, "particles": 20}  # fmt: skip
+    KEPT_CHOICES = ("bfloat16", "particles")
 
     def __init__(
         self, config: PETSConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
-        self.speed: dict[str, Choice[Any]] = {  # auto settled
+        speed: dict[str, Choice[Any]] = {  # auto settled
             "bfloat16": choose_bfloat16(config.bfloat16, config.device),
             "particles": choose_particles(config.particles, config.ensemble_size, config.device),
         }
-        particles = int(self.speed["particles"].value)
-        config = dataclasses.replace(config, bfloat16=self.speed["bfloat16"].value, particles=particles)
-        self.config = config
-        self.quiet = quiet
+        particles = int(speed["particles"].value)
+        config = dataclasses.replace(config, bfloat16=speed["bfloat16"].value, particles=particles)
+        super().__init__(config, out, quiet, speed)
         self.task = task_for(config.env, config.reward, task, seed=config.seed, device=config.device)
         self._env_kwargs: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
         self.task.check(self.task.make_env(**self._env_kwargs))  # a bad task fails here, before any data
         self.videos = (
-            EpisodeVideos(out, config.episodes, config.video_every, say=self._say) if config.video else None
+            EpisodeVideos(out, config.episodes, config.video_every, say=self.say) if config.video else None
         )
         # with videos, the one env is made to render (frames are drawn only for the recorded episodes)
         self.env = recording_env(self.videos, self.task.make_env, **self._env_kwargs)
         obs_space, act_space = self.env.observation_space, self.env.action_space
         assert obs_space.shape is not None and act_space.shape is not None
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
-        self.run = RunDir(out, tensorboard=config.tensorboard)
-        self.ckpt_dir = self.run.checkpoint_dir
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, seed=config.seed)
         self.ensemble, self.model = ensemble_dynamics(
             self.task, self.obs_dim, self.act_dim, members=config.ensemble_size, hidden=config.hidden,
@@ -242,15 +227,11 @@ class PETS:
         self.env_steps = 0
         self.returns: list[float] = []
         self.plan_ms: list[float] = []
-        self.wall_s = 0.0
-        self._stop_signal: int | None = None
 
     # ------------------------------------------------------------ checkpoints
-    def save_checkpoint(self) -> Path:
-        """Write everything needed to continue, atomically (a temp folder, then rename)."""
+    def checkpoint_state(self, folder: Path) -> dict[str, Any]:
+        self.buffer.save(folder / "buffer.npz")
         state = {
-            "command": self.command,
-            "mbplan_version": mbplan_version(),
             "ensemble": self.ensemble.checkpoint(),
             "planner_rng": self.planner.generator.get_state(),
             "sampler_rng": self.sampler.generator.get_state(),
@@ -260,52 +241,22 @@ class PETS:
             "returns": self.returns,
             "plan_ms": self.plan_ms,
             "wall_s": self.wall_s,
-            "config": dataclasses.asdict(self.config),
         }
         if isinstance(self.task, LearnedTask):
             state["learned_task"] = self.task.state_dict()
+        return state
 
-        def write(folder: Path) -> None:
-            self.buffer.save(folder / "buffer.npz")
-            save_state(state, folder / "state.pt")
+    def read_checkpoint_files(self, folder: Path, state: dict[str, Any]) -> ReplayBuffer:
+        return read_file(folder / "buffer.npz", ReplayBuffer.load)
 
-        return self.run.write_checkpoint(write)
+    def apply_choice(self, name: str, value: Any) -> None:
+        if name == "bfloat16":
+            self.ensemble.set_inference_dtype(torch.bfloat16 if value else None)
+        elif name == "particles":
+            self.sampler.num_particles = value
 
-    def load_checkpoint(self, *, read_only: bool = False) -> bool:
-        """Restore the newest usable checkpoint; returns whether one was found.
-
-        Args:
-            read_only: leave the run's files as they are (:func:`~mbplan.agents.load_trained`);
-                by default the load is a resume, which trims them to the checkpoint.
-
-        Raises:
-            RunError: settings or command differ from the checkpoint's, or no
-                checkpoint is usable (each damaged file named).
-        """
-        return self.run.load_checkpoint(partial(self._load_from, read_only=read_only)) is not None
-
-    def _load_from(self, path: Path, read_only: bool = False) -> bool:
-        state = load_state(path / "state.pt")
-        check_command(state, self.command, path)
-        free = ("episodes", "device", "tensorboard", "video", "video_every")  # may change on resume
-        mine = dataclasses.asdict(self.config)
-        if not self.speed["bfloat16"].given:  # left to auto, a resumed run keeps what it chose
-            mine["bfloat16"] = bool(state["config"].get("bfloat16", False))
-        if not self.speed["particles"].given:
-            mine["particles"] = int(state["config"].get("particles", 20))
-        diff = changed_settings(state["config"], mine, free=free, legacy=self.LEGACY_SETTINGS)
-        if diff:
-            raise RunError(f"--resume with settings that differ from the checkpoint's: {diff}")
-        if mine["bfloat16"] != self.config.bfloat16:
-            self.config = dataclasses.replace(self.config, bfloat16=mine["bfloat16"])
-            self.ensemble.set_inference_dtype(torch.bfloat16 if mine["bfloat16"] else None)
-            self.speed["bfloat16"] = Choice(mine["bfloat16"], "auto: as the run was started")
-        if mine["particles"] != self.config.particles:
-            self.config = dataclasses.replace(self.config, particles=mine["particles"])
-            self.sampler.num_particles = mine["particles"]
-            self.speed["particles"] = Choice(mine["particles"], "auto: as the run was started")
-        buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
-        self.buffer = buffer
+    def restore_checkpoint(self, state: dict[str, Any], files: ReplayBuffer) -> None:
+        self.buffer = files
         self.ensemble.restore(state["ensemble"])
         self.planner.generator.set_state(state["planner_rng"])
         self.sampler.generator.set_state(state["sampler_rng"])
@@ -317,17 +268,39 @@ class PETS:
         self.wall_s = float(state["wall_s"])
         if isinstance(self.task, LearnedTask):
             self.task.load_state_dict(state["learned_task"])
-        if not read_only:
-            self._trim_progress()
-        return True
 
-    def _trim_progress(self) -> None:
-        """Drop progress rows of episodes the checkpoint does not hold (a kill in between)."""
-        self.run.resume_progress(self.episodes_done)  # one row per episode, in order
+    def progress_rows(self) -> int:
+        return self.episodes_done  # one row per episode, in order
+
+    def progress_text(self) -> str:
+        return f"{self.episodes_done} episodes, {len(self.buffer)} transitions"
 
     # ------------------------------------------------------------------ loop
-    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        self._stop_signal = signum
+    def finished(self) -> bool:
+        return self.episodes_done >= self.config.episodes
+
+    def step(self) -> None:
+        """One episode: refit (after the random ones), play it with MPC, log its row."""
+        ep = self.episodes_done
+        ret, nll, ms = self._episode(ep)
+        self.returns.append(ret)
+        self.plan_ms.extend(ms)
+        self.episodes_done += 1
+        row = dict(
+            episode=ep,
+            episode_return=ret,
+            env_steps=self.env_steps,
+            holdout_nll=nll if nll is not None else math.nan,
+            plan_ms_median=float(np.median(ms)) if ms else math.nan,
+            wall_s=self.clock(),
+            **self._learned_row(),
+        )
+        kind = "random" if ep < self.config.seed_episodes else "PETS"
+        nll_s = f"{nll:.3f}" if nll is not None else "-"
+        ms_s = f"{np.median(ms):.0f}" if ms else "-"
+        line = (f"episode {ep} ({kind}): return {ret:.1f}, holdout NLL {nll_s}, plan {ms_s} ms/step, "
+                f"{self.wall_s:.0f} s")  # fmt: skip
+        self.log(row, step=self.env_steps, line=line)
 
     def _episode(self, episode: int) -> tuple[float, float | None, list[float]]:
         """Play one episode; returns its return, the refit's holdout NLL and plan times."""
@@ -355,8 +328,7 @@ class PETS:
         spread: list[float] = []
         space = self.env.action_space
         while not done:
-            if self._stop_signal is not None:
-                raise _Interrupted
+            self.check_stop()  # a stop keeps the episode's transitions so far
             if random_actions:
                 action = self.action_rng.uniform(space.low, space.high).astype(np.float32)  # type: ignore[attr-defined]
             else:
@@ -404,52 +376,6 @@ class PETS:
         start = 10_000 if seed is None else seed
         return (play_episode(env, self.mpc.act, start + i, on_reset=self.mpc.reset) for i in range(episodes))
 
-    def train(self, resume: bool = False) -> dict[str, Any]:
-        """Run (or continue) the loop; returns the summary it writes."""
-        self.run.claim(self.command, resume)
-        if resume and not self.load_checkpoint():
-            self.run.start_over(self.quiet)
-        elif resume and not self.quiet:
-            print(f"resumed after episode {self.episodes_done} with {len(self.buffer)} transitions")
-        self.run.write_config(dataclasses.asdict(self.config))
-        announce(self.speed, self.quiet)
-        with stop_signals(self._on_signal):
-            try:
-                while self.episodes_done < self.config.episodes:
-                    ep = self.episodes_done
-                    t0 = time.perf_counter()
-                    ret, nll, ms = self._episode(ep)
-                    self.wall_s += time.perf_counter() - t0
-                    self.returns.append(ret)
-                    self.plan_ms.extend(ms)
-                    self.episodes_done += 1
-                    row = dict(
-                        episode=ep,
-                        episode_return=ret,
-                        env_steps=self.env_steps,
-                        holdout_nll=nll if nll is not None else math.nan,
-                        plan_ms_median=float(np.median(ms)) if ms else math.nan,
-                        wall_s=self.wall_s,
-                        **self._learned_row(),
-                    )
-                    # the row before the checkpoint that holds its episode: a kill between the two
-                    # replays the episode and rewrites the row (after, the row would be lost)
-                    self.run.append_progress(row, step=self.env_steps)
-                    self.save_checkpoint()
-                    if not self.quiet:
-                        kind = "random" if ep < self.config.seed_episodes else "PETS"
-                        nll_s = f"{nll:.3f}" if nll is not None else "-"
-                        ms_s = f"{np.median(ms):.0f}" if ms else "-"
-                        print(f"episode {ep} ({kind}): return {ret:.1f}, holdout NLL {nll_s}, "
-                              f"plan {ms_s} ms/step, {self.wall_s:.0f} s")  # fmt: skip
-            except _Interrupted:
-                self.save_checkpoint()
-                if not self.quiet:
-                    n = len(self.buffer)
-                    print(f"stopped by signal {self._stop_signal}: checkpoint written with {n} transitions")
-                raise KeyboardInterrupt from None
-        return self._finish()
-
     def _write_trajectory(
         self,
         episode: int,
@@ -468,22 +394,18 @@ class PETS:
         write_trajectory(self.run.path / "trajectory.csv", [obs], [actions], [rewards],
                          obs_labels=self.task.obs_labels, planner=[trace])  # fmt: skip
 
-    def _say(self, message: str) -> None:
-        if not self.quiet:
-            print(message)
-
     def _learned_row(self) -> dict[str, float]:
         """The learned reward's and termination's last holdout figures (none for a task's own)."""
         return dict(self.task.metrics) if isinstance(self.task, LearnedTask) else {}
 
-    def _finish(self) -> dict[str, Any]:
+    def summary(self) -> dict[str, Any]:
         from mbplan.plotting import plot_learning_curve
 
         curve = self.run.path / "learning_curve.png"
         plot_learning_curve(
             self.returns, curve, title=f"PETS on {self.config.env}", seed_episodes=self.config.seed_episodes
         )
-        summary = dict(
+        return dict(
             final_return=self.returns[-1],
             best_return=max(self.returns),
             episode_returns=self.returns,
@@ -493,10 +415,4 @@ class PETS:
             first_plan_ms=float(self.plan_ms[0]) if self.plan_ms else None,
             wall_s=self.wall_s,
             **self._learned_row(),
-            speed=speed_lines(self.speed),
-            cpu=cpu_description(),
         )
-        if self.videos is not None and self.videos.enabled:
-            self.videos.join(env_fps(self.env))
-        self.run.write_summary(summary)
-        return summary

@@ -24,9 +24,7 @@ import math
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from functools import partial
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -34,6 +32,7 @@ import torch
 from torch import Tensor
 
 from mbplan.agents.evaluation import Episode
+from mbplan.agents.loop import RunLoop
 from mbplan.agents.pilco_math import (
     LinearPolicy,
     RBFPolicy,
@@ -43,18 +42,7 @@ from mbplan.agents.pilco_math import (
     squash_moments,
 )
 from mbplan.models.gp import GaussianProcess
-from mbplan.runs import (
-    RunDir,
-    RunError,
-    changed_settings,
-    check_command,
-    load_state,
-    mbplan_version,
-    save_state,
-    stop_signals,
-)
 from mbplan.settings import check_settings, setting
-from mbplan.speed import cpu_description
 from mbplan.tasks import Task, make_task
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
@@ -261,7 +249,7 @@ class TrialRecord:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-class PILCO:
+class PILCO(RunLoop):
     """The PILCO loop with checkpoints (see the module docstring).
 
     Args:
@@ -273,8 +261,11 @@ class PILCO:
         ValueError: for an env PILCO has no spec for, or a bad policy name.
     """
 
-    #: The command whose runs this agent writes and resumes (``run.json``, checkpoints).
-    command = "train pilco"
+    name = "pilco"
+    config_class = PILCOConfig
+    help = "GP dynamics, moment matching, analytic policy gradients"
+    FREE_SETTINGS = ("trials", "video", "video_every")
+    on_stop = "drop"  # a trial's optimisation cannot be stopped half-way and continued
 
     def __init__(
         self, config: PILCOConfig, out: str | Path, quiet: bool = False, task: Task | None = None
@@ -283,12 +274,10 @@ class PILCO:
         if self.task.env_id != config.env:
             raise ValueError(f"config.env is {config.env!r} but the task is {self.task.env_id!r}")
         base = spec_for(self.task)
-        self.config = config
+        super().__init__(config, out, quiet)
         self.spec = PILCOSpec(**{**asdict(base), "horizon": config.horizon or base.horizon})
-        self.run = RunDir(out)
-        self.quiet = quiet
         self.videos = (
-            EpisodeVideos(out, config.trials + 1, config.video_every, say=self._say) if config.video else None
+            EpisodeVideos(out, config.trials + 1, config.video_every, say=self.say) if config.video else None
         )
         self.env = recording_env(self.videos, self.task.make_env, max_episode_steps=self.spec.horizon)
         self.gp = GaussianProcess(
@@ -303,7 +292,6 @@ class PILCO:
         self.targets: list[np.ndarray] = []
         self.records: list[TrialRecord] = []
         self.trial = 0  # next trial to run; trial 0 is the random one
-        self.wall_s = 0.0
 
     # ------------------------------------------------------------------ parts
     def _new_policy(self, seed: int) -> LinearPolicy | RBFPolicy:
@@ -439,12 +427,8 @@ class PILCO:
         return closure
 
     # ------------------------------------------------------------- persistence
-    def save_checkpoint(self) -> None:
-        """Everything needed to continue, written atomically (a temp folder, then rename)."""
-        state = dict(
-            command=self.command,
-            mbplan_version=mbplan_version(),
-            config=asdict(self.config),
+    def checkpoint_state(self, folder: Path) -> dict[str, Any]:
+        return dict(
             inputs=self.inputs,
             targets=self.targets,
             records=[asdict(r) for r in self.records],
@@ -454,38 +438,20 @@ class PILCO:
             gp=self.gp.state_dict(),
             rng=self.rng.bit_generator.state,
         )
-        self.run.write_checkpoint(lambda folder: save_state(state, folder / "state.pt"))
 
-    def load_checkpoint(self, *, read_only: bool = False) -> bool:
-        """Restore the newest usable checkpoint; False if there is none.
-
-        Args:
-            read_only: leave the run's files as they are (:func:`~mbplan.agents.load_trained`);
-                by default the load is a resume, which trims them to the checkpoint.
-
-        Raises:
-            RunError: the checkpoint was written with other settings or by another
-                command, or none is usable (each damaged file named).
-        """
-        return self.run.load_checkpoint(partial(self._load_from, read_only=read_only)) is not None
-
-    def _load_from(self, path: Path, read_only: bool = False) -> bool:
-        state = load_state(path / "state.pt")
-        check_command(state, self.command, path)
-        saved = state["config"]
-        mine = asdict(self.config)
-        changed = changed_settings(saved, mine, free=("trials", "video", "video_every"))
-        if changed:
-            raise RunError(f"--resume with changed settings {changed}; use the run's own")
+    def restore_checkpoint(self, state: dict[str, Any], files: Any) -> None:
         self.inputs, self.targets = list(state["inputs"]), list(state["targets"])
         self.records = [TrialRecord(**r) for r in state["records"]]
-        if not read_only:
-            self.run.resume_progress(len(self.records))  # one row per trial
         self.trial, self.wall_s = state["trial"], state["wall_s"]
         self.policy.load_state_dict(state["policy"])
         self.gp.load_state_dict(state["gp"])
         self.rng.bit_generator.state = state["rng"]
-        return True
+
+    def progress_rows(self) -> int:
+        return len(self.records)  # one row per trial
+
+    def progress_text(self) -> str:
+        return f"{len(self.records)} trials"
 
     # ------------------------------------------------------------------- loop
     def _plot(self, trial: int, pred: tuple[Tensor, ...], real: dict[str, Any]) -> Path:
@@ -505,30 +471,21 @@ class PILCO:
             title=f"PILCO {self.config.env}, trial {trial}: predicted mean ± 2σ and the real run",
         )
 
-    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
+    def finished(self) -> bool:
+        solved = self.config.stop_when_solved and any(r.solved for r in self.records)
+        return self.trial > self.config.trials or solved
 
-    def train(self, resume: bool = False) -> dict[str, Any]:
-        """Run (or continue) the trials; returns the summary."""
-        self.run.claim(self.command, resume)
-        if resume and not self.load_checkpoint():
-            self.run.start_over(self.quiet)
-        self.run.write_config(asdict(self.config))
-        with stop_signals(self._on_signal):
-            t_start = time.perf_counter() - self.wall_s
-            if self.trial == 0:
-                real = self.rollout(random=True)
-                self.trial = 1
-                self.wall_s = time.perf_counter() - t_start
-                self._log(0, real, math.nan, 0.0, 0.0)  # before the checkpoint, which holds its row
-                self.save_checkpoint()
-            while self.trial <= self.config.trials:
-                if self.config.stop_when_solved and any(r.solved for r in self.records):
-                    break
-                self._one_trial(t_start)
-        return self._finish()
+    def step(self) -> None:
+        """One trial: the random one first, then fit, optimise, play."""
+        if self.trial == 0:
+            real = self.rollout(random=True)
+            self.trial = 1
+            self.clock()
+            self._log(0, real, math.nan, 0.0, 0.0)
+        else:
+            self._one_trial()
 
-    def _one_trial(self, t_start: float) -> None:
+    def _one_trial(self) -> None:
         t0 = time.perf_counter()
         report = self.gp.fit(np.concatenate(self.inputs), np.concatenate(self.targets))
         gp_s = time.perf_counter() - t0
@@ -541,10 +498,9 @@ class PILCO:
         trial = self.trial
         self._plot(trial, pred, real)
         self.trial += 1
-        self.wall_s = time.perf_counter() - t_start
+        self.clock()
         rec = self._log(trial, real, float(pred[2].sum()), gp_s, opt_s, report.sparse, report.num_points)
         rec.extra["gp"] = asdict(report)
-        self.save_checkpoint()
 
     def _log(
         self,
@@ -574,23 +530,13 @@ class PILCO:
         self.records.append(rec)
         row = {k: v for k, v in asdict(rec).items() if k != "extra"}
         row["wall_s"] = self.wall_s
-        self.run.append_progress(row)
-        if not self.quiet:
-            kind = "random" if trial == 0 else f"GP {gp_s:.1f} s, policy {opt_s:.1f} s"
-            print(
-                f"trial {trial:2d} ({kind}): cost {rec.actual_cost:6.2f} (predicted {predicted:6.2f}), "
-                f"last second {last_cost:.3f}{'  SOLVED' if rec.solved else ''}",
-                flush=True,
-            )
+        kind = "random" if trial == 0 else f"GP {gp_s:.1f} s, policy {opt_s:.1f} s"
+        line = (f"trial {trial:2d} ({kind}): cost {rec.actual_cost:6.2f} (predicted {predicted:6.2f}), "
+                f"last second {last_cost:.3f}{'  SOLVED' if rec.solved else ''}")  # fmt: skip
+        self.log(row, line=line)
         return rec
 
-    def _say(self, message: str) -> None:
-        if not self.quiet:
-            print(message)
-
-    def _finish(self) -> dict[str, Any]:
-        if self.videos is not None and self.videos.enabled:
-            self.videos.join(env_fps(self.env))
+    def summary(self) -> dict[str, Any]:
         solved = [r.trial for r in self.records if r.solved]
         spec = self.spec
         summary = dict(
@@ -605,7 +551,5 @@ class PILCO:
             gp_s=[r.gp_s for r in self.records],
             opt_s=[r.opt_s for r in self.records],
             trials=len(self.records) - 1,
-            cpu=cpu_description(),  # which kind of CPU the times were measured on
         )
-        self.run.write_summary(summary)
         return summary

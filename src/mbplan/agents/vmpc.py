@@ -160,6 +160,8 @@ class ValueMPC(SAC):
     """
 
     name = "vmpc"
+    config_class = ValueMPCConfig
+    help = "value-guided MPC: short-horizon planning bootstrapped by SAC's critic, with policy proposals"
     #: Settings added after checkpoints were written, with the value their code had.
     LEGACY_SETTINGS = {
         **SAC.LEGACY_SETTINGS,
@@ -406,15 +408,12 @@ class ValueMPC(SAC):
             **self._progress_extra(),
         )
         self._shares = []
-        self.run.append_progress(row, step=self.steps)
-        if not self.quiet:
-            from tqdm import tqdm
-
-            tqdm.write(
-                f"step {self.steps}: MPC return {ret:.1f}, policy alone {policy_ret:.1f}, "
-                f"value {row['value_predicted']:.1f} vs realised {row['value_realised']:.1f}, "
-                f"proposals' share {row['eval_proposal_share']:.2f}"
-            )
+        line = (
+            f"step {self.steps}: MPC return {ret:.1f}, policy alone {policy_ret:.1f}, "
+            f"value {row['value_predicted']:.1f} vs realised {row['value_realised']:.1f}, "
+            f"proposals' share {row['eval_proposal_share']:.2f}"
+        )
+        self.log(row, step=self.steps, line=line)
 
     def _progress_extra(self) -> dict[str, Any]:
         if self.ensemble is None:
@@ -422,9 +421,11 @@ class ValueMPC(SAC):
         return dict(model_fits=self.model_fits, model_holdout_mse=self.holdout_mse)
 
     # ------------------------------------------------------------ checkpoints
-    def _extra_state(self, folder: Path) -> dict[str, Any]:
+    def checkpoint_state(self, folder: Path) -> dict[str, Any]:
+        """SAC's, with the planner's, the proposals' and the model's state and the plan in progress."""
         kept = getattr(self.planner, "_kept", None)
         state: dict[str, Any] = dict(
+            super().checkpoint_state(folder),
             planner_rng=self.planner.generator.get_state(),
             proposal_rng=self.proposal_gen.get_state(),
             plan=self.mpc.plan,
@@ -442,7 +443,8 @@ class ValueMPC(SAC):
             state["sampler_rng"] = self.mpc.rollout.generator.get_state()
         return state
 
-    def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
+    def restore_checkpoint(self, state: dict[str, Any], files: Any) -> None:
+        super().restore_checkpoint(state, files)
         self.planner.generator.set_state(state["planner_rng"])
         self.proposal_gen.set_state(state["proposal_rng"])
         self.mpc._plan = state["plan"]

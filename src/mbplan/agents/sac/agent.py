@@ -13,34 +13,20 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-import time
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from tqdm import tqdm
 
 from mbplan.agents.evaluation import Episode, episode_returns, play_episode
+from mbplan.agents.loop import RunLoop
 from mbplan.agents.sac.config import SACConfig
 from mbplan.agents.sac.learners import make_learner
 from mbplan.buffer import ReplayBuffer
-from mbplan.runs import (
-    RunDir,
-    RunError,
-    changed_settings,
-    check_command,
-    load_state,
-    mbplan_version,
-    read_file,
-    save_state,
-    stop_signals,
-)
-from mbplan.speed import Choice, announce, cpu_description
-from mbplan.speed import lines as speed_lines
+from mbplan.runs import read_file
 from mbplan.tasks import Task, find_task
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
@@ -50,7 +36,7 @@ def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> fl
     return sum(episode_returns(env, lambda obs: scale(act(obs)), episodes, seed)) / episodes
 
 
-class SAC:
+class SAC(RunLoop):
     """The SAC agent writing to a run directory (see the module docstring).
 
     Args:
@@ -59,20 +45,22 @@ class SAC:
         quiet: no per-evaluation lines.
     """
 
-    name = "SAC"
-    #: Settings added after checkpoints were written, with the value their code had.
-    LEGACY_SETTINGS: dict[str, Any] = {"bfloat16": False, "gradients": "manual"}  # before they existed
+    name = "sac"
+    label = "SAC"
+    config_class = SACConfig
+    help = "soft actor-critic (model-free baseline)"
+    FREE_SETTINGS = ("total_steps", "device", "compile", "video", "video_every")
+    LEGACY_SETTINGS = {"bfloat16": False, "gradients": "manual"}  # before they existed
+    KEPT_CHOICES = ("bfloat16",)
+    bar_unit = "step"
 
     def __init__(
         self, config: SACConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
         # compile and bfloat16 left to auto are settled now, for this machine and this run
-        self.speed = config.speed()
-        config = dataclasses.replace(
-            config, compile=self.speed["compile"].value, bfloat16=self.speed["bfloat16"].value
-        )
-        self.config = config
-        self.quiet = quiet
+        speed = config.speed()
+        config = dataclasses.replace(config, compile=speed["compile"].value, bfloat16=speed["bfloat16"].value)
+        super().__init__(config, out, quiet, speed)
         # SAC needs no torch cost: a plain Gymnasium id without a task is built by gym.make
         self.task = find_task(config.env) if task is None else task
         if self.task is not None and self.task.env_id != config.env:
@@ -80,10 +68,9 @@ class SAC:
         kw: dict[str, Any] = {"max_episode_steps": config.max_steps} if config.max_steps else {}
         make = self.task.make_env if self.task is not None else partial(gym.make, config.env)
         self.env = make(**kw)
-        self.videos: EpisodeVideos | None = None
         if config.video:
             n_evals = max(1, config.total_steps // config.eval_every)
-            self.videos = EpisodeVideos(out, n_evals, config.video_every, say=self._say)
+            self.videos = EpisodeVideos(out, n_evals, config.video_every, say=self.say)
         # with videos, the evaluation env renders: the first episode of a recorded evaluation is filmed
         self.eval_env = recording_env(self.videos, make, **kw)
         space = self.env.action_space
@@ -95,14 +82,10 @@ class SAC:
         self.learner = make_learner(self.obs_dim, self.act_dim, config, config.seed)
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, capacity=config.buffer_size, seed=config.seed)
         self.rng = np.random.default_rng(config.seed + 17)
-        self.run = RunDir(out)
-        self.ckpt_dir = self.run.checkpoint_dir
         self.steps = 0
         self.episodes = 0
         self.evals: list[tuple[int, float]] = []
-        self.wall_s = 0.0
         self._obs: np.ndarray | None = None
-        self._stop: int | None = None
 
     @property
     def eval_seed(self) -> int:
@@ -115,88 +98,36 @@ class SAC:
             np.float32
         )
 
-    @property
-    def command(self) -> str:
-        """The command whose runs this agent writes and resumes (``run.json``, checkpoints)."""
-        return f"train {self.name.lower()}"
-
-    def save_checkpoint(self) -> None:
-        """Everything needed to continue, atomically (temp folder, then rename)."""
-
-        def write(folder: Path) -> None:
-            self.buffer.save(folder / "buffer.npz")
-            state = dict(
-                command=self.command,
-                mbplan_version=mbplan_version(),
-                config=dataclasses.asdict(self.config),
-                learner=self.learner.state_dict(),
-                rng=self.rng.bit_generator.state,
-                steps=self.steps,
-                episodes=self.episodes,
-                evals=self.evals,
-                wall_s=self.wall_s,
-                obs=self._obs,
-                env_rng=self.env.unwrapped.np_random.bit_generator.state,
-                env_state=_env_state(self.env),
-                **self._extra_state(folder),
-            )
-            save_state(state, folder / "state.pt")
-
-        self.run.write_checkpoint(write)
-
-    def _extra_state(self, folder: Path) -> dict[str, Any]:
-        """What a subclass adds to the checkpoint (it may also write files into ``folder``)."""
-        return {}
-
-    def _read_extra(self, folder: Path, state: dict[str, Any]) -> Any:
-        """Read the files :meth:`_extra_state` wrote (raising :class:`CheckpointError` when
-        one is damaged), before anything is restored."""
-        return None
-
-    def _restore_extra(self, folder: Path, state: dict[str, Any], extra: Any) -> None:
-        """Restore what :meth:`_extra_state` saved (``extra``: what :meth:`_read_extra` read)."""
-
-    def load_checkpoint(self, *, read_only: bool = False) -> bool:
-        """Restore the newest usable checkpoint; False if none.
-
-        Args:
-            read_only: leave the run's files as they are (:func:`~mbplan.agents.load_trained`);
-                by default the load is a resume, which trims them to the checkpoint.
-
-        Raises:
-            RunError: the checkpoint was written with other settings or by another
-                command, or none is usable (each damaged file named).
-        """
-        return self.run.load_checkpoint(partial(self._load_from, read_only=read_only)) is not None
-
-    def _load_from(self, path: Path, read_only: bool = False) -> bool:
-        state = load_state(path / "state.pt")
-        check_command(state, self.command, path)
-        mine = dataclasses.asdict(self.config)
-        if not self.speed["bfloat16"].given:  # left to auto, a resumed run keeps what it chose
-            mine["bfloat16"] = bool(state["config"].get("bfloat16", self.LEGACY_SETTINGS["bfloat16"]))
-        diff = changed_settings(
-            state["config"],
-            mine,
-            free=("total_steps", "device", "compile", "video", "video_every"),
-            legacy=self.LEGACY_SETTINGS,
+    # ------------------------------------------------------------ checkpoints
+    def checkpoint_state(self, folder: Path) -> dict[str, Any]:
+        """The networks, optimisers, temperature, replay buffer (a file), generators,
+        counters and the env's own state mid-episode."""
+        self.buffer.save(folder / "buffer.npz")
+        return dict(
+            learner=self.learner.state_dict(),
+            rng=self.rng.bit_generator.state,
+            steps=self.steps,
+            episodes=self.episodes,
+            evals=self.evals,
+            wall_s=self.wall_s,
+            obs=self._obs,
+            env_rng=self.env.unwrapped.np_random.bit_generator.state,
+            env_state=_env_state(self.env),
         )
-        if diff:
-            raise RunError(f"--resume with changed settings: {diff}")
-        if mine["bfloat16"] != self.config.bfloat16:
-            self.config = dataclasses.replace(self.config, bfloat16=mine["bfloat16"])
-            self.learner.bfloat16 = mine["bfloat16"]
-            self.speed["bfloat16"] = Choice(mine["bfloat16"], "auto: as the run was started")
-        buffer = read_file(path / "buffer.npz", ReplayBuffer.load)
-        extra = self._read_extra(path, state)
-        self.buffer = buffer
+
+    def read_checkpoint_files(self, folder: Path, state: dict[str, Any]) -> dict[str, ReplayBuffer]:
+        return {"buffer": read_file(folder / "buffer.npz", ReplayBuffer.load)}
+
+    def apply_choice(self, name: str, value: Any) -> None:
+        if name == "bfloat16":
+            self.learner.bfloat16 = value
+
+    def restore_checkpoint(self, state: dict[str, Any], files: dict[str, ReplayBuffer]) -> None:
+        self.buffer = files["buffer"]
         self.learner.load_state_dict(state["learner"])
         self.rng.bit_generator.state = state["rng"]
         self.steps, self.episodes = state["steps"], state["episodes"]
         self.evals, self.wall_s = list(state["evals"]), state["wall_s"]
-        if not read_only:
-            self.run.resume_progress(len(self.evals))  # one row per evaluation
-        self._restore_extra(path, state, extra)
         if state["obs"] is not None:
             self.env.reset(seed=self.config.seed)  # then put the episode back where it was
             self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
@@ -211,40 +142,33 @@ class SAC:
                     f"step {self.steps} ends at the checkpoint and a new one starts",
                     file=sys.stderr,
                 )
-        return True
 
-    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        self._stop = signum
+    def progress_rows(self) -> int:
+        return len(self.evals)  # one row per evaluation
 
-    def train(self, resume: bool = False) -> dict[str, Any]:
-        """Run (or continue) to ``total_steps``; returns the summary."""
-        self.run.claim(self.command, resume)
-        if resume and not self.load_checkpoint():
-            self.run.start_over(self.quiet)
-        cfg = self.config  # as the checkpoint settled it
-        self.run.write_config(dataclasses.asdict(cfg))
-        announce(self.speed, self.quiet)
-        t0 = time.perf_counter() - self.wall_s
-        bar = tqdm(total=cfg.total_steps, initial=self.steps, unit="step", disable=self.quiet, leave=False)
-        with stop_signals(self._on_signal):
-            try:
-                if self._obs is None:
-                    self._obs, _ = self.env.reset(seed=cfg.seed)
-                while self.steps < cfg.total_steps:
-                    if self._stop is not None:
-                        self.wall_s = time.perf_counter() - t0
-                        self.save_checkpoint()
-                        raise KeyboardInterrupt(f"signal {self._stop}")
-                    self._step()
-                    bar.update(1)
-                    if self.steps % cfg.eval_every == 0:
-                        self.wall_s = time.perf_counter() - t0
-                        self._evaluate()
-                        self.save_checkpoint()
-            finally:
-                bar.close()
-        self.wall_s = time.perf_counter() - t0
-        return self._finish()
+    def progress_text(self) -> str:
+        return f"{self.steps} env steps"
+
+    # ------------------------------------------------------------------- loop
+    def bar_total(self) -> int:
+        return self.config.total_steps
+
+    def bar_done(self) -> int:
+        return self.steps
+
+    def begin(self) -> None:
+        if self._obs is None:
+            self._obs, _ = self.env.reset(seed=self.config.seed)
+
+    def finished(self) -> bool:
+        return self.steps >= self.config.total_steps
+
+    def step(self) -> None:
+        """One env step and its updates; an evaluation every ``eval_every`` steps."""
+        self._step()
+        if self.steps % self.config.eval_every == 0:
+            self.clock()
+            self._evaluate()
 
     def _step(self) -> None:
         cfg = self.config
@@ -302,7 +226,7 @@ class SAC:
             first = play_episode(self.eval_env, act, seed, frames=frames)
             rest = episode_returns(self.eval_env, act, cfg.eval_episodes - 1, seed + 1)
             ret = sum([first.total, *rest]) / cfg.eval_episodes  # evaluate()'s order of sums
-            label = f"{self.name} at {self.steps} steps"
+            label = f"{self.label} at {self.steps} steps"
             self.videos.save(f"eval-{self.steps:08d}", frames, first.rewards, label, env_fps(self.eval_env))
         else:
             ret = evaluate(
@@ -322,30 +246,26 @@ class SAC:
             wall_s=elapsed,
             **self._progress_extra(),
         )
-        self.run.append_progress(row, step=self.steps)
-        if not self.quiet:
-            tqdm.write(
-                f"step {self.steps}: eval return {ret:.1f}, alpha {self.learner.alpha:.3f}, {elapsed:.0f} s"
-            )
-
-    def _say(self, message: str) -> None:
-        if not self.quiet:
-            print(message)
+        line = f"step {self.steps}: eval return {ret:.1f}, alpha {self.learner.alpha:.3f}, {elapsed:.0f} s"
+        self.log(row, step=self.steps, line=line)
 
     def _progress_extra(self) -> dict[str, Any]:
         """Columns a subclass adds to each ``progress.csv`` row."""
         return {}
 
-    def _finish(self) -> dict[str, Any]:
+    def video_fps(self) -> float:
+        return env_fps(self.eval_env)
+
+    def summary(self) -> dict[str, Any]:
         from mbplan.plotting import plot_eval_curve
 
         steps = [s for s, _ in self.evals]
         rets = [r for _, r in self.evals]
         if self.evals:
             plot_eval_curve(
-                {self.name: (steps, rets)},
+                {self.label: (steps, rets)},
                 self.run.path / "learning_curve.png",
-                title=f"{self.name} on {self.config.env}",
+                title=f"{self.label} on {self.config.env}",
             )
         summary = dict(
             final_return=rets[-1] if rets else math.nan,
@@ -357,12 +277,7 @@ class SAC:
             wall_s=self.wall_s,
             s_per_env_step=self.wall_s / max(1, self.steps),
             **self._progress_extra(),
-            speed=speed_lines(self.speed),
-            cpu=cpu_description(),
         )
-        if self.videos is not None and self.videos.enabled:
-            self.videos.join(env_fps(self.eval_env))
-        self.run.write_summary(summary)
         return summary
 
 

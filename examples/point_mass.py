@@ -101,19 +101,24 @@ TASK = mbplan.Task.from_functions(
     cost,
     env_id="examples/PointMass-v0",
     dynamics=dynamics,
-    defaults=dict(horizon=15, samples=200, iterations=3, noise_std=0.5, temperature=0.1),
-    pets_defaults=dict(horizon=15, hidden=64, depth=2, population=200, iterations=3, particles=10),
-    mbpo_defaults=dict(
-        total_steps=2000,
-        epoch_length=250,
-        learning_starts=250,
-        eval_every=250,
-        model_train_freq=250,
-        rollout_schedule=(1, 15, 3, 3),
-        model_patience=25,
-        model_improvement="mean",
-        model_max_holdout=None,
-    ),  # fmt: skip
+    settings=[
+        mbplan.TaskSettings("plan", horizon=15, samples=200, iterations=3, noise_std=0.5, temperature=0.1),
+        mbplan.TaskSettings(
+            "pets", horizon=15, hidden=64, depth=2, population=200, iterations=3, particles=10
+        ),
+        mbplan.TaskSettings(
+            "mbpo",
+            total_steps=2000,
+            epoch_length=250,
+            learning_starts=250,
+            eval_every=250,
+            model_train_freq=250,
+            rollout_schedule=(1, 15, 3, 3),
+            model_patience=25,
+            model_improvement="mean",
+            model_max_holdout=None,
+        ),
+    ],  # fmt: skip
     obs_labels=["px", "py", "vx", "vy"],
     max_episode_steps=STEPS,
 )

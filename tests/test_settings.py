@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from mbplan.agents import MBPOConfig, PETSConfig, PILCOConfig, SACConfig
-from mbplan.cli import TRAIN_COMMANDS, UsageError, build_parser, main
+from mbplan.agents import MBPOConfig, PETSConfig, PILCOConfig, SACConfig, agents
+from mbplan.cli import UsageError, build_parser, main
 from mbplan.plan import PlanConfig
 from mbplan.planners import CEM, PLANNERS, make_planner
 from mbplan.settings import SettingError, check_settings, field_docs, field_type, setting, spec_of
@@ -241,4 +241,4 @@ def test_field_docs_read_the_google_attributes_section():
 
 
 def test_every_train_command_is_generated():
-    assert {c.name for c in TRAIN_COMMANDS} == {"pets", "pilco", "sac", "mbpo", "vmpc"}
+    assert {"pets", "pilco", "sac", "mbpo", "vmpc"} <= set(agents())

@@ -8,6 +8,7 @@ from mbplan.buffer import ReplayBuffer
 from mbplan.mpc import MPC
 from mbplan.planners import CEM, ICEM, MPPI, Planner, RandomShooting, cem_refit, mppi_weights
 from mbplan.rollout import Rollout, RolloutCost, SequenceRolloutCost, TrajectorySampler, rollout_states
+from mbplan.settings import TaskSettings
 from mbplan.tasks import Task, make_task, register
 from mbplan.types import IterationStats, PlanningError, PlanResult
 
@@ -28,6 +29,7 @@ __all__ = [
     "RolloutCost",
     "SequenceRolloutCost",
     "Task",
+    "TaskSettings",
     "TrajectorySampler",
     "cem_refit",
     "make_task",

@@ -29,7 +29,6 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -85,10 +84,10 @@ def _number(kind: type) -> Callable[[str], Any]:
 
 
 def _profiled(profile: str | None) -> set[str]:
-    """Settings that some known task's ``profile`` (e.g. ``pets_defaults``) sets."""
+    """Settings that some known task sets for ``profile`` (an agent's name, or ``"plan"``)."""
     if profile is None:
         return set()
-    return {k for task in TASKS.values() for k in getattr(task, profile, {})}
+    return {k for task in TASKS.values() for s in task.settings if s.agent == profile for k in s}
 
 
 def _default_text(value: Any) -> str:
@@ -167,74 +166,17 @@ def _run_options(p: argparse.ArgumentParser, command: str, resume: bool = True) 
     p.add_argument("--quiet", action="store_true", help="no progress bar or per-episode lines")
 
 
-@dataclass(frozen=True)
-class TrainCommand:
-    """One ``mbplan train ALGO``: its config, agent and the line it prints at the end."""
+def _agents() -> dict[str, Any]:
+    """The agent registry (:mod:`mbplan.agents.registry`): mbplan's agents and the installed packages'."""
+    from mbplan.agents import agents
 
-    name: str
-    help: str
-    config: str
-    agent: str
-    profile: str | None
-    report: Callable[[dict[str, Any]], str]
-    defaults: dict[str, Any] = dataclasses.field(default_factory=dict)
+    return agents()
 
 
-TRAIN_COMMANDS = (
-    TrainCommand(
-        "pets",
-        "probabilistic ensemble + trajectory sampling + CEM inside MPC",
-        "PETSConfig",
-        "PETS",
-        "pets_defaults",
-        lambda s: f"final return {s['final_return']:.1f}, best {s['best_return']:.1f}",
-        {"reward": "auto"},
-    ),
-    TrainCommand(
-        "pilco",
-        "GP dynamics, moment matching, analytic policy gradients",
-        "PILCOConfig",
-        "PILCO",
-        None,
-        lambda s: (
-            (f"solved at trial {s['trials_to_solve']}" if s["solved"] else "not solved")
-            + f"; {s['experience_s']:.1f} s of experience"
-        ),
-    ),
-    TrainCommand(
-        "sac",
-        "soft actor-critic (model-free baseline)",
-        "SACConfig",
-        "SAC",
-        None,
-        lambda s: f"final evaluation return {s['final_return']:.1f}",
-    ),
-    TrainCommand(
-        "mbpo",
-        "SAC on short branched rollouts of a probabilistic ensemble",
-        "MBPOConfig",
-        "MBPO",
-        "mbpo_defaults",
-        lambda s: f"final evaluation return {s['final_return']:.1f}, {s['s_per_env_step']:.3f} s/env step",
-        {"reward": "auto"},
-    ),
-    TrainCommand(
-        "vmpc",
-        "value-guided MPC: short-horizon planning bootstrapped by SAC's critic, with policy proposals",
-        "ValueMPCConfig",
-        "ValueMPC",
-        "vmpc_defaults",
-        lambda s: (
-            f"final MPC evaluation return {s['final_return']:.1f}, {s['s_per_env_step']:.3f} s/env step"
-        ),
-    ),
-)
-
-
-def _agents() -> Any:
-    import mbplan.agents as agents
-
-    return agents
+def _profile(name: str, config_cls: type) -> str | None:
+    """Whose task settings fill the config of agent ``name`` (None: the config takes no
+    task's settings, as it has no ``for_env``)."""
+    return name if callable(getattr(config_cls, "for_env", None)) else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -246,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("sweep", help="one command over seeds x settings (mbplan sweep --help)", add_help=False)
     plan = sub.add_parser("plan", help="MPC with the true model (or the simulator) in the real env")
-    add_settings(plan, PlanConfig, profile="defaults")
+    add_settings(plan, PlanConfig, profile="plan")
     plan.add_argument(
         "--env-arg", type=_env_arg, action="append", default=[], help="KEY=VALUE env setting, e.g. push=1.0"
     )
@@ -278,14 +220,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--device", help="where the networks run (default: the run's own)")
     ev.add_argument("--quiet", action="store_true", help="only the summary line")
 
-    train = sub.add_parser("train", help="model-based learning loops")
+    train = sub.add_parser("train", help="model-based learning loops (the agent registry's)")
     algos = train.add_subparsers(dest="algo", required=True)
-    agents = _agents()
-    for command in TRAIN_COMMANDS:
-        p = algos.add_parser(command.name, help=command.help)
-        cls = getattr(agents, command.config)
-        add_settings(p, cls, profile=command.profile, defaults=command.defaults)
-        _run_options(p, command.name)
+    for name, agent in sorted(_agents().items()):
+        p = algos.add_parser(name, help=agent.help)
+        add_settings(
+            p, agent.config_class, profile=_profile(name, agent.config_class), defaults=agent.cli_defaults
+        )
+        _run_options(p, name)
     return parser
 
 
@@ -314,24 +256,22 @@ def _make_config(cls: Any, settings: dict[str, Any], profile: str | None) -> Any
 
 def run_train(args: argparse.Namespace) -> dict[str, Any]:
     """Run ``mbplan train ALGO``; returns the summary."""
-    command = next(c for c in TRAIN_COMMANDS if c.name == args.algo)
-    agents = _agents()
-    cls = getattr(agents, command.config)
+    agent = _agents()[args.algo]
+    cls = agent.config_class
     settings = settings_of(args, cls)
-    if command.profile is None:
+    profile = _profile(args.algo, cls)
+    if profile is None and "env" in settings:
         settings["env"] = _env_id(settings["env"])
-    config = _make_config(cls, settings, command.profile)
+    config = _make_config(cls, settings, profile)
     _check_device(getattr(config, "device", "cpu"))
     try:
-        summary: dict[str, Any] = getattr(agents, command.agent)(config, args.out, quiet=args.quiet).train(
-            resume=args.resume
-        )
+        summary: dict[str, Any] = agent(config, args.out, quiet=args.quiet).train(resume=args.resume)
     except (ValueError, ImportError, gym.error.Error) as err:
         raise UsageError(str(err)) from None
     except KeyboardInterrupt:
         raise SystemExit(130) from None
     if not args.quiet:
-        print(f"{command.report(summary)}; results in {args.out}")
+        print(f"{agent.report(summary)}; results in {args.out}")
     return summary
 
 
@@ -471,15 +411,6 @@ def _positive(text: str) -> int:
     return int(value)
 
 
-def _trained_for(agent: Any) -> str:
-    """How far the agent was trained: env steps, episodes or trials."""
-    if hasattr(agent, "steps"):
-        return f"{agent.steps} env steps"
-    if hasattr(agent, "episodes_done"):
-        return f"{agent.episodes_done} episodes"
-    return f"{len(agent.records)} trials"
-
-
 def run_eval_command(args: argparse.Namespace) -> dict[str, Any]:
     """Run ``mbplan eval``: load the run read-only, play, print; returns the figures."""
     from mbplan.agents import load_trained
@@ -489,7 +420,7 @@ def run_eval_command(args: argparse.Namespace) -> dict[str, Any]:
         agent = load_trained(args.run, device=device)
         command = agent.command  # the run.json command load_trained chose the agent by
         if not args.quiet:
-            print(f"{args.run}: `mbplan {command}` at {_trained_for(agent)}", flush=True)
+            print(f"{args.run}: `mbplan {command}` at {agent.progress_text()}", flush=True)
         returns, lengths = [], []
         for i, ep in enumerate(agent.play_episodes(args.episodes, args.seed)):
             returns.append(ep.total)
@@ -506,7 +437,7 @@ def run_eval_command(args: argparse.Namespace) -> dict[str, Any]:
         f"{len(r)} episodes: mean return {r.mean():.1f}, median {np.median(r):.1f}, "
         f"min {r.min():.1f}, max {r.max():.1f}; mean length {np.mean(lengths):.0f} steps"
     )
-    return dict(returns=returns, lengths=lengths, command=command, trained_for=_trained_for(agent))
+    return dict(returns=returns, lengths=lengths, command=command, trained_for=agent.progress_text())
 
 
 def _port(text: str) -> int:

@@ -29,7 +29,7 @@ from mbplan.planners import PLANNERS, make_planner
 from mbplan.plotting import plot_episodes, write_trajectory
 from mbplan.rollout import RolloutCost, SequenceRolloutCost
 from mbplan.runs import RunDir
-from mbplan.settings import SettingError, check_settings, device_setting, setting
+from mbplan.settings import SettingError, check_settings, declare_task_settings, device_setting, setting
 from mbplan.speed import Choice, announce, choose_compile, cpu_description, rollout_saving_s
 from mbplan.speed import lines as speed_lines
 from mbplan.tasks import MUJOCO_TASKS, MujocoTask, Task, make_task
@@ -69,7 +69,7 @@ class PlanConfig:
             each frame).
     """
 
-    env: str
+    env: str = setting(task=False)
     model: str = setting("auto", choices=MODELS)
     planner: str = setting("cem", choices=lambda: sorted(PLANNERS))
     samples: int | None = setting(None, low=1)
@@ -79,7 +79,7 @@ class PlanConfig:
     noise_std: float | None = setting(None, low=0.0, low_open=True)
     episodes: int = setting(1, low=1)
     max_steps: int | None = setting(None, low=1)
-    seed: int = 0
+    seed: int = setting(0, task=False)
     device: str = device_setting()
     open_loop: bool = False
     terminal_cost: bool = False
@@ -87,14 +87,14 @@ class PlanConfig:
     compile: bool | None = None
     threads: int | None = setting(None, low=1)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
-    video: bool = False
+    video: bool = setting(False, task=False)
 
     def __post_init__(self) -> None:
         check_settings(self)
 
     def resolved(self, task: Task) -> PlanConfig:
         """This config with the model and the planner's settings the task's defaults fill in."""
-        d = task.defaults
+        d = task.settings_for("plan")
         model = self.model
         if model == "auto":
             model = "simulator" if isinstance(task, MujocoTask) else "true"
@@ -111,6 +111,9 @@ class PlanConfig:
             temperature=self.temperature if self.temperature is not None else d.get("temperature", 1.0),
             noise_std=self.noise_std if self.noise_std is not None else d.get("noise_std"),
         )
+
+
+declare_task_settings("plan", PlanConfig)  # a task's TaskSettings("plan", ...) are typed against it
 
 
 def check_plan(config: PlanConfig, task: Task) -> None:

@@ -19,11 +19,23 @@ import math
 import re
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING, dataclass, field
 from typing import Any
 
-__all__ = ["SettingError", "Spec", "check_settings", "device_setting", "field_docs", "setting", "spec_of"]
+__all__ = [
+    "SettingError",
+    "Spec",
+    "TaskSettings",
+    "check_field",
+    "check_settings",
+    "declare_task_settings",
+    "device_setting",
+    "field_docs",
+    "setting",
+    "spec_of",
+    "task_fields",
+]
 
 
 class SettingError(ValueError):
@@ -44,6 +56,8 @@ class Spec:
         metavar: names of a tuple's elements in the help.
         pattern: a regular expression a string must match whole, and ``pattern_doc``
             says it in words for the error message.
+        task: a task may set it (:class:`TaskSettings`); the run's own settings (its
+            env, seed, device, output) are not a task's to choose.
     """
 
     low: float | None = None
@@ -55,6 +69,7 @@ class Spec:
     metavar: tuple[str, ...] | None = None
     pattern: str | None = None
     pattern_doc: str = ""
+    task: bool = True
 
     def allowed(self) -> Sequence[str] | None:
         """The allowed strings now (a registry's current names), or None for any."""
@@ -76,9 +91,10 @@ def setting(
     metavar: tuple[str, ...] | None = None,
     pattern: str | None = None,
     pattern_doc: str = "",
+    task: bool = True,
 ) -> Any:
     """A dataclass field with its rules (see :class:`Spec`); ``default`` as in ``field``."""
-    spec = Spec(low, high, low_open, choices, flag, cli, metavar, pattern, pattern_doc)
+    spec = Spec(low, high, low_open, choices, flag, cli, metavar, pattern, pattern_doc, task)
     if default is MISSING:
         return field(metadata={_KEY: spec})
     return field(default=default, metadata={_KEY: spec})
@@ -177,6 +193,37 @@ def _check_scalar(name: str, value: Any, kind: type, spec: Spec) -> None:
         raise SettingError(f"{name} must be {_describe(spec, kind)}, got {value!r}")
 
 
+def check_field(cls: type, f: dataclasses.Field, value: Any) -> Any:
+    """``value`` of the field ``f`` of the config dataclass ``cls`` if its rules allow it.
+
+    Returns the value as stored: an ``int`` field's integral float (``5.0``, from JSON)
+    as ``int``, a tuple field's list as a tuple.
+
+    Raises:
+        SettingError: naming the field, the rule and the value.
+    """
+    kind, optional, is_tuple = field_type(cls, f.name)
+    if value is None:
+        if optional:
+            return None
+        raise SettingError(f"{f.name} must be set, got None")
+    spec = spec_of(f)
+    if is_tuple:
+        if isinstance(value, str) or not isinstance(value, Sequence):
+            raise SettingError(f"{f.name} must be a sequence of {kind.__name__}, got {value!r}")
+        for v in value:
+            _check_scalar(f.name, v, kind, spec)
+        want = len(spec.metavar) if spec.metavar else None
+        if want is not None and len(value) != want:
+            names = ", ".join(spec.metavar or ())
+            raise SettingError(f"{f.name} needs {want} values ({names}), got {value!r}")
+        if not value:
+            raise SettingError(f"{f.name} needs at least one value, got {value!r}")
+        return tuple(int(v) if kind is int else v for v in value)
+    _check_scalar(f.name, value, kind, spec)
+    return int(value) if kind is int and not isinstance(value, int) else value
+
+
 def check_settings(config: Any) -> None:
     """Refuse the first field of a config dataclass whose value breaks its rules.
 
@@ -188,30 +235,101 @@ def check_settings(config: Any) -> None:
     """
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
-        kind, optional, is_tuple = field_type(type(config), f.name)
-        if value is None:
-            if optional:
-                continue
-            raise SettingError(f"{f.name} must be set, got None")
-        spec = spec_of(f)
-        if is_tuple:
-            if isinstance(value, str) or not isinstance(value, Sequence):
-                raise SettingError(f"{f.name} must be a sequence of {kind.__name__}, got {value!r}")
-            for v in value:
-                _check_scalar(f.name, v, kind, spec)
-            want = len(spec.metavar) if spec.metavar else None
-            if want is not None and len(value) != want:
-                names = ", ".join(spec.metavar or ())
-                raise SettingError(f"{f.name} needs {want} values ({names}), got {value!r}")
-            if not value:
-                raise SettingError(f"{f.name} needs at least one value, got {value!r}")
-            object.__setattr__(config, f.name, tuple(int(v) if kind is int else v for v in value))
-            continue
-        _check_scalar(f.name, value, kind, spec)
-        if kind is int and not isinstance(value, int):
-            object.__setattr__(config, f.name, int(value))
+        checked = check_field(type(config), f, value)
+        if checked is not value:
+            object.__setattr__(config, f.name, checked)
+
+
+def task_fields(cls: type) -> tuple[str, ...]:
+    """The fields of the config dataclass ``cls`` a task may set (:attr:`Spec.task`)."""
+    return tuple(f.name for f in dataclasses.fields(cls) if spec_of(f).task)
+
+
+#: The config each name of :class:`TaskSettings` is typed against (:func:`declare_task_settings`).
+SCHEMAS: dict[str, type] = {}
+_PENDING: list[TaskSettings] = []
+
+
+class TaskSettings(Mapping[str, Any]):
+    """A task's settings for one agent (or ``mbplan plan``), typed against its config.
+
+    ``TaskSettings("pets", horizon=20, hidden=200)`` says: for this task, PETS plans 20
+    steps ahead with 200-unit members, unless the user says otherwise. Every name must
+    be a field of the agent's config that a task may set (:func:`task_fields`), and
+    every value must pass that field's rules; both are checked when the settings are
+    made, or, made before the agent's config is declared (a task module imported before
+    the agents), when it is. A user's flags win over them; they win over the config's
+    own defaults.
+
+    Args:
+        agent: the agent's name in the registry (``"pets"``, ``"mbpo"``, ``"vmpc"``,
+            ...), or ``"plan"`` for ``mbplan plan``'s planner settings.
+        **values: the settings.
+
+    Raises:
+        SettingError: a name the config has not (or a task may not set), or a bad
+            value; one line naming the agent, the setting and the rule.
+    """
+
+    def __init__(self, agent: str, /, **values: Any) -> None:
+        if not isinstance(agent, str) or not agent:
+            raise SettingError(f"TaskSettings takes an agent's name first, got {agent!r}")
+        self.agent = agent
+        self._values = dict(values)
+        if agent in SCHEMAS:
+            self.check()
+        else:
+            _PENDING.append(self)
+
+    def check(self) -> None:
+        """Check the names and values against the agent's config (declared by now).
+
+        Raises:
+            SettingError: as the class says.
+        """
+        cls = SCHEMAS[self.agent]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        allowed = task_fields(cls)
+        for name, value in self._values.items():
+            if name not in allowed:
+                why = "is the run's own, not a task's" if name in fields else "is not one of its settings"
+                raise SettingError(
+                    f"task settings for {self.agent}: {name!r} {why} ({cls.__name__}; a task may set: "
+                    f"{', '.join(allowed)})"
+                )
+            try:
+                self._values[name] = check_field(cls, fields[name], value)
+            except SettingError as err:
+                raise SettingError(f"task settings for {self.agent}: {err}") from None
+
+    def __getitem__(self, name: str) -> Any:
+        return self._values[name]
+
+    def __iter__(self) -> typing.Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{k}={v!r}" for k, v in self._values.items())
+        return f"TaskSettings({self.agent!r}{', ' if inner else ''}{inner})"
+
+
+def declare_task_settings(agent: str, cls: type) -> None:
+    """Type :class:`TaskSettings` named ``agent`` against the config dataclass ``cls``,
+    and check those made before.
+
+    Raises:
+        SettingError: settings made before that ``cls`` refuses.
+    """
+    SCHEMAS[agent] = cls
+    waiting = [t for t in _PENDING if t.agent == agent]
+    _PENDING[:] = [t for t in _PENDING if t.agent != agent]
+    for settings in waiting:
+        settings.check()
 
 
 def device_setting(default: str = "cpu") -> Any:
     """A torch device field: ``cpu``, ``cuda`` or ``cuda:N`` (that it exists is the run's check)."""
-    return setting(default, pattern=r"cpu|cuda(:\d+)?", pattern_doc="cpu, cuda or cuda:N")
+    return setting(default, pattern=r"cpu|cuda(:\d+)?", pattern_doc="cpu, cuda or cuda:N", task=False)

@@ -202,18 +202,19 @@ def test_cli(tmp_path) -> None:
 
 
 def test_hoppers_profile_is_the_measured_setting_and_a_users_flags_win(tmp_path, capsys) -> None:
+    from mbplan.settings import TaskSettings
     from mbplan.tasks import HopperTask, Task
 
     hopper = ValueMPCConfig.for_env("Hopper-v5")
-    for name, value in HopperTask.vmpc_defaults.items():
+    for name, value in HopperTask().settings_for("vmpc").items():
         assert getattr(hopper, name) == value
     assert (hopper.value_fit, hopper.horizon, hopper.explore_optimism) == ("td", 5, 1.0)
     assert ValueMPCConfig.for_env("Hopper-v5", horizon=8, explore_optimism=None).horizon == 8
     assert ValueMPCConfig.for_env("Hopper-v5", explore_optimism=0.0).explore_optimism == 0.0
     assert ValueMPCConfig.for_env("InvertedPendulum-v5") == ValueMPCConfig()  # no profile: the dataclass's
     mine = Task.from_functions("Hopper-v5", cost=lambda x, u, y: x[:, 0], env_id="my/Hop-v0",
-                               vmpc_defaults={"horizon": 7})  # fmt: skip
-    assert mine.vmpc_defaults == {"horizon": 7}
+                               settings=[TaskSettings("vmpc", horizon=7)])  # fmt: skip
+    assert mine.settings_for("vmpc") == {"horizon": 7}
     with pytest.raises(ValueError, match="unknown env id 'Nope-v0'") as err:
         ValueMPCConfig.for_env("Nope-v0")
     assert "--reward" not in str(err.value)  # vmpc cannot learn a reward: no such way out

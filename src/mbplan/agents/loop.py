@@ -15,7 +15,8 @@ learning run does, the same way for all of them::
 
 An agent implements :meth:`~RunLoop.finished`, :meth:`~RunLoop.step`,
 :meth:`~RunLoop.checkpoint_state`, :meth:`~RunLoop.restore_checkpoint`,
-:meth:`~RunLoop.progress_rows`, :meth:`~RunLoop.progress_text` and
+:meth:`~RunLoop.progress_rows`, :meth:`~RunLoop.progress_text`,
+:meth:`~RunLoop.play_episodes` (what ``mbplan eval`` plays) and
 :meth:`~RunLoop.summary`, and calls :meth:`~RunLoop.log` when a unit ends in a row of
 ``progress.csv`` (an episode, an evaluation, a trial): the row is written, then a
 checkpoint that holds it, so a kill between the two replays the unit and rewrites its
@@ -43,6 +44,7 @@ import dataclasses
 import sys
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 from types import FrameType
@@ -50,6 +52,7 @@ from typing import Any, ClassVar
 
 from tqdm import tqdm
 
+from mbplan.agents.evaluation import Episode
 from mbplan.runs import (
     RunDir,
     RunError,
@@ -165,8 +168,20 @@ class RunLoop(ABC):
         """How far the run is, for people: e.g. ``"3 episodes, 150 transitions"``."""
 
     @abstractmethod
+    def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
+        """``episodes`` episodes of the controller as it stands, each played as the iterator
+        is advanced, from the starts ``seed, seed + 1, ...`` (the agent's evaluation starts
+        when None); nothing is stored (``mbplan eval``)."""
+
+    @abstractmethod
     def summary(self) -> dict[str, Any]:
         """The run's final figures (and its final plots); the loop adds the speed choices and CPU."""
+
+    @classmethod
+    def report(cls, summary: dict[str, Any]) -> str:
+        """The line ``mbplan train`` prints at the end, from the summary."""
+        final = summary.get("final_return")
+        return f"final return {final:.1f}" if isinstance(final, int | float) else "finished"
 
     def begin(self) -> None:  # noqa: B027 - optional hook
         """Runs once inside the signal handlers, before the first unit (e.g. the env's first reset)."""

@@ -48,7 +48,7 @@ from mbplan.settings import SettingError, setting
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.training import IMPROVEMENT, STOP_ON
 
-#: The per-env defaults live on each task (``Task.mbpo_defaults``); why they are what
+#: The per-env defaults live on each task (``Task.settings`` for ``"mbpo"``); why they are what
 #: they are. From the MBPO paper's configurations where it has the env
 #: (InvertedPendulum: 250-step epochs, k = 1, and G = 20, the issue's default, where
 #: the paper's config has 10: measured, 20 reaches the 1 000 ceiling after a median
@@ -156,12 +156,12 @@ class MBPOConfig(SACConfig):
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> MBPOConfig:
-        """The task's defaults (``Task.mbpo_defaults``), then ``overrides`` (``None`` values ignored).
+        """The task's settings for ``"mbpo"`` (``Task.settings``), then ``overrides`` (None ignored).
 
         Args:
             env: a task, or the id (or ``module:attr``) of one.
         """
-        env_id, values = agent_settings(env, "mbpo_defaults", overrides)
+        env_id, values = agent_settings(env, "mbpo", overrides)
         if "rollout_schedule" in values:
             values["rollout_schedule"] = tuple(int(v) for v in values["rollout_schedule"])
         return cls(env=env_id, **values)
@@ -195,6 +195,11 @@ class MBPO(SAC):
     config_class = MBPOConfig
     help = "SAC on short branched rollouts of a probabilistic ensemble"
     cli_defaults = {"reward": "auto"}
+
+    @classmethod
+    def report(cls, summary: dict[str, Any]) -> str:
+        return f"{super().report(summary)}, {summary['s_per_env_step']:.3f} s/env step"
+
     # settings older runs were made with before the setting existed
     LEGACY_SETTINGS = {
         **SAC.LEGACY_SETTINGS,

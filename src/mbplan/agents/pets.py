@@ -115,9 +115,9 @@ class PETSConfig:
             when None.
     """
 
-    env: str
+    env: str = setting(task=False)
     episodes: int = setting(10, low=1)
-    seed: int = 0
+    seed: int = setting(0, task=False)
     seed_episodes: int = setting(1, low=0)
     horizon: int = setting(25, low=1)
     population: int = setting(200, low=2)
@@ -137,10 +137,10 @@ class PETSConfig:
     max_steps: int | None = setting(None, low=1)
     device: str = device_setting()
     bfloat16: bool | None = None
-    tensorboard: bool = False
+    tensorboard: bool = setting(False, task=False)
     reward: str = setting("task", choices=("auto", *REWARDS))
-    video: bool = False
-    video_every: int | None = setting(None, low=1)
+    video: bool = setting(False, task=False)
+    video_every: int | None = setting(None, low=1, task=False)
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -148,12 +148,12 @@ class PETSConfig:
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> PETSConfig:
-        """The task's defaults (``Task.pets_defaults``), then ``overrides`` (``None`` values ignored).
+        """The task's settings for ``"pets"`` (``Task.settings``), then ``overrides`` (None ignored).
 
         Args:
             env: a task, or the id (or ``module:attr``) of one.
         """
-        env_id, values = agent_settings(env, "pets_defaults", overrides)
+        env_id, values = agent_settings(env, "pets", overrides)
         return cls(env=env_id, **values)
 
 
@@ -175,6 +175,10 @@ class PETS(RunLoop):
     LEGACY_SETTINGS = {"stop_on": "nll", "reward": "task", "risk": 0.0, "holdout_ratio": 0.1,
                        "bfloat16": False, "particles": 20}  # fmt: skip
     KEPT_CHOICES = ("bfloat16", "particles")
+
+    @classmethod
+    def report(cls, summary: dict[str, Any]) -> str:
+        return f"final return {summary['final_return']:.1f}, best {summary['best_return']:.1f}"
 
     def __init__(
         self, config: PETSConfig, out: str | Path, quiet: bool = False, task: Task | None = None

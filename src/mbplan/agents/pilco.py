@@ -267,6 +267,11 @@ class PILCO(RunLoop):
     FREE_SETTINGS = ("trials", "video", "video_every")
     on_stop = "drop"  # a trial's optimisation cannot be stopped half-way and continued
 
+    @classmethod
+    def report(cls, summary: dict[str, Any]) -> str:
+        solved = f"solved at trial {summary['trials_to_solve']}" if summary["solved"] else "not solved"
+        return f"{solved}; {summary['experience_s']:.1f} s of experience"
+
     def __init__(
         self, config: PILCOConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:

@@ -25,23 +25,11 @@ from typing import Any
 
 import gymnasium as gym
 
-from mbplan.agents.mbpo import MBPO, MBPOConfig
-from mbplan.agents.pets import PETS, PETSConfig
-from mbplan.agents.pilco import PILCO, PILCOConfig
-from mbplan.agents.sac import SAC, SACConfig
-from mbplan.agents.vmpc import ValueMPC, ValueMPCConfig
+from mbplan.agents.loop import RunLoop
+from mbplan.agents.registry import agent_for_command, agents
 from mbplan.runs import RUN_FILE, RunDir, RunError
 from mbplan.tasks import load_reference
 from mbplan.tasks.base import Task
-
-#: The agent and config class of each training command's runs.
-AGENTS: dict[str, tuple[type[Any], type[Any]]] = {
-    "train pets": (PETS, PETSConfig),
-    "train pilco": (PILCO, PILCOConfig),
-    "train sac": (SAC, SACConfig),
-    "train mbpo": (MBPO, MBPOConfig),
-    "train vmpc": (ValueMPC, ValueMPCConfig),
-}
 
 #: Settings a read-only load turns off: they would write into the run's folder.
 _WRITERS = {"video": False, "tensorboard": False}
@@ -99,12 +87,13 @@ def _register_users_task(folder: Path) -> None:
 
 def load_trained(
     run: str | Path, *, device: str | None = None, task: Task | None = None, quiet: bool = True
-) -> PETS | PILCO | SAC:
+) -> RunLoop:
     """The agent of the training run in ``run`` at its newest checkpoint, read-only.
 
-    A :class:`ValueMPC` or :class:`MBPO` run comes back as that class (both are
-    :class:`SAC` subclasses). Nothing is written into ``run``; calling ``train(resume=True)``
-    on the agent afterwards continues the run as ``--resume`` would.
+    The agent is the registry's for the run's command (``run.json``), so a run of an
+    agent a package added comes back as that package's class. Nothing is written into
+    ``run``; calling ``train(resume=True)`` on the agent afterwards continues the run as
+    ``--resume`` would.
 
     Args:
         run: the run folder (``--out`` of ``mbplan train ALGO``).
@@ -122,10 +111,11 @@ def load_trained(
     if not (folder.path / RUN_FILE).exists():
         raise RunError(f"{folder.path}: no {RUN_FILE}, so not an mbplan run")
     command = folder.owner()
-    if command not in AGENTS:
-        known = ", ".join(f"`mbplan {c}`" for c in AGENTS)
+    agent_cls = agent_for_command(command)
+    if agent_cls is None:
+        known = ", ".join(f"`mbplan train {name}`" for name in sorted(agents()))
         raise RunError(f"{folder.path} holds a `mbplan {command}` run, not a trained agent ({known})")
-    agent_cls, config_cls = AGENTS[command]
+    config_cls = agent_cls.config_class
     overrides = {"device": device} if device is not None else {}
     config = trained_config(folder.path, config_cls, **overrides)
     kwargs: dict[str, Any] = {"quiet": quiet}
@@ -139,5 +129,4 @@ def load_trained(
         raise RunError(f"{folder.path}: {err}") from None
     if not agent.load_checkpoint(read_only=True):
         raise RunError(f"{folder.path} holds no checkpoint yet")
-    result: PETS | PILCO | SAC = agent
-    return result
+    return agent

@@ -92,7 +92,7 @@ class ValueMPCConfig(SACConfig):
         particles: trajectory-sampling particles per sequence (model ensemble).
     """
 
-    env: str = "InvertedPendulum-v5"
+    env: str = setting("InvertedPendulum-v5", task=False)
     eval_episodes: int = setting(1, low=1)
     model: str = setting("simulator", choices=MODELS)
     planner: str = setting("cem", choices=lambda: sorted(PLANNERS))
@@ -128,7 +128,7 @@ class ValueMPCConfig(SACConfig):
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> ValueMPCConfig:
-        """The task's defaults (``Task.vmpc_defaults``), then ``overrides`` (``None`` values ignored).
+        """The task's settings for ``"vmpc"`` (``Task.settings``), then ``overrides`` (None ignored).
 
         Hopper-v5's are the setting measured in BENCHMARKS.md (the TD value, H = 5,
         CEM 128 x 2, exploration noise 0.1 and optimism 1); a task without any gets the
@@ -140,7 +140,7 @@ class ValueMPCConfig(SACConfig):
         Raises:
             ValueError: an env mbplan has no task for (the message names the known ones).
         """
-        env_id, values = agent_settings(env, "vmpc_defaults", overrides, learned_reward=False)
+        env_id, values = agent_settings(env, "vmpc", overrides, learned_reward=False)
         return cls(env=env_id, **values)
 
 
@@ -162,6 +162,12 @@ class ValueMPC(SAC):
     name = "vmpc"
     config_class = ValueMPCConfig
     help = "value-guided MPC: short-horizon planning bootstrapped by SAC's critic, with policy proposals"
+
+    @classmethod
+    def report(cls, summary: dict[str, Any]) -> str:
+        ret, speed = summary["final_return"], summary["s_per_env_step"]
+        return f"final MPC evaluation return {ret:.1f}, {speed:.3f} s/env step"
+
     #: Settings added after checkpoints were written, with the value their code had.
     LEGACY_SETTINGS = {
         **SAC.LEGACY_SETTINGS,

@@ -98,11 +98,7 @@ class LearnedTask(Task):
         self.env_id = env_id  # type: ignore[misc]
         self.base = base
         if base is not None:
-            self.defaults, self.pets_defaults, self.mbpo_defaults = (  # type: ignore[misc]
-                base.defaults,
-                base.pets_defaults,
-                base.mbpo_defaults,
-            )
+            self.settings = base.settings  # type: ignore[misc]
             self.obs_labels = base.obs_labels  # type: ignore[misc]
             self.signals = base.signals  # type: ignore[misc]
         else:

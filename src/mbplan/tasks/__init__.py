@@ -158,10 +158,10 @@ def resolve_reward(env: str | Task, reward: str | None) -> str | None:
 
 
 def agent_settings(
-    env: str | Task, profile: str, overrides: dict[str, Any], *, learned_reward: bool = True
+    env: str | Task, agent: str, overrides: dict[str, Any], *, learned_reward: bool = True
 ) -> tuple[str, dict[str, Any]]:
-    """The task id of ``env`` and an agent's settings: the task's ``profile`` (e.g.
-    ``"pets_defaults"``), then the ``overrides`` that are not ``None``.
+    """The task id of ``env`` and an agent's settings: the task's settings for ``agent``
+    (:meth:`Task.settings_for`, e.g. ``"pets"``), then the ``overrides`` that are not ``None``.
 
     An env mbplan has no task for has no defaults, and is allowed only with
     ``reward="learned"`` among the overrides, for an agent that can learn its reward
@@ -182,7 +182,7 @@ def agent_settings(
                 raise
             raise ValueError(f"{err}; or learn its reward and termination: --reward learned") from None
     env_id = task.env_id if task is not None else str(env)
-    defaults = getattr(task, profile) if task is not None else {}
+    defaults = task.settings_for(agent) if task is not None else {}
     return env_id, {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
 
 

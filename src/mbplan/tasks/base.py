@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mbplan.settings import SettingError, TaskSettings
+
 
 def stack_columns(columns: list[Tensor]) -> Tensor:
     """Stack ``nx`` tensors of shape ``(B,)`` into a ``(B, nx)`` state, column-major.
@@ -82,9 +84,9 @@ class Task(ABC):
     Subclasses set ``env_id`` and implement :meth:`cost`; tasks whose equations are
     known also implement :meth:`dynamics`, and tasks that can end early
     :meth:`terminated`. A task from plain functions: :meth:`from_functions`. What each
-    entry point needs to know about the env lives here too, as plain settings: the
-    planner's (:attr:`defaults`), PETS's and MBPO's config overrides, PILCO's spec, the
-    plots' observation labels. Register a task with :func:`mbplan.tasks.register` (or
+    entry point needs to know about the env lives here too: the planner's and each
+    agent's settings for this env (:attr:`settings`, typed against the agent's config),
+    PILCO's spec, the plots' observation labels. Register a task with :func:`mbplan.tasks.register` (or
     a ``mbplan.tasks`` entry point) and every entry point finds it by its id.
 
     Args:
@@ -93,14 +95,10 @@ class Task(ABC):
     """
 
     env_id: ClassVar[str]
-    #: Planner settings that work for this task: horizon, samples, noise, temperature.
-    defaults: ClassVar[dict[str, Any]] = {}
-    #: :class:`~mbplan.agents.PETSConfig` fields this task sets (a user's flags win).
-    pets_defaults: ClassVar[dict[str, Any]] = {}
-    #: :class:`~mbplan.agents.MBPOConfig` fields this task sets (a user's flags win).
-    mbpo_defaults: ClassVar[dict[str, Any]] = {}
-    #: :class:`~mbplan.agents.ValueMPCConfig` fields this task sets (a user's flags win).
-    vmpc_defaults: ClassVar[dict[str, Any]] = {}
+    #: The settings that work for this env, one :class:`~mbplan.settings.TaskSettings`
+    #: per agent (``"pets"``, ``"mbpo"``, ``"vmpc"``, ...) and ``"plan"`` for the planner
+    #: of ``mbplan plan`` (horizon, samples, noise, temperature); a user's flags win.
+    settings: ClassVar[Sequence[TaskSettings]] = ()
     #: :class:`~mbplan.agents.pilco.PILCOSpec` fields, for tasks PILCO can learn.
     pilco_spec: ClassVar[dict[str, Any] | None] = None
     #: Names of the observation's entries, for plots and ``trajectory.csv``.
@@ -116,6 +114,21 @@ class Task(ABC):
         """A fresh env with this task's settings (``kwargs`` override them)."""
         return gym.make(self.env_id, **{**self.env_kwargs, **kwargs})
 
+    def settings_for(self, agent: str) -> dict[str, Any]:
+        """This task's settings for ``agent`` (``"plan"`` for the planner's), checked; {} if none.
+
+        Raises:
+            SettingError: settings whose agent was declared after they were made and
+                that its config refuses.
+        """
+        out: dict[str, Any] = {}
+        for entry in self.settings:
+            if not isinstance(entry, TaskSettings):
+                raise SettingError(f"task {self.env_id!r}: settings holds {entry!r}, not a TaskSettings")
+            if entry.agent == agent:
+                out.update(entry)
+        return out
+
     @classmethod
     def from_functions(
         cls,
@@ -127,10 +140,7 @@ class Task(ABC):
         dynamics: Callable[[Tensor, Tensor], Tensor] | None = None,
         preprocess: Callable[[Tensor], Tensor] | None = None,
         cost_to_go: Callable[[Tensor], Tensor] | None = None,
-        defaults: dict[str, Any] | None = None,
-        pets_defaults: dict[str, Any] | None = None,
-        mbpo_defaults: dict[str, Any] | None = None,
-        vmpc_defaults: dict[str, Any] | None = None,
+        settings: Sequence[TaskSettings] = (),
         pilco_spec: dict[str, Any] | None = None,
         obs_labels: list[str] | None = None,
         signals: Sequence[Signal] = (),
@@ -150,12 +160,14 @@ class Task(ABC):
             dynamics: the true ``dynamics(state, action) -> next_state``, if known.
             preprocess: model input features of observations (identity by default).
             cost_to_go: a terminal cost ``V(x_H) (B,)``, if there is one.
-            defaults, pets_defaults, mbpo_defaults, vmpc_defaults, pilco_spec, obs_labels,
-                signals: as the class attributes of the same names.
+            settings: the planner's and the agents' settings for this env, e.g.
+                ``[TaskSettings("pets", horizon=15), TaskSettings("plan", samples=200)]``.
+            pilco_spec, obs_labels, signals: as the class attributes of the same names.
             **env_kwargs: settings of the env, passed to ``gymnasium.make`` or the factory.
 
         Raises:
-            ValueError: a factory without ``env_id``, or a ``cost`` that is not callable.
+            ValueError: a factory without ``env_id``, a ``cost`` that is not callable, or
+                settings that are not :class:`~mbplan.settings.TaskSettings`.
         """
         if not callable(cost):
             raise ValueError(f"cost must be a function (state, action, next_state) -> (B,), got {cost!r}")
@@ -163,10 +175,13 @@ class Task(ABC):
             if not isinstance(env, str):
                 raise ValueError("a task made from an env factory needs env_id=")
             env_id = env
+        if isinstance(settings, TaskSettings | dict) or any(
+            not isinstance(t, TaskSettings) for t in settings
+        ):
+            raise ValueError(f"task {env_id!r}: settings must be a list of TaskSettings, got {settings!r}")
         return FunctionTask(
             env_id, env, cost, terminated=terminated, dynamics=dynamics, preprocess=preprocess,
-            cost_to_go=cost_to_go, defaults=defaults or {}, pets_defaults=pets_defaults or {},
-            mbpo_defaults=mbpo_defaults or {}, vmpc_defaults=vmpc_defaults or {}, pilco_spec=pilco_spec,
+            cost_to_go=cost_to_go, settings=tuple(settings), pilco_spec=pilco_spec,
             obs_labels=obs_labels, signals=signals, **env_kwargs,
         )  # fmt: skip
 
@@ -271,10 +286,7 @@ class FunctionTask(Task):
         dynamics: Callable[[Tensor, Tensor], Tensor] | None,
         preprocess: Callable[[Tensor], Tensor] | None,
         cost_to_go: Callable[[Tensor], Tensor] | None,
-        defaults: dict[str, Any],
-        pets_defaults: dict[str, Any],
-        mbpo_defaults: dict[str, Any],
-        vmpc_defaults: dict[str, Any],
+        settings: tuple[TaskSettings, ...],
         pilco_spec: dict[str, Any] | None,
         obs_labels: list[str] | None,
         signals: Sequence[Signal] = (),
@@ -284,8 +296,7 @@ class FunctionTask(Task):
         self.env_id = env_id  # type: ignore[misc]
         self._env, self._cost, self._terminated = env, cost, terminated
         self._dynamics, self._preprocess, self._cost_to_go = dynamics, preprocess, cost_to_go
-        self.defaults, self.pets_defaults, self.mbpo_defaults = defaults, pets_defaults, mbpo_defaults  # type: ignore[misc]
-        self.vmpc_defaults = vmpc_defaults  # type: ignore[misc]
+        self.settings = settings  # type: ignore[misc]
         self.pilco_spec, self.obs_labels = pilco_spec, obs_labels  # type: ignore[misc]
         self.signals = tuple(signals)  # type: ignore[misc]
 

@@ -16,6 +16,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
+from mbplan.settings import TaskSettings
 from mbplan.tasks.base import Signal, Task, TorchTaskEnv
 
 
@@ -30,8 +31,10 @@ class Cart1DTask(Task):
     env_id = "mbplan/Cart1D-v0"
     obs_labels: ClassVar[list[str] | None] = ["x", "v"]
     signals = (Signal("position", "m", 0), Signal("velocity", "m/s", 1))
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=50, samples=500, noise_std=0.5, temperature=0.5, iterations=5, max_steps=50
+    settings = (
+        TaskSettings(
+            "plan", horizon=50, samples=500, noise_std=0.5, temperature=0.5, iterations=5, max_steps=50
+        ),
     )
     DT, FRICTION = 0.1, 0.1
 

@@ -19,6 +19,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
+from mbplan.settings import TaskSettings
 from mbplan.tasks.base import Signal, Task, TorchTaskEnv, stack_columns
 
 
@@ -26,14 +27,26 @@ class CartPoleSwingUpTask(Task):
     """Swing the pole up from hanging down and balance it with the cart near 0."""
 
     env_id = "mbplan/CartPoleSwingUp-v0"
-    #: CEM 200 x 5 (it holds the swing-up 5 of 5 through the true dynamics, iCEM 2-3) and
-    #: refits on all the transitions for 1 000 epochs (no holdout: 4-20 rows stopped the
-    #: fits with 5-10x the open-loop error); 4 of 5 seeds solved within 10 episodes,
-    #: against 3 of 5 with the holdout refits (BENCHMARKS.md, issue 24).
-    pets_defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=25, hidden=200, depth=3, planner="cem", population=200,
-        holdout_ratio=0.0, epochs=1000, patience=1000,
-    )  # fmt: skip
+    settings = (
+        # CEM 200 x 5 (it holds the swing-up 5 of 5 through the true dynamics, iCEM 2-3) and
+        # refits on all the transitions for 1 000 epochs (no holdout: 4-20 rows stopped the
+        # fits with 5-10x the open-loop error); 4 of 5 seeds solved within 10 episodes,
+        # against 3 of 5 with the holdout refits (BENCHMARKS.md, issue 24).
+        TaskSettings(
+            "pets",
+            horizon=25,
+            hidden=200,
+            depth=3,
+            planner="cem",
+            population=200,
+            holdout_ratio=0.0,
+            epochs=1000,
+            patience=1000,
+        ),
+        TaskSettings(
+            "plan", horizon=25, samples=500, noise_std=5.0, temperature=0.1, iterations=5, max_steps=40
+        ),
+    )
     obs_labels: ClassVar[list[str] | None] = ["x", "x_dot", "theta", "theta_dot"]
     signals = (Signal("pole angle (0 down, pi up)", "rad", 2), Signal("cart position", "m", 0))
     #: PILCO's cart-pole: dt 0.1 s, 4 s, x_0 ~ N(0, 0.1^2 I) hanging down, |F| <= 10 N,
@@ -44,9 +57,6 @@ class CartPoleSwingUpTask(Task):
         u_max=[10.0], horizon=40, init_mean=[0.0, 0.0, 0.0, 0.0], init_std=0.1, dt=0.1,
         labels=["x (m)", "x_dot (m/s)", "theta (rad)", "theta_dot (rad/s)"],
     )  # fmt: skip
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=25, samples=500, noise_std=5.0, temperature=0.1, iterations=5, max_steps=40
-    )
     M_CART, M_POLE, LENGTH, FRICTION, G, DT = 0.5, 0.5, 0.5, 0.1, 9.82, 0.1
     SUBSTEPS = 4
     COST_WIDTH = 0.25

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mbplan.settings import TaskSettings
 from mbplan.tasks.base import Signal, Task
 
 
@@ -128,17 +129,20 @@ class HalfCheetahTask(MujocoTask):
     nq, nv, dt = 9, 9, 0.05
     obs_qpos_skip = 1
     CTRL_WEIGHT = 0.1
-    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
-    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
-        total_steps=400_000,
-        epoch_length=1000,
-        learning_starts=5000,
-        eval_every=1000,
-        target_entropy=-3.0,
-        rollout_schedule=(20, 100, 1, 1),
-    )
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=20, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
+    settings = (
+        TaskSettings("pets", horizon=30, hidden=200, depth=4, stop_on="mse"),
+        TaskSettings(
+            "mbpo",
+            total_steps=400_000,
+            epoch_length=1000,
+            learning_starts=5000,
+            eval_every=1000,
+            target_entropy=-3.0,
+            rollout_schedule=(20, 100, 1, 1),
+        ),
+        TaskSettings(
+            "plan", horizon=20, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
+        ),
     )
 
     def preprocess(self, state: Tensor) -> Tensor:
@@ -172,31 +176,35 @@ class HopperTask(MujocoTask):
     nq, nv, dt = 6, 6, 0.008
     obs_qpos_skip = 1
     CTRL_WEIGHT = 1e-3
-    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=30, hidden=200, depth=4, stop_on="mse")
-    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
-        total_steps=125_000,
-        epoch_length=1000,
-        learning_starts=5000,
-        eval_every=1000,
-        target_entropy=-1.0,
-        rollout_schedule=(20, 150, 1, 15),
-    )
-    #: BENCHMARKS.md's Hopper-v5 setting of value-guided MPC (issue 21): with MuJoCo or
-    #: the ensemble as the model it walks the 1 000 steps (>= 2 500) on the seeds measured.
-    vmpc_defaults: ClassVar[dict[str, Any]] = dict(
-        total_steps=50_000,
-        learning_starts=1000,
-        eval_every=2500,
-        value_fit="td",
-        horizon=5,
-        samples=128,
-        iterations=2,
-        proposals=0,
-        explore_noise=0.1,
-        explore_optimism=1.0,
-    )
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=30, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
+    settings = (
+        TaskSettings("pets", horizon=30, hidden=200, depth=4, stop_on="mse"),
+        TaskSettings(
+            "mbpo",
+            total_steps=125_000,
+            epoch_length=1000,
+            learning_starts=5000,
+            eval_every=1000,
+            target_entropy=-1.0,
+            rollout_schedule=(20, 150, 1, 15),
+        ),
+        # BENCHMARKS.md's Hopper-v5 setting of value-guided MPC (issue 21): with MuJoCo or
+        # the ensemble as the model it walks the 1 000 steps (>= 2 500) on the seeds measured.
+        TaskSettings(
+            "vmpc",
+            total_steps=50_000,
+            learning_starts=1000,
+            eval_every=2500,
+            value_fit="td",
+            horizon=5,
+            samples=128,
+            iterations=2,
+            proposals=0,
+            explore_noise=0.1,
+            explore_optimism=1.0,
+        ),
+        TaskSettings(
+            "plan", horizon=30, samples=200, noise_std=0.5, temperature=0.5, iterations=3, max_steps=1000
+        ),
     )
 
     @staticmethod
@@ -238,21 +246,24 @@ class InvertedPendulumTask(MujocoTask):
     signals = SIGNALS["InvertedPendulum-v5"]
     nq, nv, dt = 2, 2, 0.04
     obs_qpos_skip = 0
-    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
-    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
-        total_steps=5000,
-        epoch_length=250,
-        learning_starts=500,
-        eval_every=250,
-        rollout_schedule=(1, 15, 1, 1),
-        model_patience=25,
-        model_stop_on="nll",
-        model_min_improvement=0.0,
-        model_improvement="mean",
-        model_max_holdout=None,
-    )
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=15, samples=200, noise_std=1.0, temperature=0.1, iterations=3, max_steps=1000
+    settings = (
+        TaskSettings("pets", horizon=25, hidden=200, depth=3),
+        TaskSettings(
+            "mbpo",
+            total_steps=5000,
+            epoch_length=250,
+            learning_starts=500,
+            eval_every=250,
+            rollout_schedule=(1, 15, 1, 1),
+            model_patience=25,
+            model_stop_on="nll",
+            model_min_improvement=0.0,
+            model_improvement="mean",
+            model_max_holdout=None,
+        ),
+        TaskSettings(
+            "plan", horizon=15, samples=200, noise_std=1.0, temperature=0.1, iterations=3, max_steps=1000
+        ),
     )
 
     @staticmethod
@@ -305,9 +316,11 @@ class ReacherTask(MujocoTask):
     nq, nv, dt = 4, 4, 0.02
     CTRL_WEIGHT = 1.0
     LINK1, LINK2 = 0.1, 0.11
-    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=25, hidden=200, depth=3)
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=15, samples=200, noise_std=0.5, temperature=0.05, iterations=3, max_steps=50
+    settings = (
+        TaskSettings("pets", horizon=25, hidden=200, depth=3),
+        TaskSettings(
+            "plan", horizon=15, samples=200, noise_std=0.5, temperature=0.05, iterations=3, max_steps=50
+        ),
     )
 
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mbplan.settings import TaskSettings
 from mbplan.tasks.base import Signal, Task, stack_columns
 
 
@@ -22,25 +23,31 @@ class PendulumTask(Task):
     """Swing the pendulum up and hold it (Gymnasium ``Pendulum-v1``)."""
 
     env_id = "Pendulum-v1"
-    pets_defaults: ClassVar[dict[str, Any]] = dict(horizon=20, hidden=200, depth=3)
+    settings = (
+        TaskSettings("pets", horizon=20, hidden=200, depth=3),
+        TaskSettings(
+            "mbpo",
+            total_steps=3000,
+            epoch_length=250,
+            learning_starts=250,
+            eval_every=250,
+            rollout_schedule=(1, 15, 5, 5),
+            model_train_freq=100,
+            model_patience=25,
+            model_stop_on="nll",
+            model_min_improvement=0.0,
+            model_improvement="mean",
+            model_max_holdout=None,
+            gradient_steps=30,
+        ),
+        TaskSettings(
+            "plan", horizon=30, samples=1000, noise_std=1.0, temperature=1.0, iterations=5, max_steps=200
+        ),
+    )
     obs_labels: ClassVar[list[str] | None] = ["cos th", "sin th", "th_dot"]
     signals = (
         Signal("angle from upright", "rad", of=lambda o: np.arctan2(o[:, 1], o[:, 0])),
         Signal("angular velocity", "rad/s", 2),
-    )
-    mbpo_defaults: ClassVar[dict[str, Any]] = dict(
-        total_steps=3000,
-        epoch_length=250,
-        learning_starts=250,
-        eval_every=250,
-        rollout_schedule=(1, 15, 5, 5),
-        model_train_freq=100,
-        model_patience=25,
-        model_stop_on="nll",
-        model_min_improvement=0.0,
-        model_improvement="mean",
-        model_max_holdout=None,
-        gradient_steps=30,
     )
     #: Gymnasium's pendulum started hanging down: |u| <= 2, 3 s at 0.05 s, cost width
     #: 0.5 on the tip of the 1 m pole.
@@ -49,9 +56,6 @@ class PendulumTask(Task):
         cost_matrix=[[1.0, 0.0], [0.0, 1.0]], cost_width=0.5, u_max=[2.0], horizon=60,
         init_mean=[math.pi, 0.0], init_std=0.1, dt=0.05, labels=["theta (rad)", "theta_dot (rad/s)"],
     )  # fmt: skip
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=30, samples=1000, noise_std=1.0, temperature=1.0, iterations=5, max_steps=200
-    )
 
     def __init__(self, **env_kwargs: Any) -> None:
         super().__init__(**env_kwargs)

@@ -18,6 +18,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
+from mbplan.settings import TaskSettings
 from mbplan.tasks.base import Signal, Task, TorchTaskEnv
 
 
@@ -31,8 +32,10 @@ class PointObstacleTask(Task):
         Signal("y", "m", 1),
         Signal("speed", "m/s", of=lambda o: np.hypot(o[:, 2], o[:, 3])),
     )
-    defaults: ClassVar[dict[str, Any]] = dict(
-        horizon=30, samples=500, noise_std=1.0, temperature=1.0, iterations=5, max_steps=60
+    settings = (
+        TaskSettings(
+            "plan", horizon=30, samples=500, noise_std=1.0, temperature=1.0, iterations=5, max_steps=60
+        ),
     )
     DT, ACCEL, MAX_SPEED = 0.1, 2.0, 1.0
     WALL_HALF_WIDTH, WALL_HALF_HEIGHT = 0.1, 0.6

@@ -54,6 +54,10 @@ class SAC(RunLoop):
     KEPT_CHOICES = ("bfloat16",)
     bar_unit = "step"
 
+    @classmethod
+    def report(cls, summary: dict[str, Any]) -> str:
+        return f"final evaluation return {summary['final_return']:.1f}"
+
     def __init__(
         self, config: SACConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:

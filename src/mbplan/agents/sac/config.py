@@ -51,9 +51,9 @@ class SACConfig:
             when None.
     """
 
-    env: str = "Pendulum-v1"
+    env: str = setting("Pendulum-v1", task=False)
     total_steps: int = setting(20_000, low=1, flag="steps")
-    seed: int = 0
+    seed: int = setting(0, task=False)
     learning_starts: int = setting(100, low=0)
     batch_size: int = setting(256, low=1)
     learning_rate: float = setting(3e-4, low=0.0, low_open=True)
@@ -71,8 +71,8 @@ class SACConfig:
     compile: bool | None = None
     bfloat16: bool | None = False
     gradients: str = setting("manual", choices=GRADIENTS)
-    video: bool = False
-    video_every: int | None = setting(None, low=1)
+    video: bool = setting(False, task=False)
+    video_every: int | None = setting(None, low=1, task=False)
 
     def __post_init__(self) -> None:
         check_settings(self)

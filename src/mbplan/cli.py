@@ -29,6 +29,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -377,6 +378,7 @@ def run_sweep_command(argv: Sequence[str]) -> list[Any]:
         backend=args.backend,
         address=args.address,
         gpus=args.gpus,
+        validate=partial(_parses, build_parser()),
     )
     try:
         outcomes = sweep.run()
@@ -390,6 +392,18 @@ def run_sweep_command(argv: Sequence[str]) -> list[Any]:
             f"{len(outcomes) - len(failed)} of {len(outcomes)} runs finished; report in {args.out}/sweep.md"
         )
     return outcomes
+
+
+def _parses(parser: argparse.ArgumentParser, argv: list[str]) -> None:
+    """Check a command line against the ``mbplan`` parser (a sweep's validator).
+
+    Raises:
+        ValueError: the parser's one-line complaint.
+    """
+    try:
+        parser.parse_args(argv)
+    except UsageError as err:
+        raise ValueError(str(err)) from None
 
 
 def run_lab_command(args: argparse.Namespace) -> None:

@@ -127,25 +127,29 @@ def grid(out: Path, seeds: Sequence[int], sets: Sequence[tuple[str, list[str]]])
     return runs
 
 
-def check_command(command: Sequence[str], runs: Sequence[Run]) -> None:
-    """Refuse a command (or a swept value) the ``mbplan`` parser refuses, before any run.
+#: Checks one run's command line, raising :class:`ValueError` with the reason (the
+#: command line's parser, given by ``mbplan sweep``; the sweep itself knows no commands).
+Validator = Callable[[list[str]], None]
+
+
+def check_command(command: Sequence[str], runs: Sequence[Run], validate: Validator | None = None) -> None:
+    """Refuse a command (or a swept value) that ``validate`` refuses, before any run.
 
     Raises:
-        SweepError: naming the run's settings and the parser's complaint.
+        SweepError: naming the run's settings and the validator's complaint.
     """
-    from mbplan.cli import UsageError, build_parser
-
     if not command or command[0] not in ("plan", "train"):
         raise SweepError(
             "the command after -- must be `plan ...` or `train ALGO ...` (without --out, --seed)"
         )
     if any(a in ("--out", "--seed", "--resume") for a in command):
         raise SweepError("the command after -- takes no --out, --seed or --resume: the sweep sets them")
-    parser = build_parser()
+    if validate is None:
+        return
     for run in runs:
         try:
-            parser.parse_args(run.argv(command))
-        except UsageError as err:
+            validate(run.argv(command))
+        except ValueError as err:
             raise SweepError(f"{run.label}: {err}") from None
 
 
@@ -249,6 +253,8 @@ class Sweep:
         backend: ``"local"`` (processes on this machine) or ``"ray"``.
         address: the Ray cluster to join (None: start a local Ray instance).
         gpus: GPUs each Ray task declares (a run with ``--device cuda`` needs one).
+        validate: checks each run's command line before any run starts (``mbplan sweep``
+            gives the command line's parser); None: each run's own start checks it.
     """
 
     command: list[str]
@@ -261,13 +267,14 @@ class Sweep:
     backend: str = "local"
     address: str | None = None
     gpus: float = 0.0
+    validate: Validator | None = None
 
     def runs(self) -> list[Run]:
-        """Every run of the sweep, checked against the command's parser."""
+        """Every run of the sweep, each command line checked by :attr:`validate`."""
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise SweepError(f"--seeds must be distinct and at least one, got {self.seeds}")
         runs = grid(self.out, self.seeds, parse_sets(self.sets))
-        check_command(self.command, runs)
+        check_command(self.command, runs, self.validate)
         return runs
 
     def run(self, runner: Callable[[Run, Sequence[str], int], Outcome] = run_one) -> list[Outcome]:

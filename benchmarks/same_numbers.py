@@ -1,7 +1,7 @@
 """One short seeded run of every agent through the command line, its numbers kept to the last digit.
 
 A change to how runs are driven (the run loop, the registry, checkpoints) must leave
-what a seeded run computes as it was. This plays one small run of each training
+what a seeded run computes as it was. This plays a short ``mbplan plan`` and one small run of each training
 command (seed 0, float32 and eager so the numbers do not depend on the CPU's auto
 choices), a second one of each stopped half-way and resumed, and records every
 return in ``progress.csv`` and ``summary.json``; ``--compare`` checks a new record
@@ -26,7 +26,9 @@ from records import commit, machine
 
 #: The runs: (name, command line without --out, the progress column of returns, the
 #: setting that sets the run's length and its half).
-RUNS: list[tuple[str, list[str], str, str, str]] = [
+RUNS: list[tuple[str, list[str], str, str | None, str]] = [
+    ("plan", ["plan", "--env", "Pendulum-v1", "--planner", "mppi", "--episodes", "2", "--max-steps", "60",
+              "--no-compile"], "episode_return", None, ""),
     ("pets", ["train", "pets", "--env", "Pendulum-v1", "--episodes", "4", "--max-steps", "50",
               "--population", "60", "--iterations", "3", "--hidden", "32", "--epochs", "20",
               "--float32"], "episode_return", "--episodes", "2"),
@@ -49,9 +51,7 @@ def _returns(folder: Path, column: str) -> dict[str, list[float]]:
     with (folder / "progress.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
     summary = json.loads((folder / "summary.json").read_text())
-    key = "trial_costs" if "trial_costs" in summary else next(
-        k for k in ("episode_returns", "eval_returns") if k in summary
-    )
+    key = next(k for k in ("trial_costs", "episode_returns", "eval_returns") if k in summary)
     return {"progress": [float(r[column]) for r in rows], "summary": [float(v) for v in summary[key]]}
 
 
@@ -69,11 +69,13 @@ def play() -> dict[str, dict[str, object]]:
             whole = Path(tmp) / f"{name}-whole"
             _mbplan([*argv, "--out", str(whole)])
             split = Path(tmp) / f"{name}-split"
-            i = argv.index(length)
-            _mbplan([*argv[:i], length, half, *argv[i + 2 :], "--out", str(split)])
-            _mbplan([*argv, "--out", str(split), "--resume"])
+            if length is not None:  # a plan run has no checkpoint to resume
+                i = argv.index(length)
+                _mbplan([*argv[:i], length, half, *argv[i + 2 :], "--out", str(split)])
+                _mbplan([*argv, "--out", str(split), "--resume"])
+            resumed = _returns(split, column) if length is not None else None
             out[name] = {"command": "mbplan " + " ".join(argv) + " --seed 0", "whole": _returns(whole, column),
-                         "resumed": _returns(split, column), "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+                         "resumed": resumed, "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
             print(name, out[name]["whole"], f"{out[name]['wall_s']} s", flush=True)
     return out
 
@@ -86,7 +88,8 @@ def main() -> None:
     runs = play()
     if args.compare:
         old = json.loads(args.compare.read_text())["runs"]
-        bad = [f"{n}.{part}" for n in runs for part in ("whole", "resumed") if runs[n][part] != old[n][part]]
+        bad = [f"{n}.{part}" for n in runs if n in old for part in ("whole", "resumed")
+               if runs[n][part] != old[n][part]]  # fmt: skip
         print("the same to the last digit" if not bad else f"DIFFERENT: {', '.join(bad)}")
         if bad:
             sys.exit(1)

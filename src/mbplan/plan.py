@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -22,7 +23,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mbplan.agents.evaluation import play_episode
+from mbplan.agents.evaluation import Episode, play_episode
 from mbplan.models.simulator import MujocoSimulator
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
@@ -151,8 +152,117 @@ def _compile_choice(config: PlanConfig, planner: Any, env: Any) -> Choice:
     )
 
 
+@dataclass
+class Controller:
+    """What ``mbplan plan`` plays: the env and the MPC controller of a resolved config.
+
+    Attributes:
+        config: the settings, the task's filling what was left unset, auto settled.
+        task: the task.
+        env: the env the episodes are played in.
+        mpc: MPC over the rollout (the task's equations or the simulator) and the planner.
+        sim: the MuJoCo simulator the rollout steps (None with the true equations).
+        speed: the auto choices (``compile``), for the run's lines and summary.
+    """
+
+    config: PlanConfig
+    task: Task
+    env: Any
+    mpc: MPC
+    sim: MujocoSimulator | None
+    speed: dict[str, Choice[Any]]
+
+
+def make_controller(config: PlanConfig, task: Task, env: Any) -> Controller:
+    """The MPC controller of ``config`` (resolved for ``task``) over ``env``'s actions.
+
+    Raises:
+        SettingError: a model or terminal cost the task cannot give.
+    """
+    config = config.resolved(task)
+    check_plan(config, task)
+    horizon = config.horizon
+    assert config.samples is not None and horizon is not None  # resolved() fills them
+    planner = make_planner(
+        config.planner,
+        env.action_space,
+        samples=config.samples,
+        iterations=config.iterations,
+        noise_std=config.noise_std,
+        temperature=float(config.temperature or 1.0),
+        seed=config.seed,
+        device=config.device,
+        keep_nominal=config.model == "simulator",
+    )
+    compile_choice = _compile_choice(config, planner, env)
+    config = dataclasses.replace(config, compile=compile_choice.value)
+    sim = None
+    rollout: RolloutCost | SequenceRolloutCost
+    if config.model == "simulator":
+        assert isinstance(task, MujocoTask)
+        sim = MujocoSimulator(env, nthread=config.threads)
+        # the simulator's states are MuJoCo's full physics vectors, not observations
+        rollout = SequenceRolloutCost(
+            sim,
+            task.physics_cost,
+            terminal_cost=task.physics_cost_to_go if config.terminal_cost else None,
+            terminated=task.physics_terminated if task.can_terminate else None,
+        )
+    else:
+        rollout = RolloutCost(
+            task.dynamics,
+            task.cost,
+            terminal_cost=task.cost_to_go if config.terminal_cost else None,
+            terminated=task.terminated if task.can_terminate else None,
+            compile=compile_choice.value,
+        )
+    mpc = MPC(rollout, planner, horizon, replan_every=config.replan_every, open_loop=config.open_loop)
+    return Controller(config, task, env, mpc, sim, {"compile": compile_choice})
+
+
+def play_plans(controller: Controller, quiet: bool = True, frames: bool = False) -> Iterator[PlayedEpisode]:
+    """The plan loop: ``config.episodes`` MPC episodes from the starts ``seed, seed + 1, ...``,
+    each played as the iterator is advanced (a bar of its steps unless ``quiet``;
+    ``frames``: its renders kept)."""
+    c = controller
+    limit = c.env.spec.max_episode_steps if c.env.spec else None
+    for ep in range(c.config.episodes):
+        bar = tqdm(total=limit, desc=f"episode {ep}", leave=False, disable=quiet)
+        t_ep = time.perf_counter()
+        shots: list[np.ndarray] | None = [] if frames else None
+        episode = play_episode(
+            c.env,
+            c.mpc.act,
+            c.config.seed + ep,
+            on_reset=c.mpc.reset,
+            state=c.sim.get_state if c.sim is not None else None,
+            on_step=partial(bar.update, 1),
+            frames=shots,
+        )
+        bar.close()
+        yield PlayedEpisode(
+            ep, episode, list(c.mpc.plan_ms), c.mpc.trace(), shots or [], time.perf_counter() - t_ep
+        )
+
+
+@dataclass
+class PlayedEpisode:
+    """One episode of :func:`play_plans`: the episode, its plans' times and trace, its frames."""
+
+    index: int
+    episode: Episode
+    plan_ms: list[float]
+    trace: dict[str, np.ndarray]
+    frames: list[np.ndarray]
+    wall_s: float
+
+
 def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[str, Any]:
     """Play ``config.episodes`` MPC episodes and write the run folder ``out``.
+
+    The run's I/O around :func:`play_plans`: the folder, ``config.json``, a row of
+    ``progress.csv`` and a line per episode, the videos, the trajectory's plot and CSV,
+    ``summary.json``.
 
     Args:
         config: the settings (task defaults fill the ones left None).
@@ -170,131 +280,81 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
     run = RunDir(out)
     run.claim("plan", dry_run=True)  # refused before any work
     task.check(task.make_env())
-    config = config.resolved(task)
-    check_plan(config, task)
-    env_kw = {"max_episode_steps": config.max_steps} if config.max_steps else {}
+    max_steps = config.resolved(task).max_steps
+    env_kw = {"max_episode_steps": max_steps} if max_steps else {}
     say = (lambda msg: None) if quiet else print
     videos = EpisodeVideos(run.path, config.episodes, every=1, say=say) if config.video else None
     env = (videos.env(task.make_env, **env_kw) if videos is not None else None) or task.make_env(**env_kw)
     if videos is not None and not videos.enabled:
         videos = None
-    assert config.samples is not None and config.horizon is not None
-    planner = make_planner(
-        config.planner,
-        env.action_space,
-        samples=config.samples,
-        iterations=config.iterations,
-        noise_std=config.noise_std,
-        temperature=float(config.temperature or 1.0),
-        seed=config.seed,
-        device=config.device,
-        keep_nominal=config.model == "simulator",
-    )
-    compile_choice = _compile_choice(config, planner, env)
-    config = dataclasses.replace(config, compile=compile_choice.value)
-    assert config.horizon is not None
-    speed = {"compile": compile_choice}
-    announce(speed, quiet)
-    sim = None
+    controller = make_controller(config, task, env)
+    config, sim = controller.config, controller.sim
+    announce(controller.speed, quiet)
     settings = dataclasses.asdict(config)
-    rollout: RolloutCost | SequenceRolloutCost
-    if config.model == "simulator":
-        assert isinstance(task, MujocoTask)
-        sim = MujocoSimulator(env, nthread=config.threads)
+    if sim is not None:
         settings["threads"] = sim.nthread
-        # the simulator's states are MuJoCo's full physics vectors, not observations
-        rollout = SequenceRolloutCost(
-            sim,
-            task.physics_cost,
-            terminal_cost=task.physics_cost_to_go if config.terminal_cost else None,
-            terminated=task.physics_terminated if task.can_terminate else None,
-        )
-    else:
-        rollout = RolloutCost(
-            task.dynamics,
-            task.cost,
-            terminal_cost=task.cost_to_go if config.terminal_cost else None,
-            terminated=task.terminated if task.can_terminate else None,
-            compile=compile_choice.value,
-        )
-    mpc = MPC(rollout, planner, config.horizon, replan_every=config.replan_every, open_loop=config.open_loop)
     run.claim("plan")
     run.write_config(settings)
-    returns, plan_ms, all_obs, all_costs = [], [], [], []
-    all_actions, all_rewards, traces = [], [], []
+    played: list[PlayedEpisode] = []
     video_files: list[str] = []
     t_start = time.perf_counter()
-    limit = env.spec.max_episode_steps if env.spec else None
-    for ep in range(config.episodes):
-        bar = tqdm(total=limit, desc=f"episode {ep}", leave=False, disable=quiet)
-        t_ep = time.perf_counter()
-        frames: list[np.ndarray] | None = [] if videos is not None else None
-        episode = play_episode(
-            env,
-            mpc.act,
-            config.seed + ep,
-            on_reset=mpc.reset,
-            state=sim.get_state if sim is not None else None,
-            on_step=partial(bar.update, 1),
-            frames=frames,
-        )
-        bar.close()
-        if videos is not None and frames:
-            written = videos.save(f"episode-{ep:04d}", frames, episode.rewards, f"episode {ep}", env_fps(env))
-            video_files.extend(str(p.relative_to(run.path)) for p in written)
-        costs = -episode.rewards
-        ep_ms = float(np.median(mpc.plan_ms))
-        returns.append(episode.total)
-        plan_ms.extend(mpc.plan_ms)
-        all_obs.append(episode.observations)
-        all_costs.append(costs)
-        all_actions.append(episode.actions)
-        all_rewards.append(episode.rewards)
-        traces.append(mpc.trace())
-        row = dict(
-            episode=ep,
-            episode_return=episode.total,
-            steps=len(costs),
-            final_step_cost=float(costs[-1]),
-            plan_ms_median=ep_ms,
-            wall_s=time.perf_counter() - t_ep,
-        )
+    for p in play_plans(controller, quiet, frames=videos is not None):
+        played.append(p)
+        if videos is not None and p.frames:
+            label = f"episode {p.index}"
+            written = videos.save(f"episode-{p.index:04d}", p.frames, p.episode.rewards, label, env_fps(env))
+            video_files.extend(str(f.relative_to(run.path)) for f in written)
+        costs = -p.episode.rewards
+        ep_ms = float(np.median(p.plan_ms))
+        row = dict(episode=p.index, episode_return=p.episode.total, steps=len(costs),
+                   final_step_cost=float(costs[-1]), plan_ms_median=ep_ms, wall_s=p.wall_s)  # fmt: skip
         run.append_progress(row)
-        if not quiet:
-            print(f"episode {ep}: return {episode.total:.2f}, {len(costs)} steps, plan {ep_ms:.1f} ms/step")
+        say(f"episode {p.index}: return {p.episode.total:.2f}, {len(costs)} steps, plan {ep_ms:.1f} ms/step")
+    summary = _write_plan_results(run, config, task, played, time.perf_counter() - t_start)
+    summary["speed"] = speed_lines(controller.speed)
+    if video_files:
+        summary["videos"] = video_files
+    if sim is not None:
+        plan_ms = [ms for p in played for ms in p.plan_ms]
+        summary["physics_steps"] = sim.physics_steps
+        summary["physics_steps_per_s"] = sim.physics_steps / max(1e-9, float(np.sum(plan_ms)) / 1e3)
+    run.write_summary(summary)
+    say(
+        f"mean return {summary['mean_return']:.2f} over {config.episodes} episode(s); "
+        f"median plan {summary['plan_ms_median']:.1f} ms; results in {run.path}"
+    )
+    return summary
+
+
+def _write_plan_results(
+    run: RunDir, config: PlanConfig, task: Task, played: list[PlayedEpisode], wall_s: float
+) -> dict[str, Any]:
+    """The trajectory's plot and CSV of the played episodes; returns the summary's figures."""
+    obs = [p.episode.observations for p in played]
+    rewards = [p.episode.rewards for p in played]
+    traces = [p.trace for p in played]
+    plan_ms = [ms for p in played for ms in p.plan_ms]
     plot = plot_episodes(
-        all_obs,
-        all_costs,
+        obs,
+        [-r for r in rewards],
         run.path / "trajectory.png",
         title=f"{config.env}: {config.planner}{' open-loop' if config.open_loop else ' MPC'}",
-        signals=signals_for(task, all_obs[0].shape[1]),
+        signals=signals_for(task, obs[0].shape[1]),
         planner=traces,
     )
-    write_trajectory(run.path / "trajectory.csv", all_obs, all_actions, all_rewards,
+    write_trajectory(run.path / "trajectory.csv", obs, [p.episode.actions for p in played], rewards,
                      obs_labels=task.obs_labels, planner=traces)  # fmt: skip
-    summary: dict[str, Any] = dict(
+    returns = [p.episode.total for p in played]
+    return dict(
         mean_return=float(np.mean(returns)),
         episode_returns=returns,
         plan_ms_median=float(np.median(plan_ms)),
         # the first plan pays the one-off costs (a compile, the first allocations)
         first_plan_ms=float(plan_ms[0]),
         episodes=config.episodes,
-        env_steps=int(sum(len(c) for c in all_costs)),
-        wall_s=time.perf_counter() - t_start,
+        env_steps=int(sum(len(r) for r in rewards)),
+        wall_s=wall_s,
         plot=plot.name,
         trajectory="trajectory.csv",
+        cpu=cpu_description(),  # which kind of CPU the times were measured on
     )
-    summary["speed"] = speed_lines(speed)
-    summary["cpu"] = cpu_description()  # which kind of CPU the times were measured on
-    if video_files:
-        summary["videos"] = video_files
-    if sim is not None:
-        summary["physics_steps"] = sim.physics_steps
-        summary["physics_steps_per_s"] = sim.physics_steps / max(1e-9, float(np.sum(plan_ms)) / 1e3)
-    run.write_summary(summary)
-    if not quiet:
-        print(
-            f"mean return {summary['mean_return']:.2f} over {config.episodes} episode(s); "
-            f"median plan {summary['plan_ms_median']:.1f} ms; results in {run.path}"
-        )
-    return summary

@@ -74,8 +74,9 @@ def play() -> dict[str, dict[str, object]]:
                 _mbplan([*argv[:i], length, half, *argv[i + 2 :], "--out", str(split)])
                 _mbplan([*argv, "--out", str(split), "--resume"])
             resumed = _returns(split, column) if length is not None else None
-            out[name] = {"command": "mbplan " + " ".join(argv) + " --seed 0", "whole": _returns(whole, column),
-                         "resumed": resumed, "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+            command = "mbplan " + " ".join(argv) + " --seed 0"
+            out[name] = {"command": command, "whole": _returns(whole, column), "resumed": resumed,
+                         "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
             print(name, out[name]["whole"], f"{out[name]['wall_s']} s", flush=True)
     return out
 

@@ -20,7 +20,9 @@ An agent implements :meth:`~RunLoop.finished`, :meth:`~RunLoop.step`,
 :meth:`~RunLoop.summary`, and calls :meth:`~RunLoop.log` when a unit ends in a row of
 ``progress.csv`` (an episode, an evaluation, a trial): the row is written, then a
 checkpoint that holds it, so a kill between the two replays the unit and rewrites its
-row instead of losing it.
+row instead of losing it. An agent whose ``task`` is a
+:class:`~mbplan.models.learned_task.LearnedTask` has its learned reward and
+termination checkpointed with it.
 
 A stop signal is only noted; what it does to the unit in progress is the agent's
 :attr:`~RunLoop.on_stop`:
@@ -53,6 +55,7 @@ from typing import Any, ClassVar
 from tqdm import tqdm
 
 from mbplan.agents.evaluation import Episode
+from mbplan.models.learned_task import LearnedTask
 from mbplan.runs import (
     RunDir,
     RunError,
@@ -113,6 +116,24 @@ class RunLoop(ABC):
     bar_unit: ClassVar[str | None] = None
     #: Command-line defaults where they differ from the config's (``--reward auto``).
     cli_defaults: ClassVar[dict[str, Any]] = {}
+
+    def __init_subclass__(
+        cls,
+        *,
+        name: str | None = None,
+        config: type | None = None,
+        label: str | None = None,
+        help: str | None = None,  # noqa: A002 - the registry's word, as argparse's
+        **kwargs: Any,
+    ) -> None:
+        """An agent declares itself in its class line:
+        ``class PETS(RunLoop, name="pets", config=PETSConfig, help="...")``."""
+        super().__init_subclass__(**kwargs)
+        for attr, value in (("name", name), ("config_class", config), ("label", label), ("help", help)):
+            if value is not None:
+                setattr(cls, attr, value)
+        if name is not None and label is None:
+            cls.label = name
 
     def __init__(
         self, config: Any, out: str | Path, quiet: bool = False, speed: dict[str, Choice[Any]] | None = None
@@ -217,6 +238,12 @@ class RunLoop(ABC):
         self.wall_s = time.perf_counter() - self._t0
         return self.wall_s
 
+    def learned_task_figures(self) -> dict[str, float]:
+        """The learned reward's and termination's last holdout figures, for rows and the
+        summary (none where the agent's ``task`` is a task's own)."""
+        task = getattr(self, "task", None)
+        return dict(task.metrics) if isinstance(task, LearnedTask) else {}
+
     def say(self, message: str) -> None:
         """Print ``message`` unless quiet (above the progress bar when there is one)."""
         if self.quiet:
@@ -306,6 +333,9 @@ class RunLoop(ABC):
 
         def write(folder: Path) -> None:
             state = self.checkpoint_state(folder)
+            task = getattr(self, "task", None)
+            if isinstance(task, LearnedTask):  # learned beside the dynamics: part of the agent's state
+                state["learned_task"] = task.state_dict()
             header = dict(command=self.command, mbplan_version=mbplan_version(),
                           config=dataclasses.asdict(self.config))  # fmt: skip
             save_state({**header, **state}, folder / "state.pt")
@@ -331,6 +361,9 @@ class RunLoop(ABC):
         self._check_settings(state["config"])
         files = self.read_checkpoint_files(path, state)
         self.restore_checkpoint(state, files)
+        task = getattr(self, "task", None)
+        if isinstance(task, LearnedTask):
+            task.load_state_dict(state["learned_task"])
         if not read_only:
             self.run.resume_progress(self.progress_rows())
         return True

@@ -42,7 +42,7 @@ from torch import Tensor
 from mbplan.agents.sac import SAC, SACConfig
 from mbplan.buffer import ReplayBuffer, TransitionBatch
 from mbplan.models.ensemble import ensemble_dynamics, member_groups
-from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
+from mbplan.models.learned_task import REWARDS, refit, task_for
 from mbplan.runs import read_file
 from mbplan.settings import SettingError, setting
 from mbplan.tasks import Task, agent_settings, resolve_reward
@@ -181,18 +181,10 @@ def _blocks(batch: TransitionBatch, g: int) -> TransitionBatch:
     return batch.apply(lambda a: a.reshape(g, -1, *a.shape[1:]))
 
 
-class MBPO(SAC):
-    """An MBPO run writing to ``out`` (see the module docstring).
+class MBPO(SAC, name="mbpo", config=MBPOConfig, label="MBPO"):
+    """An MBPO run (see the module docstring): :class:`~mbplan.agents.loop.RunLoop`'s arguments,
+    and ``task`` (made from ``config.env`` when None)."""
 
-    Args:
-        config: the run's settings.
-        out: run directory.
-        quiet: no per-evaluation lines.
-    """
-
-    name = "mbpo"
-    label = "MBPO"
-    config_class = MBPOConfig
     help = "SAC on short branched rollouts of a probabilistic ensemble"
     cli_defaults = {"reward": "auto"}
 
@@ -245,7 +237,9 @@ class MBPO(SAC):
     # ------------------------------------------------------------------ model
     def _fit_model(self) -> None:
         cfg = self.config
-        metrics = self.model.fit_buffer(
+        metrics = refit(
+            self.model,
+            self.task,
             self.buffer,
             epochs=cfg.model_epochs,
             patience=cfg.model_patience,
@@ -257,8 +251,6 @@ class MBPO(SAC):
             seed=cfg.seed + self.model_fits,
         )
         self.model_fits += 1
-        if isinstance(self.task, LearnedTask):
-            self.task.fit_buffer(self.buffer)
         self.holdout_mse = float(np.mean(metrics.member_holdout_mse))  # the restored members'
 
     @property
@@ -366,7 +358,6 @@ class MBPO(SAC):
             model_fits=self.model_fits,
             holdout_mse=self.holdout_mse,
             model_s=self.model_s,
-            **({"learned_task": self.task.state_dict()} if isinstance(self.task, LearnedTask) else {}),
         )
 
     def read_checkpoint_files(self, folder: Path, state: dict[str, Any]) -> dict[str, ReplayBuffer]:
@@ -382,8 +373,6 @@ class MBPO(SAC):
         self.model_fits = int(state["model_fits"])
         self.holdout_mse = float(state["holdout_mse"])
         self.model_s = float(state["model_s"])
-        if isinstance(self.task, LearnedTask):
-            self.task.load_state_dict(state["learned_task"])
 
     def _progress_extra(self) -> dict[str, Any]:
         return dict(
@@ -392,5 +381,5 @@ class MBPO(SAC):
             model_fits=self.model_fits,
             model_holdout_mse=self.holdout_mse,
             model_s=self.model_s,
-            **(dict(self.task.metrics) if isinstance(self.task, LearnedTask) else {}),
+            **self.learned_task_figures(),
         )

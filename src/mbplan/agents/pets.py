@@ -33,7 +33,7 @@ from mbplan.agents.evaluation import Episode, play_episode
 from mbplan.agents.loop import RunLoop
 from mbplan.buffer import ReplayBuffer
 from mbplan.models.ensemble import ensemble_dynamics
-from mbplan.models.learned_task import REWARDS, LearnedTask, task_for
+from mbplan.models.learned_task import REWARDS, refit, task_for
 from mbplan.mpc import MPC
 from mbplan.planners import PLANNERS, make_planner
 from mbplan.rollout import PROPAGATIONS, TrajectorySampler
@@ -157,18 +157,10 @@ class PETSConfig:
         return cls(env=env_id, **values)
 
 
-class PETS(RunLoop):
-    """A PETS run writing to ``out``.
+class PETS(RunLoop, name="pets", config=PETSConfig, label="PETS"):
+    """A PETS run (see the module docstring): :class:`~mbplan.agents.loop.RunLoop`'s arguments,
+    and ``task`` (made from ``config.env`` when None)."""
 
-    Args:
-        config: the run's settings.
-        out: run directory (config, progress, summary, checkpoint, learning curve).
-        quiet: no per-episode lines.
-    """
-
-    name = "pets"
-    label = "PETS"
-    config_class = PETSConfig
     help = "probabilistic ensemble + trajectory sampling + CEM inside MPC"
     cli_defaults = {"reward": "auto"}
     FREE_SETTINGS = ("episodes", "device", "tensorboard", "video", "video_every")
@@ -246,8 +238,6 @@ class PETS(RunLoop):
             "plan_ms": self.plan_ms,
             "wall_s": self.wall_s,
         }
-        if isinstance(self.task, LearnedTask):
-            state["learned_task"] = self.task.state_dict()
         return state
 
     def read_checkpoint_files(self, folder: Path, state: dict[str, Any]) -> ReplayBuffer:
@@ -270,8 +260,6 @@ class PETS(RunLoop):
         self.returns = list(state["returns"])
         self.plan_ms = list(state["plan_ms"])
         self.wall_s = float(state["wall_s"])
-        if isinstance(self.task, LearnedTask):
-            self.task.load_state_dict(state["learned_task"])
 
     def progress_rows(self) -> int:
         return self.episodes_done  # one row per episode, in order
@@ -297,7 +285,7 @@ class PETS(RunLoop):
             holdout_nll=nll if nll is not None else math.nan,
             plan_ms_median=float(np.median(ms)) if ms else math.nan,
             wall_s=self.clock(),
-            **self._learned_row(),
+            **self.learned_task_figures(),
         )
         kind = "random" if ep < self.config.seed_episodes else "PETS"
         nll_s = f"{nll:.3f}" if nll is not None else "-"
@@ -312,17 +300,10 @@ class PETS(RunLoop):
         holdout_nll: float | None = None
         if not random_actions:
             cfg = self.config
-            metrics = self.model.fit_buffer(
-                self.buffer,
-                epochs=cfg.epochs,
-                patience=cfg.patience,
-                stop_on=cfg.stop_on,
-                holdout_ratio=cfg.holdout_ratio,
-                seed=cfg.seed + episode,
-            )
+            fit = dict(epochs=cfg.epochs, patience=cfg.patience, stop_on=cfg.stop_on,
+                       holdout_ratio=cfg.holdout_ratio, seed=cfg.seed + episode)  # fmt: skip
+            metrics = refit(self.model, self.task, self.buffer, **fit)
             holdout_nll = metrics.holdout_nll[metrics.best_epoch]
-            if isinstance(self.task, LearnedTask):
-                self.task.fit_buffer(self.buffer)
         obs, _ = self.env.reset(seed=self.config.seed + episode)
         self.mpc.reset()
         total, done = 0.0, False
@@ -398,10 +379,6 @@ class PETS(RunLoop):
         write_trajectory(self.run.path / "trajectory.csv", [obs], [actions], [rewards],
                          obs_labels=self.task.obs_labels, planner=[trace])  # fmt: skip
 
-    def _learned_row(self) -> dict[str, float]:
-        """The learned reward's and termination's last holdout figures (none for a task's own)."""
-        return dict(self.task.metrics) if isinstance(self.task, LearnedTask) else {}
-
     def summary(self) -> dict[str, Any]:
         from mbplan.plotting import plot_learning_curve
 
@@ -418,5 +395,5 @@ class PETS(RunLoop):
             plan_ms_median=float(np.median(self.plan_ms)) if self.plan_ms else None,
             first_plan_ms=float(self.plan_ms[0]) if self.plan_ms else None,
             wall_s=self.wall_s,
-            **self._learned_row(),
+            **self.learned_task_figures(),
         )

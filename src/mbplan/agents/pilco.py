@@ -249,7 +249,7 @@ class TrialRecord:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-class PILCO(RunLoop):
+class PILCO(RunLoop, name="pilco", config=PILCOConfig):
     """The PILCO loop with checkpoints (see the module docstring).
 
     Args:
@@ -261,8 +261,6 @@ class PILCO(RunLoop):
         ValueError: for an env PILCO has no spec for, or a bad policy name.
     """
 
-    name = "pilco"
-    config_class = PILCOConfig
     help = "GP dynamics, moment matching, analytic policy gradients"
     FREE_SETTINGS = ("trials", "video", "video_every")
     on_stop = "drop"  # a trial's optimisation cannot be stopped half-way and continued

@@ -144,7 +144,7 @@ class ValueMPCConfig(SACConfig):
         return cls(env=env_id, **values)
 
 
-class ValueMPC(SAC):
+class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
     """Value-guided MPC writing to a run directory (see the module docstring).
 
     Args:
@@ -159,8 +159,6 @@ class ValueMPC(SAC):
         SettingError: a model the task cannot give.
     """
 
-    name = "vmpc"
-    config_class = ValueMPCConfig
     help = "value-guided MPC: short-horizon planning bootstrapped by SAC's critic, with policy proposals"
 
     @classmethod

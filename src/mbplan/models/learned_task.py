@@ -62,6 +62,19 @@ def task_for(
     return make_task(env_id) if task is None else task
 
 
+def refit(model: Any, task: Task, buffer: Any, **fit_kwargs: Any) -> Any:
+    """Refit the dynamics ``model`` on every transition of ``buffer`` (``fit_kwargs``:
+    its fit's settings) and, where ``task`` is a :class:`LearnedTask`, the learned reward
+    and termination on the same transitions; returns the dynamics' fit metrics.
+
+    The one refit of PETS and MBPO: both learn their reward beside their dynamics.
+    """
+    metrics = model.fit_buffer(buffer, **fit_kwargs)
+    if isinstance(task, LearnedTask):
+        task.fit_buffer(buffer)
+    return metrics
+
+
 class LearnedTask(Task):
     """A task for ``env_id`` whose cost and termination are learned.
 

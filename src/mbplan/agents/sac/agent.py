@@ -36,18 +36,10 @@ def evaluate(env: gym.Env, act: Any, episodes: int, seed: int, scale: Any) -> fl
     return sum(episode_returns(env, lambda obs: scale(act(obs)), episodes, seed)) / episodes
 
 
-class SAC(RunLoop):
-    """The SAC agent writing to a run directory (see the module docstring).
+class SAC(RunLoop, name="sac", config=SACConfig, label="SAC"):
+    """The SAC agent (see the module docstring): :class:`~mbplan.agents.loop.RunLoop`'s arguments,
+    and ``task`` (found for ``config.env`` when None; a plain Gymnasium id needs none)."""
 
-    Args:
-        config: the run's settings.
-        out: run directory.
-        quiet: no per-evaluation lines.
-    """
-
-    name = "sac"
-    label = "SAC"
-    config_class = SACConfig
     help = "soft actor-critic (model-free baseline)"
     FREE_SETTINGS = ("total_steps", "device", "compile", "video", "video_every")
     LEGACY_SETTINGS = {"bfloat16": False, "gradients": "manual"}  # before they existed

@@ -28,6 +28,7 @@ __all__ = [
     "Spec",
     "TaskSettings",
     "check_field",
+    "claim_name",
     "check_settings",
     "declare_task_settings",
     "device_setting",
@@ -333,3 +334,19 @@ def declare_task_settings(agent: str, cls: type) -> None:
 def device_setting(default: str = "cpu") -> Any:
     """A torch device field: ``cpu``, ``cuda`` or ``cuda:N`` (that it exists is the run's check)."""
     return setting(default, pattern=r"cpu|cuda(:\d+)?", pattern_doc="cpu, cuda or cuda:N", task=False)
+
+
+def claim_name(table: dict[str, Any], name: str, entry: Any, *, noun: str, replace: bool = False) -> None:
+    """Put ``entry`` into the registry ``table`` under ``name`` (tasks by id, agents by name).
+
+    Raises:
+        ValueError: another entry holds ``name`` and ``replace`` is off; the message names it.
+    """
+    held = table.get(name)
+    if held is not None and held is not entry and not replace:
+        cls = held if isinstance(held, type) else type(held)
+        raise ValueError(
+            f"{noun} {name!r} is already registered (by {cls.__module__}.{cls.__qualname__}); "
+            f"pick another {noun.split()[-1]} or pass replace=True"
+        )
+    table[name] = entry

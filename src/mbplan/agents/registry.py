@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 
 from mbplan.agents.loop import RunLoop
-from mbplan.settings import declare_task_settings
+from mbplan.settings import claim_name, declare_task_settings
 
 #: The entry-point group through which an installed package adds its agents.
 ENTRY_POINT_GROUP = "mbplan.agents"
@@ -53,13 +53,7 @@ def register_agent(agent: type[RunLoop], *, replace: bool = False) -> type[RunLo
     config = getattr(agent, "config_class", None)
     if not (isinstance(config, type) and dataclasses.is_dataclass(config)):
         raise ValueError(f"agent {name!r} needs a dataclass config_class, got {config!r}")
-    held = AGENTS.get(name)
-    if held is not None and held is not agent and not replace:
-        raise ValueError(
-            f"agent name {name!r} is already registered (by {held.__module__}.{held.__qualname__}); "
-            "pick another name or pass replace=True"
-        )
-    AGENTS[name] = agent
+    claim_name(AGENTS, name, agent, noun="agent name", replace=replace)
     declare_task_settings(name, config)  # a task's TaskSettings(name, ...) are typed against it
     return agent
 

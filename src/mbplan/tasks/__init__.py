@@ -20,6 +20,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from mbplan.settings import claim_name
 from mbplan.tasks.base import FunctionTask, Task, TorchTaskEnv
 from mbplan.tasks.cart1d import Cart1DEnv, Cart1DTask
 from mbplan.tasks.cartpole_swingup import CartPoleSwingUpEnv, CartPoleSwingUpTask
@@ -70,13 +71,7 @@ def register(task: Task | type[Task], *, replace: bool = False) -> Task | type[T
     env_id = getattr(task, "env_id", None)
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(f"task {task!r} has no env_id")
-    held = TASKS.get(env_id)
-    if held is not None and held is not task and not replace:
-        raise ValueError(
-            f"task id {env_id!r} is already registered (by {_name(held)}); "
-            "pick another id or pass replace=True"
-        )
-    TASKS[env_id] = task
+    claim_name(TASKS, env_id, task, noun="task id", replace=replace)
     return task
 
 

@@ -125,7 +125,12 @@ class RolloutCost(Rollout):
     def _total(self, state: Tensor, actions: Tensor) -> Tensor:
         n, h, _ = actions.shape
         acts = actions.transpose(0, 1)  # time-major; contiguous when the planner's buffer is
-        x = state.expand(n, state.shape[-1])
+        # one start state for every row, or (a batch) each state for its N = n / B rows
+        x = (
+            state.expand(n, state.shape[-1])
+            if state.shape[0] == 1
+            else state.repeat_interleave(n // state.shape[0], 0)
+        )
         total = torch.zeros(n, device=actions.device, dtype=actions.dtype)
         alive: Tensor | None = None
         for t in range(h):
@@ -148,7 +153,21 @@ class RolloutCost(Rollout):
         return total
 
     def __call__(self, state: Tensor, actions: Tensor) -> Tensor:
-        """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``."""
+        """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``; or, for a batch,
+        ``(B, N)`` of actions ``(B, N, H, nu)`` from states ``(B, nx)`` (state ``b``'s
+        candidates in row ``b``, all ``B x N`` rolled out at once; each row's cost is the
+        one the unbatched call gives it)."""
+        if actions.ndim == 4:
+            b, n, h, nu = actions.shape
+            if state.ndim != 2 or state.shape[0] != b:
+                raise ValueError(
+                    f"a batch of actions {tuple(actions.shape)} needs states (B={b}, nx), "
+                    f"got {tuple(state.shape)}"
+                )
+            x0 = state.to(actions.dtype)
+            flat = actions.reshape(b * n, h, nu)  # a view of the planner's (H, B, N, nu) buffer
+            self._check_shapes(x0[:1], flat)
+            return self._fn(x0, flat).reshape(b, n)
         if actions.ndim != 3:
             raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
         x0 = state.reshape(1, -1).to(actions.dtype)

@@ -1,5 +1,13 @@
 """The planner interface: minimise ``objective(actions (N, H, nu)) -> (N,)`` in a box.
 
+Many states at once: :meth:`Planner.plan_batch` plans for ``B`` measured states in one
+call, with an objective ``(B, N, H, nu) -> (B, N)`` (one rollout of all ``B x N``
+candidates) and warm starts ``(B, H, nu)``. Each state's search is the unbatched one, run
+by the same code (a planner's :meth:`Planner._search`, which yields its samples and is
+sent their costs), with its own generator: state 0 draws from the planner's generator,
+state ``b`` from one seeded with the planner's seed + ``7919 b``. So a batch of one is the
+unbatched call bit for bit, and a state's plan never depends on the other states.
+
 A planner never sees a model, only an objective. Bounds live here and only here:
 every sample a planner hands to the objective, and every plan it returns, is inside
 ``[low, high]``. Internally samples are kept time-major ``(H, N, nu)`` and contiguous,
@@ -10,7 +18,9 @@ rollout that walks time step by step reads contiguous ``(N, nu)`` slices for fre
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
+from abc import ABC
+from collections.abc import Generator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -18,6 +28,28 @@ import torch
 from torch import Tensor
 
 from mbplan.types import IterationStats, Objective, PlanningError, PlanResult
+
+#: A planner's search for one state: yields time-major samples ``(H, N, nu)``, is sent
+#: their ``(N,)`` costs (invalid ones as ``inf``), returns the :class:`PlanResult`.
+Search = Generator[Tensor, Tensor, PlanResult]
+#: State ``b`` of a batch draws from a generator seeded with the planner's seed + this x b.
+STATE_SEED_STRIDE = 7919
+
+
+@dataclass
+class BatchPlanResult:
+    """What :meth:`Planner.plan_batch` returns for ``B`` states.
+
+    Attributes:
+        actions: ``(B, H, nu)`` each state's chosen sequence, inside the bounds.
+        cost: ``(B,)`` each state's :attr:`PlanResult.cost`.
+        states: each state's own :class:`PlanResult` (its mean, std, per-iteration
+            statistics), as the unbatched call returns it.
+    """
+
+    actions: Tensor
+    cost: Tensor
+    states: list[PlanResult]
 
 
 def make_generator(
@@ -40,7 +72,7 @@ def make_generator(
     return g
 
 
-class Planner(ABC):
+class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
     """Base class of the sampling planners.
 
     Args:
@@ -71,6 +103,9 @@ class Planner(ABC):
         dtype: torch.dtype = torch.float32,
         keep_nominal: bool = False,
     ) -> None:
+        if type(self)._search is Planner._search and type(self)._plan is Planner._plan:
+            name = type(self).__name__
+            raise TypeError(f"Can't instantiate abstract class {name}: implement _search or _plan")
         self.keep_nominal = bool(keep_nominal)
         self.device = torch.device(device)
         self.dtype = dtype
@@ -103,6 +138,7 @@ class Planner(ABC):
         self._scalar_bounds = (float(low_t[0]), float(high_t[0])) if uniform else None
         self.discrete = discrete
         self.generator = make_generator(seed, generator, self.device)
+        self._state_generators: list[torch.Generator] = [self.generator]  # a batch's, state 0 first
         self._proposals: Tensor | None = None  # time-major, set for the length of one plan()
 
     @classmethod
@@ -276,11 +312,151 @@ class Planner(ABC):
             result.kept_nominal = True
         result.cost = float(costs.min())
 
-    @abstractmethod
     def _plan(
         self, objective: Objective, warm_start: Tensor | None, horizon: int, rec: _Recorder
     ) -> PlanResult:
-        """Planner-specific search; ``warm_start`` is already validated and clipped."""
+        """Planner-specific search; ``warm_start`` is already validated and clipped.
+
+        By default :meth:`_search` driven with :meth:`evaluate`, the one search code a
+        batch runs too; a planner without a :meth:`_search` overrides this.
+        """
+        search = self._search(warm_start, horizon, self.generator)
+        samples = next(search)
+        while True:
+            try:
+                samples = search.send(self.evaluate(objective, samples, rec))
+            except StopIteration as done:
+                return done.value
+
+    def _search(self, warm_start: Tensor | None, horizon: int, generator: torch.Generator) -> Search:
+        """One state's search, drawing from ``generator`` (see :data:`Search`); a planner
+        that implements it plans batches (:meth:`plan_batch`)."""
+        raise NotImplementedError(f"{type(self).__name__} implements neither _search nor _plan")
+        yield  # pragma: no cover - makes this a generator function
+
+    @property
+    def plans_batches(self) -> bool:
+        """Whether :meth:`plan_batch` can plan many states at once with this planner."""
+        return type(self)._search is not Planner._search
+
+    def state_generators(self, batch: int) -> list[torch.Generator]:
+        """The generators of a batch's ``batch`` states: the planner's own for state 0,
+        and for state ``b`` one seeded with the planner's seed + ``STATE_SEED_STRIDE b``,
+        made once and kept, so each state's draws continue from plan to plan."""
+        base = int(self.generator.initial_seed())
+        while len(self._state_generators) < batch:
+            b = len(self._state_generators)
+            g = torch.Generator(device=self.device)
+            g.manual_seed((base + STATE_SEED_STRIDE * b) % 2**63)
+            self._state_generators.append(g)
+        return self._state_generators[:batch]
+
+    def plan_batch(
+        self,
+        objective: Any,
+        warm_start: Tensor | None = None,
+        *,
+        horizon: int | None = None,
+        batch: int | None = None,
+    ) -> BatchPlanResult:
+        """Minimise the objective of ``B`` states at once (see the module docstring).
+
+        Args:
+            objective: maps ``(B, N, H, nu)`` actions (state ``b``'s candidates in row
+                ``b``) to ``(B, N)`` costs, called under ``torch.inference_mode``.
+            warm_start: ``(B, H, nu)`` initial means (e.g. each state's shifted plan).
+            horizon: ``H``; needed when ``warm_start`` is None.
+            batch: ``B``; needed when ``warm_start`` is None.
+
+        Returns:
+            Each state's plan ``(B, H, nu)``, its cost and its own :class:`PlanResult`.
+
+        Raises:
+            ValueError: a planner that plans one state at a time, or warm starts, horizon
+                or batch of the wrong shape (each named).
+            PlanningError: every candidate of a state has a NaN or inf cost (the state named).
+        """
+        if not self.plans_batches:
+            raise ValueError(
+                f"{type(self).__name__} plans one state at a time; plan_batch needs RandomShooting or MPPI"
+            )
+        if warm_start is None:
+            if horizon is None or int(horizon) < 1 or batch is None or int(batch) < 1:
+                raise ValueError(
+                    f"horizon and batch must be positive ints when no warm start, got {horizon}, {batch}"
+                )
+            h, b = int(horizon), int(batch)
+            starts: list[Tensor | None] = [None] * b
+        else:
+            ws = torch.as_tensor(warm_start, device=self.device, dtype=self.dtype)
+            if ws.ndim != 3 or ws.shape[2] != self.nu or ws.shape[0] < 1:
+                raise ValueError(f"warm_start must have shape (B, H, nu={self.nu}), got {tuple(ws.shape)}")
+            if (horizon is not None and int(horizon) != ws.shape[1]) or (
+                batch is not None and int(batch) != ws.shape[0]
+            ):
+                raise ValueError(
+                    f"warm_start {tuple(ws.shape)} differs from horizon={horizon}, batch={batch}"
+                )
+            if not torch.isfinite(ws).all():
+                raise ValueError("warm_start holds NaN or inf")
+            b, h = int(ws.shape[0]), int(ws.shape[1])
+            ws = self.clip(ws)
+            starts = list(ws.unbind(0))
+        with torch.inference_mode():
+            searches = [self._search(w, h, g) for w, g in zip(starts, self.state_generators(b), strict=True)]
+            samples = [next(s) for s in searches]
+            results: list[PlanResult] = []
+            while not results:
+                costs = self._evaluate_batch(objective, torch.stack(samples, dim=1))
+                following = []
+                for i, search in enumerate(searches):  # the states run the same iterations
+                    try:
+                        following.append(search.send(costs[i]))
+                    except StopIteration as done:
+                        results.append(done.value)
+                samples = following
+            if self.keep_nominal and warm_start is not None:
+                self._keep_nominal_batch(objective, ws, results)
+        results = [_outside_inference(r) for r in results]
+        actions = torch.stack([r.actions for r in results])
+        return BatchPlanResult(actions, torch.tensor([r.cost for r in results], dtype=self.dtype), results)
+
+    def _evaluate_batch(self, objective: Any, samples: Tensor) -> Tensor:
+        """Score time-major samples ``(H, B, N, nu)``; returns ``(B, N)`` costs, NaN and inf as ``+inf``.
+
+        Raises:
+            PlanningError: a wrong shape, or a state whose candidates are all invalid.
+        """
+        h, b, n, nu = samples.shape
+        costs = objective(samples.permute(1, 2, 0, 3))
+        if not isinstance(costs, Tensor) or costs.shape != (b, n):
+            got = tuple(costs.shape) if isinstance(costs, Tensor) else type(costs).__name__
+            raise PlanningError(
+                f"objective returned costs of shape {got}, expected ({b}, {n}) for actions (B, N, H, nu)"
+            )
+        costs = costs.to(self.dtype)
+        valid = torch.isfinite(costs)
+        costs = torch.where(valid, costs, torch.full_like(costs, math.inf))
+        dead = (~valid.any(dim=1)).nonzero().flatten().tolist()
+        if dead:
+            raise PlanningError(
+                f"state {dead[0]} of the batch: all {n} candidate costs are NaN or inf (look for NaN "
+                "states or an unbounded cost)"
+            )
+        return costs
+
+    def _keep_nominal_batch(self, objective: Any, nominal: Tensor, results: list[PlanResult]) -> None:
+        """Each state's :meth:`_keep_nominal`, the pairs scored in one call."""
+        pairs = torch.stack(
+            [torch.stack([r.actions, w], dim=1) for r, w in zip(results, nominal, strict=True)], dim=1
+        )
+        costs = self._evaluate_batch(objective, pairs)
+        for r, w, c in zip(results, nominal, costs, strict=True):
+            r.nominal_cost = float(c[1])
+            if bool(c[1] < c[0]):
+                r.actions = w.clone()
+                r.kept_nominal = True
+            r.cost = float(c.min())
 
     # ----------------------------------------------------------------- helpers
     def clip(self, actions: Tensor) -> Tensor:
@@ -305,13 +481,15 @@ class Planner(ABC):
             return noise.clamp_(*self._scalar_bounds)
         return torch.clamp(noise, self.low, self.high, out=noise)
 
-    def randn(self, *shape: int) -> Tensor:
-        """Standard normal samples from the planner's generator."""
-        return torch.randn(*shape, generator=self.generator, device=self.device, dtype=self.dtype)
+    def randn(self, *shape: int, generator: torch.Generator | None = None) -> Tensor:
+        """Standard normal samples from ``generator`` (the planner's by default)."""
+        g = self.generator if generator is None else generator
+        return torch.randn(*shape, generator=g, device=self.device, dtype=self.dtype)
 
-    def rand(self, *shape: int) -> Tensor:
-        """Uniform ``[0, 1)`` samples from the planner's generator."""
-        return torch.rand(*shape, generator=self.generator, device=self.device, dtype=self.dtype)
+    def rand(self, *shape: int, generator: torch.Generator | None = None) -> Tensor:
+        """Uniform ``[0, 1)`` samples from ``generator`` (the planner's by default)."""
+        g = self.generator if generator is None else generator
+        return torch.rand(*shape, generator=g, device=self.device, dtype=self.dtype)
 
     def evaluate(self, objective: Objective, samples_tm: Tensor, rec: _Recorder) -> Tensor:
         """Score time-major samples ``(H, N, nu)``; NaN and inf costs become ``+inf``.

@@ -13,8 +13,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from mbplan.planners.base import Planner, _Recorder
-from mbplan.types import Objective, PlanResult
+from mbplan.planners.base import Planner, Search
+from mbplan.types import PlanResult
 
 
 def mppi_weights(costs: Tensor, temperature: float) -> Tensor:
@@ -92,20 +92,20 @@ class MPPI(Planner):
         self.control_cost_weight = float(control_cost_weight)
         self.add_mean = add_mean
 
-    def _plan(
-        self, objective: Objective, warm_start: Tensor | None, horizon: int, rec: _Recorder
-    ) -> PlanResult:
+    def _search(self, warm_start: Tensor | None, horizon: int, generator: torch.Generator) -> Search:
         mean = self.initial_mean(warm_start, horizon)
         std = self.std_tensor(self.noise_std, 0.25, horizon)
         stats = []
         best_cost = float("inf")
         share: float | None = None
         for _ in range(self.iterations):
-            samples = self.sample_gaussian_(self.randn(horizon, self.num_samples, self.nu), mean, std)
+            samples = self.sample_gaussian_(
+                self.randn(horizon, self.num_samples, self.nu, generator=generator), mean, std
+            )
             if self.add_mean:
                 samples[:, 0] = mean
             samples, m = self.with_proposals(samples)
-            costs = self.evaluate(objective, samples, rec)
+            costs = yield samples
             if self.control_cost_weight > 0:
                 # gamma * lambda * sum_t mu_t^T Sigma^-1 eps_t, Williams et al. (2017) eq. 8,
                 # with eps the in-bound perturbation u_i - mu actually applied.

@@ -11,8 +11,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from mbplan.planners.base import Planner, _Recorder
-from mbplan.types import Objective, PlanResult
+from mbplan.planners.base import Planner, Search
+from mbplan.types import PlanResult
 
 
 class RandomShooting(Planner):
@@ -56,31 +56,29 @@ class RandomShooting(Planner):
         self.noise_std = noise_std
         self.include_warm_start = include_warm_start
 
-    def _sample(self, mean: Tensor, horizon: int) -> tuple[Tensor, Tensor]:
+    def _sample(self, mean: Tensor, horizon: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """Return time-major samples ``(H, N, nu)`` and the sampling std ``(H, nu)``."""
         n = self.num_samples
         if self.sampling == "gaussian":
             std = self.std_tensor(self.noise_std, 0.25, horizon)
-            samples = self.sample_gaussian_(self.randn(horizon, n, self.nu), mean, std)
+            samples = self.sample_gaussian_(self.randn(horizon, n, self.nu, generator=generator), mean, std)
             return samples, std
         span = self._span
-        u = self.rand(horizon, n, self.nu)
+        u = self.rand(horizon, n, self.nu, generator=generator)
         if self.discrete:
             samples = torch.minimum(self.low + torch.floor(u * (span + 1)), self.high)
         else:
             samples = self.low + u * span
         return samples, (span / 12**0.5).expand(horizon, self.nu)
 
-    def _plan(
-        self, objective: Objective, warm_start: Tensor | None, horizon: int, rec: _Recorder
-    ) -> PlanResult:
+    def _search(self, warm_start: Tensor | None, horizon: int, generator: torch.Generator) -> Search:
         mean = self.initial_mean(warm_start, horizon)
-        samples, std = self._sample(mean, horizon)
+        samples, std = self._sample(mean, horizon, generator)
         if warm_start is not None and self.include_warm_start:
             ws = torch.round(warm_start) if self.discrete else warm_start
             samples[:, 0] = ws
         samples, m = self.with_proposals(samples)
-        costs = self.evaluate(objective, samples, rec)
+        costs = yield samples
         best = int(torch.argmin(costs))
         stats = self.stats(costs, costs[best], std)
         return PlanResult(

@@ -1,0 +1,90 @@
+"""Many states at once: plan_batch runs each state's own search, bit for bit."""
+
+import math
+
+import pytest
+import torch
+
+from mbplan import CEM, MPPI, PlanningError, RandomShooting, RolloutCost, make_task
+from mbplan.planners.base import STATE_SEED_STRIDE
+
+TASK = make_task("Pendulum-v1")
+ROLL = RolloutCost(TASK.dynamics, TASK.cost)
+STATES = torch.tensor([[1.0, 0.0, 0.5], [0.0, 1.0, -1.0], [-1.0, 0.0, 2.0], [0.6, 0.8, 0.0]])
+PLANNERS = {
+    "mppi": lambda seed: MPPI([-2.0], [2.0], 128, temperature=0.5, iterations=3, seed=seed),
+    "mppi-nominal": lambda seed: MPPI([-2.0], [2.0], 64, seed=seed, keep_nominal=True, add_mean=True),
+    "shooting": lambda seed: RandomShooting([-2.0], [2.0], 128, seed=seed),
+    "shooting-gauss": lambda seed: RandomShooting([-2.0], [2.0], 64, sampling="gaussian", seed=seed,
+                                                  include_warm_start=True),
+}  # fmt: skip
+
+
+def _same(a, b):
+    assert torch.equal(a.actions, b.actions) and a.cost == b.cost
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
+    assert [s.best_cost for s in a.iterations] == [s.best_cost for s in b.iterations]
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_each_state_is_its_own_unbatched_search_bit_for_bit(name):
+    make = PLANNERS[name]
+    batched = make(5)
+    warm = torch.linspace(-1.5, 1.5, 4 * 8).reshape(4, 8, 1)
+    singles = [make(5 + STATE_SEED_STRIDE * b) for b in range(4)]
+    for step in range(3):  # consecutive plans: each state's generator goes on as a planner's would
+        w = warm if step else None
+        got = batched.plan_batch(lambda a: ROLL(STATES, a), w, horizon=8, batch=4)
+        assert got.actions.shape == (4, 8, 1) and got.cost.shape == (4,)
+        for b, single in enumerate(singles):
+            want = single.plan(ROLL.objective(STATES[b]), None if w is None else w[b], horizon=8)
+            _same(got.states[b], want)
+            assert torch.equal(got.actions[b], want.actions)
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_a_batch_of_one_is_the_unbatched_call(name):
+    a, b = PLANNERS[name](11), PLANNERS[name](11)
+    got = a.plan_batch(lambda u: ROLL(STATES[:1], u), horizon=6, batch=1)
+    _same(got.states[0], b.plan(ROLL.objective(STATES[0]), horizon=6))
+
+
+def test_a_states_plan_does_not_depend_on_the_others():
+    others = STATES.clone()
+    others[[0, 2, 3]] = torch.tensor([[0.0, -1.0, 3.0], [1.0, 0.0, -4.0], [-0.6, -0.8, 1.0]])
+    one = MPPI([-2.0], [2.0], 128, seed=2).plan_batch(lambda a: ROLL(STATES, a), horizon=8, batch=4)
+    two = MPPI([-2.0], [2.0], 128, seed=2).plan_batch(lambda a: ROLL(others, a), horizon=8, batch=4)
+    assert torch.equal(one.actions[1], two.actions[1])
+    assert not torch.equal(one.actions[0], two.actions[0])  # the states that differ plan differently
+
+
+def test_the_batched_rollout_costs_each_row_as_the_unbatched_one():
+    actions = torch.rand(4, 16, 5, 1, generator=torch.Generator().manual_seed(0)) * 4 - 2
+    costs = ROLL(STATES, actions)
+    assert costs.shape == (4, 16)
+    for b in range(4):
+        assert torch.equal(costs[b], ROLL(STATES[b], actions[b]))
+    with pytest.raises(ValueError, match=r"needs states \(B=4, nx\), got \(3, 3\)"):
+        ROLL(STATES[:3], actions)
+
+
+def test_bad_batches_are_refused_in_one_line():
+    mppi = MPPI([-2.0], [2.0], 16, seed=0)
+    with pytest.raises(ValueError, match="CEM plans one state at a time"):
+        CEM([-2.0], [2.0], 16, seed=0).plan_batch(lambda a: ROLL(STATES, a), horizon=4, batch=4)
+    with pytest.raises(ValueError, match="horizon and batch must be positive"):
+        mppi.plan_batch(lambda a: ROLL(STATES, a), horizon=4)
+    with pytest.raises(ValueError, match=r"warm_start must have shape \(B, H, nu=1\)"):
+        mppi.plan_batch(lambda a: ROLL(STATES, a), torch.zeros(4, 5))
+    with pytest.raises(ValueError, match="differs from horizon=3"):
+        mppi.plan_batch(lambda a: ROLL(STATES, a), torch.zeros(4, 5, 1), horizon=3)
+    with pytest.raises(PlanningError, match=r"expected \(4, 16\)"):
+        mppi.plan_batch(lambda a: a.sum(dim=(2, 3)).flatten(), horizon=4, batch=4)
+
+    def broken(a):  # state 2's model gives NaN everywhere
+        c = a.sum(dim=(2, 3))
+        c[2] = math.nan
+        return c
+
+    with pytest.raises(PlanningError, match="state 2 of the batch: all 16 candidate costs are NaN or inf"):
+        mppi.plan_batch(broken, horizon=4, batch=4)

@@ -243,3 +243,89 @@ class MPC:
         if isinstance(state, np.ndarray):
             return action.detach().cpu().numpy().astype(np.float32)
         return action
+
+
+class BatchMPC:
+    """MPC for ``B`` systems at once: one :meth:`~mbplan.planners.base.Planner.plan_batch`
+    call per step plans every system from its own measured state.
+
+    Each system keeps its own warm start (its shifted plan), forgotten by :meth:`reset`
+    when its episode ends, and its own generator in the planner, so system ``b`` is
+    controlled as an :class:`MPC` of its own would control it with a planner seeded
+    with the planner's seed + ``7919 b`` (:data:`~mbplan.planners.base.STATE_SEED_STRIDE`).
+    It replans every step.
+
+    Args:
+        rollout: a :class:`~mbplan.rollout.RolloutCost` (known dynamics), whose batched
+            call rolls all ``B x N`` candidates at once.
+        planner: a planner that plans batches (MPPI, random shooting).
+        horizon: H.
+        pad: how each shifted plan's tail is filled, as for :class:`MPC`.
+
+    Raises:
+        ValueError: a planner or rollout that plans one state at a time (named).
+    """
+
+    def __init__(
+        self, rollout: Rollout, planner: Planner, horizon: int, *, pad: Literal["last", "center"] = "last"
+    ) -> None:
+        if not planner.plans_batches:
+            raise ValueError(
+                f"planner {type(planner).__name__} plans one state at a time; many states at once take "
+                "mppi or random"
+            )
+        if not isinstance(rollout, RolloutCost):
+            raise ValueError(
+                "many states at once are planned through known dynamics (RolloutCost), not "
+                f"{type(rollout).__name__}"
+            )
+        if int(horizon) < 1:
+            raise ValueError(f"horizon must be at least 1, got {horizon}")
+        if pad not in ("last", "center"):
+            raise ValueError(f"pad must be 'last' or 'center', got {pad!r}")
+        self.rollout, self.planner, self.horizon, self.pad = rollout, planner, int(horizon), pad
+        self.plan_ms: list[float] = []
+        self.last_result: Any = None
+        self._plans: list[Tensor | None] = []
+
+    def reset(self, systems: Any = None) -> None:
+        """Forget the plans of ``systems`` (indices; every system when None): their
+        episodes start again, and their next plans start from no warm start."""
+        if systems is None:
+            self._plans = [None] * len(self._plans)
+            self.plan_ms = []
+            return
+        for b in np.atleast_1d(np.asarray(systems, dtype=np.int64)):
+            if 0 <= b < len(self._plans):
+                self._plans[b] = None
+
+    def act(self, states: Any) -> Any:
+        """Plan every system and return each one's first action, each plan shifted by one step.
+
+        Args:
+            states: ``(B, nx)`` measured states (tensor or array).
+
+        Returns:
+            ``(B, nu)`` actions, a numpy array when ``states`` was one, else a tensor.
+        """
+        planner = self.planner
+        x = as_tensor(states, device=planner.device, dtype=planner.dtype, name="states")
+        if x.ndim != 2:
+            raise ValueError(f"states must have shape (B, nx), got {tuple(x.shape)}")
+        b = x.shape[0]
+        if len(self._plans) != b:
+            self._plans = [None] * b
+        t0 = time.perf_counter()
+        result = planner.plan_batch(lambda a: self.rollout(x, a), list(self._plans), horizon=self.horizon)
+        if planner.device.type == "cuda":
+            torch.cuda.synchronize(planner.device)
+        self.plan_ms.append((time.perf_counter() - t0) * 1e3)
+        self.last_result = result
+        plans = result.actions
+        tail = plans[:, -1:] if self.pad == "last" else planner.center.expand(b, 1, planner.nu)
+        shifted = torch.cat([plans[:, 1:], tail], dim=1)
+        self._plans = list(shifted.unbind(0))
+        action = plans[:, 0].clone()
+        if isinstance(states, np.ndarray):
+            return action.detach().cpu().numpy().astype(np.float32)
+        return action

@@ -25,8 +25,8 @@ from tqdm import tqdm
 
 from mbplan.agents.evaluation import Episode, play_episode
 from mbplan.models.simulator import MujocoSimulator
-from mbplan.mpc import MPC
-from mbplan.planners import PLANNERS, make_planner
+from mbplan.mpc import MPC, BatchMPC
+from mbplan.planners import PLANNERS, batch_planners, make_planner
 from mbplan.plotting import plot_episodes, write_trajectory
 from mbplan.rollout import RolloutCost, SequenceRolloutCost
 from mbplan.runs import RunDir
@@ -38,6 +38,8 @@ from mbplan.tasks.base import signals_for
 from mbplan.video import EpisodeVideos, env_fps
 
 MODELS = ("auto", "true", "simulator")
+#: How ``--num-envs`` envs are stepped (Gymnasium's ``SyncVectorEnv``, ``AsyncVectorEnv``).
+VECTOR_MODES = ("sync", "async")
 
 
 @dataclass
@@ -68,6 +70,11 @@ class PlanConfig:
         env_kwargs: env settings shared by env and cost, e.g. push=1.0.
         video: record every episode to DIR/videos (MP4 and GIF, the step and return on
             each frame).
+        num_envs: envs played at once, through Gymnasium's vector API, their states
+            planned in one batched call per step (MPPI or shooting, the task's
+            equations); episode i still starts from seed + i.
+        vector: the vector env: sync (the envs stepped in this process, one after
+            another) or async (each env in a process of its own).
     """
 
     env: str = setting(task=False)
@@ -89,6 +96,8 @@ class PlanConfig:
     threads: int | None = setting(None, low=1)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     video: bool = setting(False, task=False)
+    num_envs: int = setting(1, low=1, task=False)
+    vector: str = setting("sync", choices=VECTOR_MODES, task=False)
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -134,6 +143,19 @@ def check_plan(config: PlanConfig, task: Task) -> None:
         has_v = task.has_cost_to_go
     if config.terminal_cost and not has_v:
         raise SettingError(f"{config.env} has no cost-to-go heuristic for terminal_cost")
+    if config.num_envs > 1:
+        batching = batch_planners()
+        for refused, why in (
+            (config.planner not in batching, f"planner {config.planner} plans one state at a time"),
+            (config.model == "simulator", "the simulator model plans one physics state at a time"),
+            (config.open_loop or config.replan_every > 1, "every env replans every step"),
+            (config.video, "videos are filmed of one env"),
+        ):
+            if refused:
+                raise SettingError(
+                    f"num_envs {config.num_envs}: {why}; many envs at once take planner "
+                    f"{' or '.join(batching)}, model true, replan_every 1, no open_loop or video"
+                )
 
 
 def _compile_choice(config: PlanConfig, planner: Any, env: Any) -> Choice:
@@ -143,10 +165,11 @@ def _compile_choice(config: PlanConfig, planner: Any, env: Any) -> Choice:
     limit = env.spec.max_episode_steps if env.spec is not None else None
     steps = config.max_steps or limit or 1000
     per_episode = 1 if config.open_loop else math.ceil(steps / config.replan_every)
-    plans = config.episodes * per_episode
+    plans = math.ceil(config.episodes / config.num_envs) * per_episode  # one call plans every env
     iterations = int(getattr(planner, "iterations", 1))
     assert config.samples is not None and config.horizon is not None
-    saving = rollout_saving_s(rollouts=plans * iterations, horizon=config.horizon, samples=config.samples)
+    samples = config.samples * config.num_envs
+    saving = rollout_saving_s(rollouts=plans * iterations, horizon=config.horizon, samples=samples)
     return choose_compile(
         config.compile, saving_s=saving, kind="rollout", work=f"{plans} plans", device=config.device
     )
@@ -160,7 +183,8 @@ class Controller:
         config: the settings, the task's filling what was left unset, auto settled.
         task: the task.
         env: the env the episodes are played in.
-        mpc: MPC over the rollout (the task's equations or the simulator) and the planner.
+        mpc: MPC over the rollout (the task's equations or the simulator) and the planner
+            (a :class:`~mbplan.mpc.BatchMPC` for ``num_envs`` > 1).
         sim: the MuJoCo simulator the rollout steps (None with the true equations).
         speed: the auto choices (``compile``), for the run's lines and summary.
     """
@@ -168,7 +192,7 @@ class Controller:
     config: PlanConfig
     task: Task
     env: Any
-    mpc: MPC
+    mpc: MPC | BatchMPC
     sim: MujocoSimulator | None
     speed: dict[str, Choice[Any]]
 
@@ -216,7 +240,11 @@ def make_controller(config: PlanConfig, task: Task, env: Any) -> Controller:
             terminated=task.terminated if task.can_terminate else None,
             compile=compile_choice.value,
         )
-    mpc = MPC(rollout, planner, horizon, replan_every=config.replan_every, open_loop=config.open_loop)
+    mpc: MPC | BatchMPC
+    if config.num_envs > 1:
+        mpc = BatchMPC(rollout, planner, horizon)
+    else:
+        mpc = MPC(rollout, planner, horizon, replan_every=config.replan_every, open_loop=config.open_loop)
     return Controller(config, task, env, mpc, sim, {"compile": compile_choice})
 
 
@@ -225,6 +253,9 @@ def play_plans(controller: Controller, quiet: bool = True, frames: bool = False)
     each played as the iterator is advanced (a bar of its steps unless ``quiet``;
     ``frames``: its renders kept)."""
     c = controller
+    if isinstance(c.mpc, BatchMPC):
+        yield from _play_vector(c, c.mpc, quiet)
+        return
     limit = c.env.spec.max_episode_steps if c.env.spec else None
     for ep in range(c.config.episodes):
         bar = tqdm(total=limit, desc=f"episode {ep}", leave=False, disable=quiet)
@@ -243,6 +274,87 @@ def play_plans(controller: Controller, quiet: bool = True, frames: bool = False)
         yield PlayedEpisode(
             ep, episode, list(c.mpc.plan_ms), c.mpc.trace(), shots or [], time.perf_counter() - t_ep
         )
+
+
+def _play_vector(c: Controller, mpc: BatchMPC, quiet: bool) -> Iterator[PlayedEpisode]:
+    """The plan loop over ``num_envs`` envs of Gymnasium's vector API, their states planned
+    in one call per step: episode ``i`` starts from the reset with seed ``seed + i`` in
+    whichever env is free, and the episodes come out in their order."""
+    from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+
+    cfg, b = c.config, c.config.num_envs
+    kw = {"max_episode_steps": cfg.max_steps} if cfg.max_steps else {}
+    make = partial(c.task.make_env, **kw)
+    kind = AsyncVectorEnv if cfg.vector == "async" else SyncVectorEnv
+    venv = kind([make] * b, autoreset_mode=AutoresetMode.DISABLED)  # each reset seeded here
+    try:
+        running: list[int | None] = [None] * b  # the episode each env plays (None: idle)
+        log: dict[int, dict[str, list[Any]]] = {}
+        done_eps: dict[int, PlayedEpisode] = {}
+        started, emitted = 0, 0
+        obs = np.zeros((b, *(venv.single_observation_space.shape or ())), dtype=np.float32)
+        bar = tqdm(total=cfg.episodes, desc=f"episodes, {b} at a time", leave=False, disable=quiet)
+        t_start = time.perf_counter()
+        stale = np.ones(b, dtype=bool)  # envs whose episode ended (or never began): to reset
+        while emitted < cfg.episodes:
+            if stale.any():  # a finished env takes the next episode, or idles (reset, unrecorded)
+                seeds: list[int | None] = [None] * b
+                for k in np.flatnonzero(stale).tolist():
+                    if started < cfg.episodes:
+                        seeds[k], running[k] = cfg.seed + started, started
+                        log[started] = {"obs": [], "actions": [], "rewards": [], "ms": [], "stats": []}
+                        started += 1
+                new, _ = venv.reset(seed=seeds, options={"reset_mask": stale.copy()})
+                obs[stale] = new[stale]
+                mpc.reset(np.flatnonzero(stale))
+                for k in np.flatnonzero(stale).tolist():
+                    if running[k] is not None:
+                        log[running[k]]["obs"].append(obs[k].copy())  # type: ignore[index]
+                stale[:] = False
+            action = mpc.act(obs)
+            nxt, reward, terminated, truncated, _ = venv.step(action)
+            ms = mpc.plan_ms[-1]
+            stale |= np.asarray(terminated) | np.asarray(truncated)
+            for i in range(b):
+                ep = running[i]
+                if ep is None:
+                    continue
+                rec = log[ep]
+                stats = mpc.last_result.states[i].iterations
+                rec["actions"].append(np.asarray(action[i], dtype=np.float64))
+                rec["rewards"].append(float(reward[i]))
+                rec["obs"].append(nxt[i].copy())
+                rec["ms"].append(ms)
+                rec["stats"].append(stats[-1] if stats else None)
+                if terminated[i] or truncated[i]:
+                    total = sum(rec["rewards"])  # in step order, as play_episode sums
+                    episode = Episode(np.array(rec["obs"]), np.array(rec["rewards"]), bool(terminated[i]),
+                                      total, np.array(rec["actions"]))  # fmt: skip
+                    trace = _trace(rec["stats"])
+                    done_eps[ep] = PlayedEpisode(
+                        ep, episode, rec["ms"], trace, [], time.perf_counter() - t_start
+                    )
+                    del log[ep]
+                    running[i] = None
+                    bar.update(1)
+            obs = np.asarray(nxt, dtype=np.float32).copy()
+            while emitted in done_eps:  # in the episodes' order, as they finish
+                yield done_eps.pop(emitted)
+                emitted += 1
+        bar.close()
+    finally:
+        venv.close()
+
+
+def _trace(stats: list[Any]) -> dict[str, np.ndarray]:
+    """An episode's per-step planner figures (as :meth:`MPC.trace` gives them)."""
+    out = {
+        "plan_best_cost": np.array([s.best_cost if s else math.nan for s in stats], dtype=np.float64),
+        "plan_mean_cost": np.array([s.mean_cost if s else math.nan for s in stats], dtype=np.float64),
+    }
+    if any(s is not None and s.ess is not None for s in stats):
+        out["plan_ess"] = np.array([s.ess if s and s.ess is not None else math.nan for s in stats])
+    return out
 
 
 @dataclass
@@ -312,6 +424,7 @@ def run_plan(config: PlanConfig, out: str | Path, quiet: bool = False) -> dict[s
         say(f"episode {p.index}: return {p.episode.total:.2f}, {len(costs)} steps, plan {ep_ms:.1f} ms/step")
     summary = _write_plan_results(run, config, task, played, time.perf_counter() - t_start)
     summary["speed"] = speed_lines(controller.speed)
+    summary["num_envs"] = config.num_envs
     if video_files:
         summary["videos"] = video_files
     if sim is not None:

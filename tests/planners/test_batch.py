@@ -28,6 +28,8 @@ def _same(a, b):
 
 @pytest.mark.parametrize("name", sorted(PLANNERS))
 def test_each_state_is_its_own_unbatched_search_bit_for_bit(name):
+    """Bit for bit where every state's block of N rows fills whole SIMD vectors (N = 64, 128);
+    otherwise a vectorised cos or atan2 may round a row's last bit by where it falls."""
     make = PLANNERS[name]
     batched = make(5)
     warm = torch.linspace(-1.5, 1.5, 4 * 8).reshape(4, 8, 1)
@@ -88,3 +90,33 @@ def test_bad_batches_are_refused_in_one_line():
 
     with pytest.raises(PlanningError, match="state 2 of the batch: all 16 candidate costs are NaN or inf"):
         mppi.plan_batch(broken, horizon=4, batch=4)
+
+
+def test_per_state_warm_starts_some_none_are_each_states_own():
+    warm = [None, torch.full((6, 1), 0.5), None, torch.full((6, 1), -1.0)]
+    got = MPPI([-2.0], [2.0], 64, seed=4, keep_nominal=True).plan_batch(lambda a: ROLL(STATES, a), warm)
+    for b in range(4):
+        want = MPPI([-2.0], [2.0], 64, seed=4 + STATE_SEED_STRIDE * b, keep_nominal=True)
+        _same(got.states[b], want.plan(ROLL.objective(STATES[b]), warm[b], horizon=6))
+    with pytest.raises(ValueError, match="per-state warm starts"):
+        MPPI([-2.0], [2.0], 8).plan_batch(lambda a: ROLL(STATES, a), [None, None])
+
+
+def test_each_state_matches_its_unbatched_search_to_rounding_at_any_population():
+    from mbplan import MPC
+    from mbplan.mpc import BatchMPC
+
+    batch = BatchMPC(ROLL, MPPI([-2.0], [2.0], 1000, seed=0), 12)
+    singles = [MPC(ROLL, MPPI([-2.0], [2.0], 1000, seed=STATE_SEED_STRIDE * b), 12) for b in range(4)]
+    x = STATES.clone()
+    for _ in range(4):
+        u = batch.act(x)
+        want = torch.stack([m.act(x[b]) for b, m in enumerate(singles)])
+        torch.testing.assert_close(u, want, rtol=0, atol=1e-5)
+        x = TASK.dynamics(x, u)
+    with pytest.raises(
+        ValueError, match="planner CEM plans one state at a time; many states at once take mppi"
+    ):
+        BatchMPC(ROLL, CEM([-2.0], [2.0], 16), 5)
+    batch.reset([1])
+    assert batch._plans[1] is None and batch._plans[0] is not None

@@ -15,6 +15,13 @@ PLANNERS: dict[str, type[Planner]] = {
     "mppi": MPPI,
 }
 
+
+def batch_planners() -> list[str]:
+    """The names of the planners in :data:`PLANNERS` that plan many states in one call
+    (:meth:`~mbplan.planners.base.Planner.plan_batch`)."""
+    return sorted(name for name, cls in PLANNERS.items() if cls._search is not Planner._search)
+
+
 __all__ = [
     "CEM",
     "ICEM",
@@ -22,6 +29,7 @@ __all__ = [
     "PLANNERS",
     "Planner",
     "RandomShooting",
+    "batch_planners",
     "cem_refit",
     "colored_noise",
     "make_generator",

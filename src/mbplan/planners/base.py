@@ -6,7 +6,10 @@ candidates) and warm starts ``(B, H, nu)``. Each state's search is the unbatched
 by the same code (a planner's :meth:`Planner._search`, which yields its samples and is
 sent their costs), with its own generator: state 0 draws from the planner's generator,
 state ``b`` from one seeded with the planner's seed + ``7919 b``. So a batch of one is the
-unbatched call bit for bit, and a state's plan never depends on the other states.
+unbatched call bit for bit, and a state's plan never depends on the other states' values.
+A state's costs come from the batched rollout, which matches the unbatched one to float
+rounding: a vectorised ``cos`` or ``atan2`` can round a row's last bit by where the row
+falls in the batch (exact where each state's ``N`` rows fill whole SIMD vectors).
 
 A planner never sees a model, only an objective. Bounds live here and only here:
 every sample a planner hands to the objective, and every plan it returns, is inside
@@ -19,7 +22,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC
-from collections.abc import Generator
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -354,7 +357,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
     def plan_batch(
         self,
         objective: Any,
-        warm_start: Tensor | None = None,
+        warm_start: Tensor | Sequence[Tensor | None] | None = None,
         *,
         horizon: int | None = None,
         batch: int | None = None,
@@ -364,7 +367,9 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         Args:
             objective: maps ``(B, N, H, nu)`` actions (state ``b``'s candidates in row
                 ``b``) to ``(B, N)`` costs, called under ``torch.inference_mode``.
-            warm_start: ``(B, H, nu)`` initial means (e.g. each state's shifted plan).
+            warm_start: ``(B, H, nu)`` initial means (e.g. each state's shifted plan), or a
+                list of one ``(H, nu)`` or None per state (a state whose episode has just
+                begun has none).
             horizon: ``H``; needed when ``warm_start`` is None.
             batch: ``B``; needed when ``warm_start`` is None.
 
@@ -378,30 +383,41 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         """
         if not self.plans_batches:
             raise ValueError(
-                f"{type(self).__name__} plans one state at a time; plan_batch needs RandomShooting or MPPI"
+                f"{type(self).__name__} plans one state at a time; plan_batch needs MPPI or RandomShooting"
             )
-        if warm_start is None:
+        starts: list[Tensor | None]
+        if isinstance(warm_start, list | tuple):  # per state: a (H, nu) warm start, or None
+            starts = [None if w is None else self._check_warm(w, horizon) for w in warm_start]
+            known = {w.shape[0] for w in starts if w is not None}
+            if (
+                len(known) > 1
+                or (horizon is None and not known)
+                or (batch is not None and batch != len(starts))
+            ):
+                raise ValueError(
+                    f"per-state warm starts of {sorted(known)} steps, horizon={horizon}, batch={batch}"
+                )
+            b, h = len(starts), int(horizon) if horizon is not None else known.pop()
+            if b < 1:
+                raise ValueError("a batch needs at least one state")
+        elif warm_start is None:
             if horizon is None or int(horizon) < 1 or batch is None or int(batch) < 1:
                 raise ValueError(
                     f"horizon and batch must be positive ints when no warm start, got {horizon}, {batch}"
                 )
             h, b = int(horizon), int(batch)
-            starts: list[Tensor | None] = [None] * b
+            starts = [None for _ in range(b)]
         else:
             ws = torch.as_tensor(warm_start, device=self.device, dtype=self.dtype)
             if ws.ndim != 3 or ws.shape[2] != self.nu or ws.shape[0] < 1:
                 raise ValueError(f"warm_start must have shape (B, H, nu={self.nu}), got {tuple(ws.shape)}")
-            if (horizon is not None and int(horizon) != ws.shape[1]) or (
-                batch is not None and int(batch) != ws.shape[0]
-            ):
+            other_h = horizon is not None and int(horizon) != ws.shape[1]
+            if other_h or (batch is not None and int(batch) != ws.shape[0]):
                 raise ValueError(
                     f"warm_start {tuple(ws.shape)} differs from horizon={horizon}, batch={batch}"
                 )
-            if not torch.isfinite(ws).all():
-                raise ValueError("warm_start holds NaN or inf")
             b, h = int(ws.shape[0]), int(ws.shape[1])
-            ws = self.clip(ws)
-            starts = list(ws.unbind(0))
+            starts = [self._check_warm(w, h) for w in ws.unbind(0)]
         with torch.inference_mode():
             searches = [self._search(w, h, g) for w, g in zip(starts, self.state_generators(b), strict=True)]
             samples = [next(s) for s in searches]
@@ -415,8 +431,8 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                     except StopIteration as done:
                         results.append(done.value)
                 samples = following
-            if self.keep_nominal and warm_start is not None:
-                self._keep_nominal_batch(objective, ws, results)
+            if self.keep_nominal and any(w is not None for w in starts):
+                self._keep_nominal_batch(objective, starts, results)
         results = [_outside_inference(r) for r in results]
         actions = torch.stack([r.actions for r in results])
         return BatchPlanResult(actions, torch.tensor([r.cost for r in results], dtype=self.dtype), results)
@@ -445,13 +461,32 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             )
         return costs
 
-    def _keep_nominal_batch(self, objective: Any, nominal: Tensor, results: list[PlanResult]) -> None:
-        """Each state's :meth:`_keep_nominal`, the pairs scored in one call."""
+    def _check_warm(self, warm: Any, horizon: int | None) -> Tensor:
+        """One state's warm start ``(H, nu)``, checked and clipped into the bounds."""
+        w = torch.as_tensor(warm, device=self.device, dtype=self.dtype)
+        if w.ndim != 2 or w.shape[1] != self.nu or (horizon is not None and w.shape[0] != int(horizon)):
+            shape = tuple(w.shape)
+            raise ValueError(f"a state's warm start must have shape (H={horizon}, nu={self.nu}), got {shape}")
+        if not torch.isfinite(w).all():
+            raise ValueError("warm_start holds NaN or inf")
+        return self.clip(w)
+
+    def _keep_nominal_batch(
+        self, objective: Any, nominal: list[Tensor | None], results: list[PlanResult]
+    ) -> None:
+        """Each warm-started state's :meth:`_keep_nominal`, the pairs scored in one call (a
+        state without a warm start pairs its plan with itself, and keeps it)."""
         pairs = torch.stack(
-            [torch.stack([r.actions, w], dim=1) for r, w in zip(results, nominal, strict=True)], dim=1
-        )
+            [
+                torch.stack([r.actions, r.actions if w is None else w], dim=1)
+                for r, w in zip(results, nominal, strict=True)
+            ],
+            dim=1,
+        )  # (H, B, 2, nu)
         costs = self._evaluate_batch(objective, pairs)
         for r, w, c in zip(results, nominal, costs, strict=True):
+            if w is None:
+                continue
             r.nominal_cost = float(c[1])
             if bool(c[1] < c[0]):
                 r.actions = w.clone()

@@ -123,8 +123,13 @@ class RolloutCost(Rollout):
         self._checked.add(key)
 
     def _total(self, state: Tensor, actions: Tensor) -> Tensor:
-        n, h, _ = actions.shape
-        acts = actions.transpose(0, 1)  # time-major; contiguous when the planner's buffer is
+        if actions.ndim == 4:  # a batch (B, N, H, nu): each step's (B N, nu) actions gathered
+            b, n_b, h, nu = actions.shape
+            n = b * n_b
+            acts: Any = [actions[:, :, t].reshape(n, nu) for t in range(h)]
+        else:
+            n, h, _ = actions.shape
+            acts = actions.transpose(0, 1)  # time-major; contiguous when the planner's buffer is
         # one start state for every row, or (a batch) each state for its N = n / B rows
         x = (
             state.expand(n, state.shape[-1])
@@ -165,9 +170,8 @@ class RolloutCost(Rollout):
                     f"got {tuple(state.shape)}"
                 )
             x0 = state.to(actions.dtype)
-            flat = actions.reshape(b * n, h, nu)  # a view of the planner's (H, B, N, nu) buffer
-            self._check_shapes(x0[:1], flat)
-            return self._fn(x0, flat).reshape(b, n)
+            self._check_shapes(x0[:1], actions[0])
+            return self._fn(x0, actions).reshape(b, n)
         if actions.ndim != 3:
             raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
         x0 = state.reshape(1, -1).to(actions.dtype)

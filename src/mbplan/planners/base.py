@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC
-from collections.abc import Generator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,6 +35,8 @@ from mbplan.types import IterationStats, Objective, PlanningError, PlanResult
 #: A planner's search for one state: yields time-major samples ``(H, N, nu)``, is sent
 #: their ``(N,)`` costs (invalid ones as ``inf``), returns the :class:`PlanResult`.
 Search = Generator[Tensor, Tensor, PlanResult]
+#: ``slot(n) -> (H, n, nu)``: the memory a state's samples may be drawn into.
+Slot = Callable[[int], Tensor]
 #: State ``b`` of a batch draws from a generator seeded with the planner's seed + this x b.
 STATE_SEED_STRIDE = 7919
 
@@ -142,6 +144,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         self.discrete = discrete
         self.generator = make_generator(seed, generator, self.device)
         self._state_generators: list[torch.Generator] = [self.generator]  # a batch's, state 0 first
+        self._batch_buffer: _BatchBuffer | None = None
         self._proposals: Tensor | None = None  # time-major, set for the length of one plan()
 
     @classmethod
@@ -323,7 +326,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         By default :meth:`_search` driven with :meth:`evaluate`, the one search code a
         batch runs too; a planner without a :meth:`_search` overrides this.
         """
-        search = self._search(warm_start, horizon, self.generator)
+        search = self._search(warm_start, horizon, self.generator, None)
         samples = next(search)
         while True:
             try:
@@ -331,9 +334,13 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             except StopIteration as done:
                 return done.value
 
-    def _search(self, warm_start: Tensor | None, horizon: int, generator: torch.Generator) -> Search:
+    def _search(
+        self, warm_start: Tensor | None, horizon: int, generator: torch.Generator, slot: Slot | None
+    ) -> Search:
         """One state's search, drawing from ``generator`` (see :data:`Search`); a planner
-        that implements it plans batches (:meth:`plan_batch`)."""
+        that implements it plans batches (:meth:`plan_batch`). ``slot(n)``, when given,
+        is where its ``(H, n, nu)`` samples may be drawn: the state's place in the batch's
+        buffer, so the batch is not copied together (None: its own memory)."""
         raise NotImplementedError(f"{type(self).__name__} implements neither _search nor _plan")
         yield  # pragma: no cover - makes this a generator function
 
@@ -419,11 +426,18 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             b, h = int(ws.shape[0]), int(ws.shape[1])
             starts = [self._check_warm(w, h) for w in ws.unbind(0)]
         with torch.inference_mode():
-            searches = [self._search(w, h, g) for w, g in zip(starts, self.state_generators(b), strict=True)]
+            if self._batch_buffer is None or self._batch_buffer.shape != (b, h, self.nu):
+                self._batch_buffer = _BatchBuffer(b, h, self.nu, self.device, self.dtype)
+            buffer = self._batch_buffer  # kept: a fresh 4 MB each plan costs its page faults
+            gens = self.state_generators(b)
+            searches = [
+                self._search(w, h, g, buffer.slot(i))
+                for i, (w, g) in enumerate(zip(starts, gens, strict=True))
+            ]
             samples = [next(s) for s in searches]
             results: list[PlanResult] = []
             while not results:
-                costs = self._evaluate_batch(objective, torch.stack(samples, dim=1))
+                costs = self._evaluate_batch(objective, buffer.gather(samples))
                 following = []
                 for i, search in enumerate(searches):  # the states run the same iterations
                     try:
@@ -438,13 +452,14 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         return BatchPlanResult(actions, torch.tensor([r.cost for r in results], dtype=self.dtype), results)
 
     def _evaluate_batch(self, objective: Any, samples: Tensor) -> Tensor:
-        """Score time-major samples ``(H, B, N, nu)``; returns ``(B, N)`` costs, NaN and inf as ``+inf``.
+        """Score each state's time-major samples ``(B, H, N, nu)``; returns ``(B, N)`` costs,
+        NaN and inf as ``+inf``.
 
         Raises:
             PlanningError: a wrong shape, or a state whose candidates are all invalid.
         """
-        h, b, n, nu = samples.shape
-        costs = objective(samples.permute(1, 2, 0, 3))
+        b, h, n, nu = samples.shape
+        costs = objective(samples.permute(0, 2, 1, 3))
         if not isinstance(costs, Tensor) or costs.shape != (b, n):
             got = tuple(costs.shape) if isinstance(costs, Tensor) else type(costs).__name__
             raise PlanningError(
@@ -481,8 +496,8 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 torch.stack([r.actions, r.actions if w is None else w], dim=1)
                 for r, w in zip(results, nominal, strict=True)
             ],
-            dim=1,
-        )  # (H, B, 2, nu)
+            dim=0,
+        )  # (B, H, 2, nu)
         costs = self._evaluate_batch(objective, pairs)
         for r, w, c in zip(results, nominal, costs, strict=True):
             if w is None:
@@ -516,14 +531,22 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             return noise.clamp_(*self._scalar_bounds)
         return torch.clamp(noise, self.low, self.high, out=noise)
 
-    def randn(self, *shape: int, generator: torch.Generator | None = None) -> Tensor:
-        """Standard normal samples from ``generator`` (the planner's by default)."""
+    def randn(
+        self, *shape: int, generator: torch.Generator | None = None, slot: Slot | None = None
+    ) -> Tensor:
+        """Standard normal samples ``shape = (H, N, nu)`` from ``generator`` (the planner's
+        by default), drawn into ``slot(N)`` when given (the same numbers)."""
         g = self.generator if generator is None else generator
+        if slot is not None:
+            return slot(shape[1]).normal_(generator=g)
         return torch.randn(*shape, generator=g, device=self.device, dtype=self.dtype)
 
-    def rand(self, *shape: int, generator: torch.Generator | None = None) -> Tensor:
-        """Uniform ``[0, 1)`` samples from ``generator`` (the planner's by default)."""
+    def rand(self, *shape: int, generator: torch.Generator | None = None, slot: Slot | None = None) -> Tensor:
+        """Uniform ``[0, 1)`` samples ``shape = (H, N, nu)`` from ``generator`` (the
+        planner's by default), drawn into ``slot(N)`` when given (the same numbers)."""
         g = self.generator if generator is None else generator
+        if slot is not None:
+            return slot(shape[1]).uniform_(generator=g)
         return torch.rand(*shape, generator=g, device=self.device, dtype=self.dtype)
 
     def evaluate(self, objective: Objective, samples_tm: Tensor, rec: _Recorder) -> Tensor:
@@ -602,6 +625,40 @@ def _outside_inference(result: PlanResult) -> PlanResult:
     are made ordinary tensors by :class:`_Recorder` already)."""
     result.actions, result.mean, result.std = (t.clone() for t in (result.actions, result.mean, result.std))
     return result
+
+
+class _BatchBuffer:
+    """A batch's samples ``(B, H, N, nu)``, each state drawing into its own ``[b]``.
+
+    Each search draws its next samples only after it is done with its last (it has been
+    sent their costs), and only into its own place, so one buffer serves every
+    iteration of every state; samples a search made elsewhere are copied in.
+    """
+
+    def __init__(self, batch: int, horizon: int, nu: int, device: torch.device, dtype: torch.dtype) -> None:
+        self.shape = (batch, horizon, nu)
+        self.device, self.dtype = device, dtype
+        self.memory: Tensor | None = None
+
+    def _memory(self, n: int) -> Tensor:
+        b, h, nu = self.shape
+        if self.memory is None or self.memory.shape[2] != n:
+            self.memory = torch.empty(b, h, n, nu, device=self.device, dtype=self.dtype)
+        return self.memory
+
+    def slot(self, b: int) -> Slot:
+        """State ``b``'s ``slot(n) -> (H, n, nu)``."""
+        return lambda n: self._memory(n)[b]
+
+    def gather(self, samples: list[Tensor]) -> Tensor:
+        """The states' samples as one ``(B, H, N, nu)`` tensor: the buffer itself when each
+        was drawn into its place, else a stack of them."""
+        m = self.memory
+        if m is not None and all(
+            s.shape == m.shape[1:] and s.data_ptr() == m[i].data_ptr() for i, s in enumerate(samples)
+        ):
+            return m
+        return torch.stack(samples, dim=0)
 
 
 class _Recorder:

@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from mbplan.planners.base import Planner, Search
+from mbplan.planners.base import Planner, Search, Slot
 from mbplan.types import PlanResult
 
 
@@ -92,7 +92,9 @@ class MPPI(Planner):
         self.control_cost_weight = float(control_cost_weight)
         self.add_mean = add_mean
 
-    def _search(self, warm_start: Tensor | None, horizon: int, generator: torch.Generator) -> Search:
+    def _search(
+        self, warm_start: Tensor | None, horizon: int, generator: torch.Generator, slot: Slot | None
+    ) -> Search:
         mean = self.initial_mean(warm_start, horizon)
         std = self.std_tensor(self.noise_std, 0.25, horizon)
         stats = []
@@ -100,7 +102,7 @@ class MPPI(Planner):
         share: float | None = None
         for _ in range(self.iterations):
             samples = self.sample_gaussian_(
-                self.randn(horizon, self.num_samples, self.nu, generator=generator), mean, std
+                self.randn(horizon, self.num_samples, self.nu, generator=generator, slot=slot), mean, std
             )
             if self.add_mean:
                 samples[:, 0] = mean

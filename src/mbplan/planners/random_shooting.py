@@ -11,7 +11,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from mbplan.planners.base import Planner, Search
+from mbplan.planners.base import Planner, Search, Slot
 from mbplan.types import PlanResult
 
 
@@ -56,24 +56,31 @@ class RandomShooting(Planner):
         self.noise_std = noise_std
         self.include_warm_start = include_warm_start
 
-    def _sample(self, mean: Tensor, horizon: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-        """Return time-major samples ``(H, N, nu)`` and the sampling std ``(H, nu)``."""
+    def _sample(
+        self, mean: Tensor, horizon: int, generator: torch.Generator, slot: Slot | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Return time-major samples ``(H, N, nu)`` (drawn into ``slot`` when given) and the
+        sampling std ``(H, nu)``."""
         n = self.num_samples
         if self.sampling == "gaussian":
             std = self.std_tensor(self.noise_std, 0.25, horizon)
-            samples = self.sample_gaussian_(self.randn(horizon, n, self.nu, generator=generator), mean, std)
+            samples = self.sample_gaussian_(
+                self.randn(horizon, n, self.nu, generator=generator, slot=slot), mean, std
+            )
             return samples, std
         span = self._span
-        u = self.rand(horizon, n, self.nu, generator=generator)
+        u = self.rand(horizon, n, self.nu, generator=generator, slot=slot)
         if self.discrete:
             samples = torch.minimum(self.low + torch.floor(u * (span + 1)), self.high)
         else:
-            samples = self.low + u * span
+            samples = u.mul_(span).add_(self.low)  # low + u * span, in the memory drawn into
         return samples, (span / 12**0.5).expand(horizon, self.nu)
 
-    def _search(self, warm_start: Tensor | None, horizon: int, generator: torch.Generator) -> Search:
+    def _search(
+        self, warm_start: Tensor | None, horizon: int, generator: torch.Generator, slot: Slot | None
+    ) -> Search:
         mean = self.initial_mean(warm_start, horizon)
-        samples, std = self._sample(mean, horizon, generator)
+        samples, std = self._sample(mean, horizon, generator, slot)
         if warm_start is not None and self.include_warm_start:
             ws = torch.round(warm_start) if self.discrete else warm_start
             samples[:, 0] = ws

@@ -50,3 +50,15 @@ def test_floor_rows_are_tabled_per_cpu(tmp_path, monkeypatch) -> None:
     assert records.steal_pct((10, 1000), (15, 1100)) == 5.0
     for name in ("records", "tables"):
         sys.modules.pop(name, None)
+
+
+def test_the_batch_planning_table_is_made_from_the_recorded_rows(monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    tables = importlib.import_module("tables")
+    data = BENCHMARKS / "data" / "batch_plan.csv"
+    text = tables.batch_table(data)
+    lines = data.read_text().splitlines()
+    assert "| B = 1 | B = 8 | B = 32 | B = 128 |" in text and "| pytorch_mppi MPPI_Batched |" in text
+    first = lines[1].split(",")  # the first row's ms per plan is in the table as recorded
+    assert f"| {first[0]} | {float(first[4]):.2f} (" in text
+    sys.modules.pop("tables", None)

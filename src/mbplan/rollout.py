@@ -71,6 +71,9 @@ class RolloutCost(Rollout):
             back to eager, saying so: :class:`~mbplan.speed.Compiled`).
         discount: ``gamma`` in ``(0, 1]``; with a learned terminal value it is the
             critic's own discount, so that ``J`` is the ``H``-step return it bootstraps.
+        max_rows: the most sequences rolled out at once in a batch's call: a batch of
+            ``B`` states x ``N`` sequences beyond it is rolled out a few states at a time
+            (each chunk's memory is its rows x the state's size, per step).
     """
 
     def __init__(
@@ -82,7 +85,11 @@ class RolloutCost(Rollout):
         terminated: Termination | None = None,
         compile: bool = False,
         discount: float = 1.0,
+        max_rows: int = 1 << 20,
     ) -> None:
+        if int(max_rows) < 1:
+            raise ValueError(f"max_rows must be at least 1, got {max_rows}")
+        self.max_rows = int(max_rows)
         self.dynamics = dynamics
         self.cost = cost
         self.terminal_cost = terminal_cost
@@ -171,7 +178,11 @@ class RolloutCost(Rollout):
                 )
             x0 = state.to(actions.dtype)
             self._check_shapes(x0[:1], actions[0])
-            return self._fn(x0, actions).reshape(b, n)
+            step = max(1, self.max_rows // n)  # states per chunk; one chunk when they all fit
+            if step >= b:
+                return self._fn(x0, actions).reshape(b, n)
+            parts = [self._fn(x0[i : i + step], actions[i : i + step]) for i in range(0, b, step)]
+            return torch.cat(parts).reshape(b, n)
         if actions.ndim != 3:
             raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
         x0 = state.reshape(1, -1).to(actions.dtype)

@@ -120,3 +120,13 @@ def test_each_state_matches_its_unbatched_search_to_rounding_at_any_population()
         BatchMPC(ROLL, CEM([-2.0], [2.0], 16), 5)
     batch.reset([1])
     assert batch._plans[1] is None and batch._plans[0] is not None
+
+
+def test_a_batch_beyond_max_rows_is_rolled_out_a_few_states_at_a_time():
+    actions = torch.rand(4, 64, 5, 1, generator=torch.Generator().manual_seed(1)) * 4 - 2
+    whole = ROLL(STATES, actions)
+    for rows in (64, 130, 200):  # one, two and three states per chunk
+        chunked = RolloutCost(TASK.dynamics, TASK.cost, max_rows=rows)
+        torch.testing.assert_close(chunked(STATES, actions), whole, rtol=0, atol=1e-4)
+    with pytest.raises(ValueError, match="max_rows must be at least 1"):
+        RolloutCost(TASK.dynamics, TASK.cost, max_rows=0)

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from records import machine
+from records import machine, steal_jiffies, steal_pct
 
 import mbplan
 from mbplan import MPPI, RolloutCost
@@ -39,7 +39,7 @@ torch._dynamo.config.cache_size_limit = 64
 
 TASK = mbplan.make_task("Pendulum-v1")
 FIELDS = ["what", "batch", "samples", "horizon", "ms_per_plan", "ms_per_state", "states_per_s", "vs_peer",
-          "cpu", "cpu_family_model", "cpu_kind", "threads", "command", "date", "commit"]  # fmt: skip
+          "steal_pct", "cpu", "cpu_family_model", "cpu_kind", "threads", "command", "date", "commit"]  # fmt: skip
 
 
 def starts(b: int) -> torch.Tensor:
@@ -124,12 +124,14 @@ def main() -> None:
             fns["mbplan plan_batch (compiled)"] = ours_batched(b, n, h, True)
             fns["mbplan loop of B plans (compiled)"] = ours_loop(b, n, h, True)
         rounds = max(3, args.rounds if b <= 32 else args.rounds // 3)
+        before = steal_jiffies()
         ms = time_interleaved(fns, rounds)
+        stolen = steal_pct(before, steal_jiffies())  # the host's share of this CPU while it ran
         peer = ms["pytorch_mppi MPPI_Batched"]
         for what, t in ms.items():
             row = dict(what=what, batch=b, samples=n, horizon=h, ms_per_plan=round(t, 3),
                        ms_per_state=round(t / b, 4), states_per_s=round(1e3 * b / t, 1),
-                       vs_peer=round(peer / t, 2))  # fmt: skip
+                       vs_peer=round(peer / t, 2), steal_pct=stolen)  # fmt: skip
             rows.append(row)
             print(f"B={b:4d}  {what:36s} {t:9.2f} ms  {t / b:7.3f} ms/state  {peer / t:5.2f}x the peer",
                   flush=True)  # fmt: skip

@@ -23,7 +23,7 @@ PLANNERS = {
 def _same(a, b):
     assert torch.equal(a.actions, b.actions) and a.cost == b.cost
     assert torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
-    assert [s.best_cost for s in a.iterations] == [s.best_cost for s in b.iterations]
+    assert a.iterations == b.iterations  # every statistic of every iteration
 
 
 @pytest.mark.parametrize("name", sorted(PLANNERS))

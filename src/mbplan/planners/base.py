@@ -35,6 +35,9 @@ from mbplan.types import IterationStats, Objective, PlanningError, PlanResult
 #: A planner's search for one state: yields time-major samples ``(H, N, nu)``, is sent
 #: their ``(N,)`` costs (invalid ones as ``inf``), returns the :class:`PlanResult`.
 Search = Generator[Tensor, Tensor, PlanResult]
+#: The searches of a batch: yields ``(B, H, N, nu)`` samples, is sent ``(B, N)`` costs,
+#: returns each state's :class:`PlanResult`.
+BatchSearch = Generator[Tensor, Tensor, list[PlanResult]]
 #: ``slot(n) -> (H, n, nu)``: the memory a state's samples may be drawn into.
 Slot = Callable[[int], Tensor]
 #: State ``b`` of a batch draws from a generator seeded with the planner's seed + this x b.
@@ -344,10 +347,43 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         raise NotImplementedError(f"{type(self).__name__} implements neither _search nor _plan")
         yield  # pragma: no cover - makes this a generator function
 
+    def _search_batch(
+        self,
+        warm_starts: list[Tensor | None],
+        horizon: int,
+        generators: list[torch.Generator],
+        buffer: _BatchBuffer,
+    ) -> BatchSearch:
+        """The searches of a batch's states, run together: yields their samples
+        ``(B, H, N, nu)``, is sent their ``(B, N)`` costs, returns their results.
+
+        By default each state's own :meth:`_search`, in lockstep, each drawing into its
+        place in ``buffer``; a planner may override it with the same searches written
+        across the batch (MPPI), which the tests hold equal to these.
+        """
+        searches = [
+            self._search(w, horizon, g, buffer.slot(i))
+            for i, (w, g) in enumerate(zip(warm_starts, generators, strict=True))
+        ]
+        samples = [next(s) for s in searches]
+        while True:
+            costs = yield buffer.gather(samples)
+            following, results = [], []
+            for i, search in enumerate(searches):  # the states run the same iterations
+                try:
+                    following.append(search.send(costs[i]))
+                except StopIteration as done:
+                    results.append(done.value)
+            if results:
+                return results
+            samples = following
+
     @property
     def plans_batches(self) -> bool:
         """Whether :meth:`plan_batch` can plan many states at once with this planner."""
-        return type(self)._search is not Planner._search
+        return (
+            type(self)._search is not Planner._search or type(self)._search_batch is not Planner._search_batch
+        )
 
     def state_generators(self, batch: int) -> list[torch.Generator]:
         """The generators of a batch's ``batch`` states: the planner's own for state 0,
@@ -429,22 +465,14 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             if self._batch_buffer is None or self._batch_buffer.shape != (b, h, self.nu):
                 self._batch_buffer = _BatchBuffer(b, h, self.nu, self.device, self.dtype)
             buffer = self._batch_buffer  # kept: a fresh 4 MB each plan costs its page faults
-            gens = self.state_generators(b)
-            searches = [
-                self._search(w, h, g, buffer.slot(i))
-                for i, (w, g) in enumerate(zip(starts, gens, strict=True))
-            ]
-            samples = [next(s) for s in searches]
-            results: list[PlanResult] = []
-            while not results:
-                costs = self._evaluate_batch(objective, buffer.gather(samples))
-                following = []
-                for i, search in enumerate(searches):  # the states run the same iterations
-                    try:
-                        following.append(search.send(costs[i]))
-                    except StopIteration as done:
-                        results.append(done.value)
-                samples = following
+            search = self._search_batch(starts, h, self.state_generators(b), buffer)
+            samples = next(search)
+            while True:
+                try:
+                    samples = search.send(self._evaluate_batch(objective, samples))
+                except StopIteration as done:
+                    results: list[PlanResult] = done.value
+                    break
             if self.keep_nominal and any(w is not None for w in starts):
                 self._keep_nominal_batch(objective, starts, results)
         results = [_outside_inference(r) for r in results]
@@ -600,6 +628,34 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             ess=ess,
         )
 
+    @staticmethod
+    def batch_stats(
+        costs: Tensor, elite_cost: Tensor, std: Tensor, ess: Tensor | None = None
+    ) -> list[IterationStats]:
+        """:meth:`stats` of each state's row of ``costs (B, N)`` (``elite_cost``, ``ess``:
+        ``(B,)``; ``std`` shared), reduced row by row as :meth:`stats` reduces one state."""
+        valid = costs < math.inf
+        num_valid = valid.sum(dim=1).tolist()
+        n = costs.shape[1]
+        if all(v == n for v in num_valid):
+            means = costs.mean(dim=1).tolist()
+        else:
+            means = [float(costs[i][valid[i]].mean()) if v else math.inf for i, v in enumerate(num_valid)]
+        best, elite, spread = costs.min(dim=1).values.tolist(), elite_cost.tolist(), float(std.mean())
+        esses = ess.tolist() if ess is not None else [None] * len(best)
+        return [
+            IterationStats(
+                best_cost=best[i],
+                mean_cost=means[i],
+                elite_cost=elite[i],
+                std=spread,
+                num_samples=n,
+                num_invalid=n - num_valid[i],
+                ess=esses[i],
+            )  # fmt: skip
+            for i in range(len(best))
+        ]
+
     def initial_mean(self, warm_start: Tensor | None, horizon: int) -> Tensor:
         """``(H, nu)``: the warm start, or the middle of the bounds at every step."""
         if warm_start is not None:
@@ -639,6 +695,10 @@ class _BatchBuffer:
         self.shape = (batch, horizon, nu)
         self.device, self.dtype = device, dtype
         self.memory: Tensor | None = None
+
+    def memory_for(self, n: int) -> Tensor:
+        """The ``(B, H, n, nu)`` buffer itself (a search across the batch draws into it)."""
+        return self._memory(n)
 
     def _memory(self, n: int) -> Tensor:
         b, h, nu = self.shape

@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from mbplan.planners.base import Planner, Search, Slot
+from mbplan.planners.base import BatchSearch, Planner, Search, Slot
 from mbplan.types import PlanResult
 
 
@@ -91,6 +91,52 @@ class MPPI(Planner):
         self.iterations = int(iterations)
         self.control_cost_weight = float(control_cost_weight)
         self.add_mean = add_mean
+
+    def _search_batch(
+        self,
+        warm_starts: list[Tensor | None],
+        horizon: int,
+        generators: list[torch.Generator],
+        buffer: Any,
+    ) -> BatchSearch:
+        """:meth:`_search` of every state at once: the sampling and the weights as one
+        operation over the batch, each state's noise from its own generator and its
+        weighted mean and statistics as :meth:`_search` computes them, so each state's
+        result is its own search's (the tests hold them equal)."""
+        if self.control_cost_weight > 0:  # its per-state einsum: the states one by one
+            return (yield from super()._search_batch(warm_starts, horizon, generators, buffer))
+        b = len(warm_starts)
+        mean = torch.stack([self.initial_mean(w, horizon) for w in warm_starts])  # (B, H, nu)
+        std = self.std_tensor(self.noise_std, 0.25, horizon)  # every state's, (H, nu)
+        stats: list[list[Any]] = [[] for _ in range(b)]
+        best = [float("inf")] * b
+        for _ in range(self.iterations):
+            noise = buffer.memory_for(self.num_samples)  # (B, H, N, nu)
+            for i, g in enumerate(generators):
+                noise[i].normal_(generator=g)
+            noise.mul_(std.unsqueeze(1)).add_(mean.unsqueeze(2))  # sample_gaussian_, across the batch
+            samples = (
+                noise.clamp_(*self._scalar_bounds)
+                if self._scalar_bounds
+                else torch.clamp(noise, self.low, self.high, out=noise)
+            )
+            if self.add_mean:
+                samples[:, :, 0] = mean
+            costs = yield samples
+            shifted = (costs - costs.min(dim=1, keepdim=True).values) / self.temperature
+            w = torch.softmax(-shifted, dim=1)  # mppi_weights, row by row
+            mean = torch.stack([torch.einsum("n,hnd->hd", w[i], samples[i]) for i in range(b)])
+            elite = (w * torch.nan_to_num(costs, posinf=0.0)).sum(dim=1)
+            ess = 1.0 / (w**2).sum(dim=1)
+            for i, st in enumerate(self.batch_stats(costs, elite, std, ess)):
+                best[i] = min(best[i], st.best_cost)
+                stats[i].append(st)
+        return [
+            PlanResult(
+                actions=self.clip(mean[i]), cost=best[i], mean=mean[i], std=std.clone(), iterations=stats[i]
+            )
+            for i in range(b)
+        ]
 
     def _search(
         self, warm_start: Tensor | None, horizon: int, generator: torch.Generator, slot: Slot | None

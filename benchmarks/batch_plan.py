@@ -39,7 +39,8 @@ torch._dynamo.config.cache_size_limit = 64
 
 TASK = mbplan.make_task("Pendulum-v1")
 FIELDS = ["what", "batch", "samples", "horizon", "ms_per_plan", "ms_per_state", "states_per_s", "vs_peer",
-          "steal_pct", "cpu", "cpu_family_model", "cpu_kind", "threads", "command", "date", "commit"]  # fmt: skip
+          "steal_pct", "cpu", "cpu_family_model", "cpu_kind", "threads", "command", "date",
+          "commit"]  # fmt: skip
 
 
 def starts(b: int) -> torch.Tensor:

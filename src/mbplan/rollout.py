@@ -173,8 +173,8 @@ class RolloutCost(Rollout):
             b, n, h, nu = actions.shape
             if state.ndim != 2 or state.shape[0] != b:
                 raise ValueError(
-                    f"a batch of actions {tuple(actions.shape)} needs states (B={b}, nx), "
-                    f"got {tuple(state.shape)}"
+                    f"actions must have shape (N, H, nu) for a state (nx,), or (B, N, H, nu) for states "
+                    f"(B, nx); got actions {tuple(actions.shape)} and states {tuple(state.shape)}"
                 )
             x0 = state.to(actions.dtype)
             self._check_shapes(x0[:1], actions[0])

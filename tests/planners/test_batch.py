@@ -66,7 +66,10 @@ def test_the_batched_rollout_costs_each_row_as_the_unbatched_one():
     assert costs.shape == (4, 16)
     for b in range(4):
         assert torch.equal(costs[b], ROLL(STATES[b], actions[b]))
-    with pytest.raises(ValueError, match=r"needs states \(B=4, nx\), got \(3, 3\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"or \(B, N, H, nu\) for states \(B, nx\); got actions \(4, 16, 5, 1\) and states \(3, 3\)",
+    ):
         ROLL(STATES[:3], actions)
 
 

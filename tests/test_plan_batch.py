@@ -56,7 +56,6 @@ def test_async_envs_give_the_sync_envs_returns_and_one_env_is_the_unbatched_run(
 @pytest.mark.parametrize(
     ("extra", "why"),
     [
-        (["--planner", "cem"], "planner cem plans one state at a time"),
         (["--replan-every", "2"], "every env replans every step"),
         (["--open-loop"], "every env replans every step"),
         (["--video"], "videos are filmed of one env"),
@@ -67,5 +66,7 @@ def test_what_many_envs_cannot_do_is_refused_in_one_line(tmp_path, capsys, extra
         main([*ARGS, "--num-envs", "2", *extra, "--out", str(tmp_path / "x")])
     assert stop.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and why in err[0] and "many envs at once take planner mppi or random" in err[0]
+    assert (
+        len(err) == 1 and why in err[0] and "many envs at once take planner cem, icem, mppi, random" in err[0]
+    )
     assert not (tmp_path / "x").exists()

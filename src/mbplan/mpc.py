@@ -258,7 +258,7 @@ class BatchMPC:
     Args:
         rollout: a :class:`~mbplan.rollout.RolloutCost` (known dynamics), whose batched
             call rolls all ``B x N`` candidates at once.
-        planner: a planner that plans batches (MPPI, random shooting).
+        planner: a planner that plans batches (:func:`~mbplan.planners.batch_planners`).
         horizon: H.
         pad: how each shifted plan's tail is filled, as for :class:`MPC`.
 
@@ -272,7 +272,7 @@ class BatchMPC:
         if not planner.plans_batches:
             raise ValueError(
                 f"planner {type(planner).__name__} plans one state at a time; many states at once take "
-                "mppi or random"
+                "a planner with a _search (mbplan.planners.batch_planners())"
             )
         if not isinstance(rollout, RolloutCost):
             raise ValueError(
@@ -294,10 +294,14 @@ class BatchMPC:
         if systems is None:
             self._plans = [None] * len(self._plans)
             self.plan_ms = []
+            self.planner.reset()
             return
-        for b in np.atleast_1d(np.asarray(systems, dtype=np.int64)):
-            if 0 <= b < len(self._plans):
-                self._plans[b] = None
+        which = [
+            int(b) for b in np.atleast_1d(np.asarray(systems, dtype=np.int64)) if 0 <= b < len(self._plans)
+        ]
+        for b in which:
+            self._plans[b] = None
+        self.planner.reset_states(which)  # e.g. CEM's elites kept for them
 
     def act(self, states: Any) -> Any:
         """Plan every system and return each one's first action, each plan shifted by one step.
@@ -325,6 +329,7 @@ class BatchMPC:
         tail = plans[:, -1:] if self.pad == "last" else planner.center.expand(b, 1, planner.nu)
         shifted = torch.cat([plans[:, 1:], tail], dim=1)
         self._plans = list(shifted.unbind(0))
+        planner.advance(1)  # every system executed one step of its plan
         action = plans[:, 0].clone()
         if isinstance(states, np.ndarray):
             return action.detach().cpu().numpy().astype(np.float32)

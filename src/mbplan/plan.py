@@ -71,8 +71,8 @@ class PlanConfig:
         video: record every episode to DIR/videos (MP4 and GIF, the step and return on
             each frame).
         num_envs: envs played at once, through Gymnasium's vector API, their states
-            planned in one batched call per step (MPPI or shooting, the task's
-            equations); episode i still starts from seed + i.
+            planned in one batched call per step (through the task's equations);
+            episode i still starts from seed + i.
         vector: the vector env: sync (the envs stepped in this process, one after
             another) or async (each env in a process of its own).
     """
@@ -154,7 +154,7 @@ def check_plan(config: PlanConfig, task: Task) -> None:
             if refused:
                 raise SettingError(
                     f"num_envs {config.num_envs}: {why}; many envs at once take planner "
-                    f"{' or '.join(batching)}, model true, replan_every 1, no open_loop or video"
+                    f"{', '.join(batching)}, model true, replan_every 1, no open_loop or video"
                 )
 
 

@@ -5,8 +5,10 @@ import math
 import pytest
 import torch
 
-from mbplan import CEM, MPPI, PlanningError, RandomShooting, RolloutCost, make_task
+from mbplan import CEM, ICEM, MPC, MPPI, Planner, PlanningError, RandomShooting, RolloutCost, make_task
+from mbplan.mpc import BatchMPC
 from mbplan.planners.base import STATE_SEED_STRIDE
+from mbplan.types import PlanResult
 
 TASK = make_task("Pendulum-v1")
 ROLL = RolloutCost(TASK.dynamics, TASK.cost)
@@ -18,6 +20,14 @@ PLANNERS = {
     "shooting-gauss": lambda seed: RandomShooting([-2.0], [2.0], 64, sampling="gaussian", seed=seed,
                                                   include_warm_start=True),
 }  # fmt: skip
+
+
+class OneAtATime(Planner):
+    """A planner with only a _plan: it plans one state at a time."""
+
+    def _plan(self, objective, warm_start, horizon, rec):
+        mean = self.initial_mean(warm_start, horizon)
+        return PlanResult(actions=mean, cost=0.0, mean=mean, std=mean.clone())
 
 
 def _same(a, b):
@@ -75,8 +85,8 @@ def test_the_batched_rollout_costs_each_row_as_the_unbatched_one():
 
 def test_bad_batches_are_refused_in_one_line():
     mppi = MPPI([-2.0], [2.0], 16, seed=0)
-    with pytest.raises(ValueError, match="CEM plans one state at a time"):
-        CEM([-2.0], [2.0], 16, seed=0).plan_batch(lambda a: ROLL(STATES, a), horizon=4, batch=4)
+    with pytest.raises(ValueError, match="OneAtATime plans one state at a time"):
+        OneAtATime([-2.0], [2.0]).plan_batch(lambda a: ROLL(STATES, a), horizon=4, batch=4)
     with pytest.raises(ValueError, match="horizon and batch must be positive"):
         mppi.plan_batch(lambda a: ROLL(STATES, a), horizon=4)
     with pytest.raises(ValueError, match=r"warm_start must have shape \(B, H, nu=1\)"):
@@ -106,9 +116,6 @@ def test_per_state_warm_starts_some_none_are_each_states_own():
 
 
 def test_each_state_matches_its_unbatched_search_to_rounding_at_any_population():
-    from mbplan import MPC
-    from mbplan.mpc import BatchMPC
-
     batch = BatchMPC(ROLL, MPPI([-2.0], [2.0], 1000, seed=0), 12)
     singles = [MPC(ROLL, MPPI([-2.0], [2.0], 1000, seed=STATE_SEED_STRIDE * b), 12) for b in range(4)]
     x = STATES.clone()
@@ -117,10 +124,8 @@ def test_each_state_matches_its_unbatched_search_to_rounding_at_any_population()
         want = torch.stack([m.act(x[b]) for b, m in enumerate(singles)])
         torch.testing.assert_close(u, want, rtol=0, atol=1e-5)
         x = TASK.dynamics(x, u)
-    with pytest.raises(
-        ValueError, match="planner CEM plans one state at a time; many states at once take mppi"
-    ):
-        BatchMPC(ROLL, CEM([-2.0], [2.0], 16), 5)
+    with pytest.raises(ValueError, match="planner OneAtATime plans one state at a time; many states at once"):
+        BatchMPC(ROLL, OneAtATime([-2.0], [2.0]), 5)
     batch.reset([1])
     assert batch._plans[1] is None and batch._plans[0] is not None
 
@@ -133,3 +138,36 @@ def test_a_batch_beyond_max_rows_is_rolled_out_a_few_states_at_a_time():
         torch.testing.assert_close(chunked(STATES, actions), whole, rtol=0, atol=1e-4)
     with pytest.raises(ValueError, match="max_rows must be at least 1"):
         RolloutCost(TASK.dynamics, TASK.cost, max_rows=0)
+
+
+def _linear(x, u):  # no transcendental function: every row rounds alike wherever it falls
+    return torch.stack([x[:, 0] + 0.1 * x[:, 1], x[:, 1] + 0.1 * u[:, 0]], dim=1)
+
+
+def _quadratic(x, u, nxt):
+    return nxt[:, 0] ** 2 + 0.1 * nxt[:, 1] ** 2 + 0.01 * u[:, 0] ** 2
+
+
+@pytest.mark.parametrize("cls", [CEM, ICEM])
+def test_cem_and_icem_plan_a_batch_each_state_with_its_own_kept_elites(cls):
+    roll = RolloutCost(_linear, _quadratic)
+    starts = torch.tensor([[1.0, 0.0], [-0.5, 0.3], [0.2, -1.0]])
+    batch = BatchMPC(roll, cls([-1.0], [1.0], 40, iterations=3, seed=1), 7)
+    singles = [
+        MPC(roll, cls([-1.0], [1.0], 40, iterations=3, seed=1 + STATE_SEED_STRIDE * b), 7) for b in range(3)
+    ]
+    x = starts.clone()
+    for step in range(6):
+        if step == 3:  # system 1's episode ends: its plan and its kept elites are dropped
+            batch.reset([1])
+            singles[1].reset()
+        u = batch.act(x)
+        want = torch.stack([m.act(x[b]) for b, m in enumerate(singles)])
+        assert torch.equal(u, want)
+        for b, m in enumerate(singles):
+            assert torch.equal(batch.last_result.states[b].actions, m.last_result.actions)
+        x = _linear(x, u)
+    kept = [batch.planner._kept, batch.planner._kept_states[1], batch.planner._kept_states[2]]
+    for k, m in zip(kept, singles, strict=True):
+        assert (k is None and m.planner._kept is None) or torch.equal(k, m.planner._kept)
+    assert (kept[0] is not None) == (cls is ICEM)  # iCEM keeps elites between plans, CEM none

@@ -362,21 +362,37 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         across the batch (MPPI), which the tests hold equal to these.
         """
         searches = [
-            self._search(w, horizon, g, buffer.slot(i))
+            self._state_search(i, w, horizon, g, buffer.slot(i))
             for i, (w, g) in enumerate(zip(warm_starts, generators, strict=True))
         ]
         samples = [next(s) for s in searches]
         while True:
+            sizes = [s.shape[1] for s in samples]
             costs = yield buffer.gather(samples)
             following, results = [], []
             for i, search in enumerate(searches):  # the states run the same iterations
                 try:
-                    following.append(search.send(costs[i]))
+                    following.append(search.send(costs[i, : sizes[i]]))
                 except StopIteration as done:
                     results.append(done.value)
             if results:
                 return results
             samples = following
+
+    def _state_search(
+        self,
+        state: int,
+        warm_start: Tensor | None,
+        horizon: int,
+        generator: torch.Generator,
+        slot: Slot | None,
+    ) -> Search:
+        """State ``state``'s search of a batch: :meth:`_search` (a planner that keeps memory
+        between plans, as CEM its elites, keeps one per state)."""
+        return self._search(warm_start, horizon, generator, slot)
+
+    def reset_states(self, states: list[int]) -> None:  # noqa: B027 - optional hook, most keep no memory
+        """Forget what these states of a batch kept between plans (their episodes start again)."""
 
     @property
     def plans_batches(self) -> bool:
@@ -426,7 +442,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         """
         if not self.plans_batches:
             raise ValueError(
-                f"{type(self).__name__} plans one state at a time; plan_batch needs MPPI or RandomShooting"
+                f"{type(self).__name__} plans one state at a time; plan_batch needs a planner with a _search"
             )
         starts: list[Tensor | None]
         if isinstance(warm_start, list | tuple):  # per state: a (H, nu) warm start, or None
@@ -683,6 +699,11 @@ def _outside_inference(result: PlanResult) -> PlanResult:
     return result
 
 
+def _pad(samples: Tensor, n: int) -> Tensor:
+    """Time-major ``samples (H, m, nu)`` grown to ``n`` sequences with copies of the last."""
+    return torch.cat([samples, samples[:, -1:].expand(-1, n - samples.shape[1], -1)], dim=1)
+
+
 class _BatchBuffer:
     """A batch's samples ``(B, H, N, nu)``, each state drawing into its own ``[b]``.
 
@@ -712,13 +733,16 @@ class _BatchBuffer:
 
     def gather(self, samples: list[Tensor]) -> Tensor:
         """The states' samples as one ``(B, H, N, nu)`` tensor: the buffer itself when each
-        was drawn into its place, else a stack of them."""
+        was drawn into its place, else a stack of them. A state with fewer samples than
+        the most (iCEM's first plan after a reset keeps no elites yet) is padded with
+        copies of its last sample, whose costs its search is never sent."""
         m = self.memory
         if m is not None and all(
             s.shape == m.shape[1:] and s.data_ptr() == m[i].data_ptr() for i, s in enumerate(samples)
         ):
             return m
-        return torch.stack(samples, dim=0)
+        most = max(s.shape[1] for s in samples)
+        return torch.stack([s if s.shape[1] == most else _pad(s, most) for s in samples], dim=0)
 
 
 class _Recorder:

@@ -12,13 +12,14 @@ seen.
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from mbplan.planners.base import Planner, _Recorder
-from mbplan.types import Objective, PlanResult
+from mbplan.planners.base import Planner, Search, Slot
+from mbplan.types import PlanResult
 
 
 def cem_refit(samples: Tensor, costs: Tensor, num_elites: int) -> tuple[Tensor, Tensor]:
@@ -187,31 +188,69 @@ class CEM(Planner):
         self.population_decay = float(population_decay)
         self.add_mean = add_mean
         self._kept: Tensor | None = None  # time-major (H, k, nu) elites of the last plan
+        self._kept_states: dict[int, Tensor | None] = {}  # a batch's states 1, 2, ... (state 0's is _kept)
 
     def reset(self) -> None:
-        """Drop the elites kept from the previous plan."""
+        """Drop the elites kept from the previous plan (of every state of a batch)."""
         self._kept = None
+        self._kept_states = {}
+
+    def reset_states(self, states: list[int]) -> None:
+        """Drop the kept elites of these states of a batch (their episodes start again)."""
+        for b in states:
+            if b == 0:
+                self._kept = None
+            else:
+                self._kept_states.pop(b, None)
+
+    def _shifted(self, kept: Tensor | None, steps: int) -> Tensor | None:
+        if kept is None or steps <= 0:
+            return kept
+        h, k, nu = kept.shape
+        steps = min(steps, h)
+        pad = self.center.expand(steps, k, nu)
+        return torch.cat([kept[steps:], pad], dim=0)
 
     def advance(self, steps: int = 1) -> None:
         """Shift kept elites by the executed steps, padding the tail with the bound centre."""
-        if self._kept is None or steps <= 0:
-            return
-        h, k, nu = self._kept.shape
-        steps = min(steps, h)
-        pad = self.center.expand(steps, k, nu)
-        self._kept = torch.cat([self._kept[steps:], pad], dim=0)
+        self._kept = self._shifted(self._kept, steps)
+        self._kept_states = {b: self._shifted(k, steps) for b, k in self._kept_states.items()}
 
     def population(self, iteration: int) -> int:
         """``N_i = max(N * decay^-i, 2K)`` (capped at N)."""
         n = self.num_samples * self.population_decay ** (-iteration)
         return int(min(self.num_samples, max(round(n), 2 * self.num_elites)))
 
-    def _plan(
-        self, objective: Objective, warm_start: Tensor | None, horizon: int, rec: _Recorder
-    ) -> PlanResult:
+    def _search(
+        self, warm_start: Tensor | None, horizon: int, generator: torch.Generator, slot: Slot | None
+    ) -> Search:
+        result, self._kept = yield from self._search_kept(warm_start, horizon, generator, self._kept)
+        return result
+
+    def _state_search(
+        self,
+        state: int,
+        warm_start: Tensor | None,
+        horizon: int,
+        generator: torch.Generator,
+        slot: Slot | None,
+    ) -> Search:
+        """State ``state``'s search of a batch, with its own kept elites."""
+        if state == 0:
+            return (yield from self._search(warm_start, horizon, generator, slot))
+        kept_in = self._kept_states.get(state)
+        result, kept = yield from self._search_kept(warm_start, horizon, generator, kept_in)
+        self._kept_states[state] = kept
+        return result
+
+    def _search_kept(
+        self, warm_start: Tensor | None, horizon: int, generator: torch.Generator, kept: Tensor | None
+    ) -> Generator[Tensor, Tensor, tuple[PlanResult, Tensor | None]]:
+        """One state's search from its kept elites ``kept``; returns its result and the
+        elites it keeps for its next plan."""
         mean = self.initial_mean(warm_start, horizon)
         std = self.std_tensor(self.init_std, 0.25, horizon)
-        kept = self._kept if self._kept is not None and self._kept.shape[0] == horizon else None
+        kept = kept if kept is not None and kept.shape[0] == horizon else None
         n_keep = math.ceil(self.keep_elite_fraction * self.num_elites)
         best_cost, best_seq = math.inf, mean.clone()
         stats = []
@@ -221,7 +260,7 @@ class CEM(Planner):
             n = self.population(i)
             noise = colored_noise(
                 self.noise_beta, horizon, n, self.nu,
-                generator=self.generator, device=self.device, dtype=self.dtype,
+                generator=generator, device=self.device, dtype=self.dtype,
             )  # fmt: skip
             parts = [self.sample_gaussian_(noise, mean, std)]
             if kept is not None and n_keep > 0:
@@ -230,7 +269,7 @@ class CEM(Planner):
                 parts.append(mean.unsqueeze(1))
             samples = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
             samples, m = self.with_proposals(samples)
-            costs = self.evaluate(objective, samples, rec)
+            costs = yield samples
             k = min(self.num_elites, samples.shape[1])
             order = torch.argsort(costs, stable=True)[:k]
             if m:  # which candidates came from the proposals, kept elites of this plan included
@@ -250,11 +289,11 @@ class CEM(Planner):
                 best_seq = elites[:, 0].clone()
             kept = elites[:, :n_keep] if n_keep > 0 else None
             stats.append(self.stats(costs, costs[order].mean(), std))
-        self._kept = kept.clone() if kept is not None else None
         actions = best_seq if self.return_best else self.clip(mean)
-        return PlanResult(
+        result = PlanResult(
             actions=actions, cost=best_cost, mean=mean, std=std, iterations=stats, proposal_share=share
         )
+        return result, kept.clone() if kept is not None else None
 
 
 class ICEM(CEM):

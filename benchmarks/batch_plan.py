@@ -22,13 +22,12 @@ import argparse
 import csv
 import math
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
+from planners import time_interleaved  # the same interleaved timing as the single-state table
 from records import machine, steal_jiffies, steal_pct
 
 import mbplan
@@ -89,20 +88,6 @@ def peer_batched(b: int, n: int, h: int) -> Callable[[], Any]:
     return lambda: peer.command(x)
 
 
-def time_interleaved(fns: dict[str, Callable[[], Any]], rounds: int) -> dict[str, float]:
-    """Median milliseconds per call of each function, the calls interleaved round by round."""
-    for f in fns.values():
-        for _ in range(3):  # a compiled contender pays its compile here
-            f()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append((time.perf_counter() - t0) * 1e3)
-    return {k: float(np.median(v)) for k, v in times.items()}
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32, 128])
@@ -126,7 +111,7 @@ def main() -> None:
             fns["mbplan loop of B plans (compiled)"] = ours_loop(b, n, h, True)
         rounds = max(3, args.rounds if b <= 32 else args.rounds // 3)
         before = steal_jiffies()
-        ms = time_interleaved(fns, rounds)
+        ms = time_interleaved(fns, rounds)  # 3 warm-up calls each: a compiled one compiles there
         stolen = steal_pct(before, steal_jiffies())  # the host's share of this CPU while it ran
         peer = ms["pytorch_mppi MPPI_Batched"]
         for what, t in ms.items():

@@ -269,7 +269,7 @@ class BatchMPC:
     def __init__(
         self, rollout: Rollout, planner: Planner, horizon: int, *, pad: Literal["last", "center"] = "last"
     ) -> None:
-        if not planner.plans_batches:
+        if not planner.plans_batches():
             raise ValueError(
                 f"planner {type(planner).__name__} plans one state at a time; many states at once take "
                 "a planner with a _search (mbplan.planners.batch_planners())"

@@ -19,7 +19,7 @@ PLANNERS: dict[str, type[Planner]] = {
 def batch_planners() -> list[str]:
     """The names of the planners in :data:`PLANNERS` that plan many states in one call
     (:meth:`~mbplan.planners.base.Planner.plan_batch`)."""
-    return sorted(name for name, cls in PLANNERS.items() if cls._search is not Planner._search)
+    return sorted(name for name, cls in PLANNERS.items() if cls.plans_batches())
 
 
 __all__ = [

@@ -262,17 +262,8 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 raise ValueError(f"horizon must be a positive int when no warm start, got {horizon}")
             h = int(horizon)
         else:
-            warm_start = torch.as_tensor(warm_start, device=self.device, dtype=self.dtype)
-            if warm_start.ndim != 2 or warm_start.shape[1] != self.nu:
-                raise ValueError(
-                    f"warm_start must have shape (H, nu={self.nu}), got {tuple(warm_start.shape)}"
-                )
-            if horizon is not None and int(horizon) != warm_start.shape[0]:
-                raise ValueError(f"warm_start has {warm_start.shape[0]} steps but horizon={horizon}")
-            if not torch.isfinite(warm_start).all():
-                raise ValueError("warm_start holds NaN or inf")
+            warm_start = self._check_warm(warm_start, horizon)
             h = warm_start.shape[0]
-            warm_start = self.clip(warm_start)
         self._proposals = self._check_proposals(proposals, h)
         rec = _Recorder(return_samples)
         # No sampling planner differentiates its objective, and eager torch pays autograd's
@@ -314,12 +305,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
     def _keep_nominal(self, objective: Objective, nominal: Tensor, result: PlanResult) -> None:
         """Replace ``result``'s plan by ``nominal`` when the nominal costs less."""
         pair = torch.stack([result.actions, nominal], dim=1)  # time-major (H, 2, nu)
-        costs = self.evaluate(objective, pair, _Recorder(False))
-        result.nominal_cost = float(costs[1])
-        if bool(costs[1] < costs[0]):
-            result.actions = nominal.clone()
-            result.kept_nominal = True
-        result.cost = float(costs.min())
+        _take_nominal(result, nominal, self.evaluate(objective, pair, _Recorder(False)))
 
     def _plan(
         self, objective: Objective, warm_start: Tensor | None, horizon: int, rec: _Recorder
@@ -394,12 +380,10 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
     def reset_states(self, states: list[int]) -> None:  # noqa: B027 - optional hook, most keep no memory
         """Forget what these states of a batch kept between plans (their episodes start again)."""
 
-    @property
-    def plans_batches(self) -> bool:
+    @classmethod
+    def plans_batches(cls) -> bool:
         """Whether :meth:`plan_batch` can plan many states at once with this planner."""
-        return (
-            type(self)._search is not Planner._search or type(self)._search_batch is not Planner._search_batch
-        )
+        return cls._search is not Planner._search or cls._search_batch is not Planner._search_batch
 
     def state_generators(self, batch: int) -> list[torch.Generator]:
         """The generators of a batch's ``batch`` states: the planner's own for state 0,
@@ -440,7 +424,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 or batch of the wrong shape (each named).
             PlanningError: every candidate of a state has a NaN or inf cost (the state named).
         """
-        if not self.plans_batches:
+        if not self.plans_batches():
             raise ValueError(
                 f"{type(self).__name__} plans one state at a time; plan_batch needs a planner with a _search"
             )
@@ -509,9 +493,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             raise PlanningError(
                 f"objective returned costs of shape {got}, expected ({b}, {n}) for actions (B, N, H, nu)"
             )
-        costs = costs.to(self.dtype)
-        valid = torch.isfinite(costs)
-        costs = torch.where(valid, costs, torch.full_like(costs, math.inf))
+        costs, valid = self._as_costs(costs)
         dead = (~valid.any(dim=1)).nonzero().flatten().tolist()
         if dead:
             raise PlanningError(
@@ -521,11 +503,16 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         return costs
 
     def _check_warm(self, warm: Any, horizon: int | None) -> Tensor:
-        """One state's warm start ``(H, nu)``, checked and clipped into the bounds."""
+        """A warm start ``(H, nu)`` (one state's), checked and clipped into the bounds.
+
+        Raises:
+            ValueError: a wrong shape, other steps than ``horizon``, or NaN or inf.
+        """
         w = torch.as_tensor(warm, device=self.device, dtype=self.dtype)
-        if w.ndim != 2 or w.shape[1] != self.nu or (horizon is not None and w.shape[0] != int(horizon)):
-            shape = tuple(w.shape)
-            raise ValueError(f"a state's warm start must have shape (H={horizon}, nu={self.nu}), got {shape}")
+        if w.ndim != 2 or w.shape[1] != self.nu:
+            raise ValueError(f"warm_start must have shape (H, nu={self.nu}), got {tuple(w.shape)}")
+        if horizon is not None and int(horizon) != w.shape[0]:
+            raise ValueError(f"warm_start has {w.shape[0]} steps but horizon={horizon}")
         if not torch.isfinite(w).all():
             raise ValueError("warm_start holds NaN or inf")
         return self.clip(w)
@@ -544,13 +531,8 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         )  # (B, H, 2, nu)
         costs = self._evaluate_batch(objective, pairs)
         for r, w, c in zip(results, nominal, costs, strict=True):
-            if w is None:
-                continue
-            r.nominal_cost = float(c[1])
-            if bool(c[1] < c[0]):
-                r.actions = w.clone()
-                r.kept_nominal = True
-            r.cost = float(c.min())
+            if w is not None:
+                _take_nominal(r, w, c)
 
     # ----------------------------------------------------------------- helpers
     def clip(self, actions: Tensor) -> Tensor:
@@ -560,17 +542,18 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         return torch.clamp(actions, self.low, self.high)
 
     def sample_gaussian_(self, noise: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-        """Turn standard noise ``(H, N, nu)`` into ``clip(mean + std * noise)`` in place.
+        """Turn standard noise ``(H, N, nu)`` into ``clip(mean + std * noise)`` in place; or a
+        batch's ``(B, H, N, nu)``, with means ``(B, H, nu)``.
 
         Args:
             noise: fresh standard-normal (or colored) noise; overwritten.
-            mean: ``(H, nu)``.
+            mean: ``(H, nu)`` (or ``(B, H, nu)``).
             std: ``(H, nu)``.
 
         Returns:
             ``noise``, now the clipped samples.
         """
-        noise.mul_(std.unsqueeze(1)).add_(mean.unsqueeze(1))
+        noise.mul_(std.unsqueeze(-2)).add_(mean.unsqueeze(-2))
         if self._scalar_bounds is not None:
             return noise.clamp_(*self._scalar_bounds)
         return torch.clamp(noise, self.low, self.high, out=noise)
@@ -593,6 +576,13 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             return slot(shape[1]).uniform_(generator=g)
         return torch.rand(*shape, generator=g, device=self.device, dtype=self.dtype)
 
+    def _as_costs(self, costs: Tensor) -> tuple[Tensor, Tensor]:
+        """The objective's costs in the planner's dtype with NaN and inf as ``+inf``, and
+        which were valid."""
+        costs = costs.to(self.dtype)
+        valid = torch.isfinite(costs)
+        return torch.where(valid, costs, torch.full_like(costs, math.inf)), valid
+
     def evaluate(self, objective: Objective, samples_tm: Tensor, rec: _Recorder) -> Tensor:
         """Score time-major samples ``(H, N, nu)``; NaN and inf costs become ``+inf``.
 
@@ -612,9 +602,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 f"objective returned costs of shape {tuple(costs.shape)}, expected ({n},) "
                 "for actions of shape (N, H, nu)"
             )
-        costs = costs.to(self.dtype)
-        valid = torch.isfinite(costs)
-        costs = torch.where(valid, costs, torch.full_like(costs, math.inf))
+        costs, valid = self._as_costs(costs)
         if not bool(valid.any()):
             raise PlanningError(
                 f"all {n} candidate costs are NaN or inf: the model or cost produced no "
@@ -699,6 +687,16 @@ def _outside_inference(result: PlanResult) -> PlanResult:
     return result
 
 
+def _take_nominal(result: PlanResult, nominal: Tensor, costs: Tensor) -> None:
+    """``result``'s plan replaced by ``nominal`` where it costs less (``costs (2,)``: the
+    plan's and the nominal's, as just evaluated)."""
+    result.nominal_cost = float(costs[1])
+    if bool(costs[1] < costs[0]):
+        result.actions = nominal.clone()
+        result.kept_nominal = True
+    result.cost = float(costs.min())
+
+
 def _pad(samples: Tensor, n: int) -> Tensor:
     """Time-major ``samples (H, m, nu)`` grown to ``n`` sequences with copies of the last."""
     return torch.cat([samples, samples[:, -1:].expand(-1, n - samples.shape[1], -1)], dim=1)
@@ -717,11 +715,8 @@ class _BatchBuffer:
         self.device, self.dtype = device, dtype
         self.memory: Tensor | None = None
 
-    def memory_for(self, n: int) -> Tensor:
-        """The ``(B, H, n, nu)`` buffer itself (a search across the batch draws into it)."""
-        return self._memory(n)
-
-    def _memory(self, n: int) -> Tensor:
+    def memory_of(self, n: int) -> Tensor:
+        """The ``(B, H, n, nu)`` buffer itself (made anew when ``n`` changes)."""
         b, h, nu = self.shape
         if self.memory is None or self.memory.shape[2] != n:
             self.memory = torch.empty(b, h, n, nu, device=self.device, dtype=self.dtype)
@@ -729,7 +724,7 @@ class _BatchBuffer:
 
     def slot(self, b: int) -> Slot:
         """State ``b``'s ``slot(n) -> (H, n, nu)``."""
-        return lambda n: self._memory(n)[b]
+        return lambda n: self.memory_of(n)[b]
 
     def gather(self, samples: list[Tensor]) -> Tensor:
         """The states' samples as one ``(B, H, N, nu)`` tensor: the buffer itself when each

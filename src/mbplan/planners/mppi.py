@@ -21,17 +21,18 @@ def mppi_weights(costs: Tensor, temperature: float) -> Tensor:
     """Softmax weights ``softmax(-(C - min C) / lambda)``; ``inf`` costs get weight 0.
 
     Args:
-        costs: ``(N,)`` costs with at least one finite entry.
+        costs: ``(N,)`` costs with at least one finite entry (or ``(B, N)``: each state's
+            row weighted on its own).
         temperature: lambda > 0. As lambda -> 0 the weight concentrates on the cheapest
             sample; as lambda -> inf the weights become uniform.
 
     Returns:
-        ``(N,)`` non-negative weights summing to 1.
+        ``(N,)`` (or ``(B, N)``) non-negative weights summing to 1 (along each row).
     """
     if not temperature > 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
-    shifted = (costs - costs.min()) / temperature
-    return torch.softmax(-shifted, dim=0)
+    shifted = (costs - costs.min(dim=-1, keepdim=True).values) / temperature
+    return torch.softmax(-shifted, dim=-1)
 
 
 class MPPI(Planner):
@@ -111,20 +112,14 @@ class MPPI(Planner):
         stats: list[list[Any]] = [[] for _ in range(b)]
         best = [float("inf")] * b
         for _ in range(self.iterations):
-            noise = buffer.memory_for(self.num_samples)  # (B, H, N, nu)
+            noise = buffer.memory_of(self.num_samples)  # (B, H, N, nu)
             for i, g in enumerate(generators):
                 noise[i].normal_(generator=g)
-            noise.mul_(std.unsqueeze(1)).add_(mean.unsqueeze(2))  # sample_gaussian_, across the batch
-            samples = (
-                noise.clamp_(*self._scalar_bounds)
-                if self._scalar_bounds
-                else torch.clamp(noise, self.low, self.high, out=noise)
-            )
+            samples = self.sample_gaussian_(noise, mean, std)
             if self.add_mean:
                 samples[:, :, 0] = mean
             costs = yield samples
-            shifted = (costs - costs.min(dim=1, keepdim=True).values) / self.temperature
-            w = torch.softmax(-shifted, dim=1)  # mppi_weights, row by row
+            w = mppi_weights(costs, self.temperature)  # row by row
             mean = torch.stack([torch.einsum("n,hnd->hd", w[i], samples[i]) for i in range(b)])
             elite = (w * torch.nan_to_num(costs, posinf=0.0)).sum(dim=1)
             ess = 1.0 / (w**2).sum(dim=1)

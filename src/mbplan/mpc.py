@@ -58,6 +58,39 @@ def rollout_for(
     return RolloutCost(model, cost, **ends, **options)
 
 
+def _check_horizon_and_pad(horizon: int, pad: str) -> None:
+    if int(horizon) < 1:
+        raise ValueError(f"horizon must be at least 1, got {horizon}")
+    if pad not in ("last", "center"):
+        raise ValueError(f"pad must be 'last' or 'center', got {pad!r}")
+
+
+def shifted(plans: Tensor, pad: str, center: Tensor) -> Tensor:
+    """Plans ``(..., H, nu)`` shifted one step on, the tail filled with the ``"last"``
+    action or the ``center`` ``(nu,)`` of the bounds: the next warm start."""
+    tail = plans[..., -1:, :] if pad == "last" else center.expand(*plans.shape[:-2], 1, center.shape[-1])
+    return torch.cat([plans[..., 1:, :], tail], dim=-2)
+
+
+def step_trace(
+    stats: list[IterationStats | None], shares: list[float | None] | None = None
+) -> dict[str, np.ndarray]:
+    """An episode's per-step planner figures, ``(T,)`` each, NaN where no plan was made
+    (``stats``: each step's last iteration; ``shares``: each plan's proposal share)."""
+    nan = math.nan
+    out = {
+        "plan_best_cost": np.array([s.best_cost if s else nan for s in stats], dtype=np.float64),
+        "plan_mean_cost": np.array([s.mean_cost if s else nan for s in stats], dtype=np.float64),
+    }
+    if any(s is not None and s.ess is not None for s in stats):
+        out["plan_ess"] = np.array(
+            [s.ess if s and s.ess is not None else nan for s in stats], dtype=np.float64
+        )
+    if shares is not None and any(s is not None for s in shares):
+        out["plan_proposal_share"] = np.array([s if s is not None else nan for s in shares], dtype=np.float64)
+    return out
+
+
 class MPC:
     """Receding-horizon controller around any planner and any rollout.
 
@@ -97,12 +130,9 @@ class MPC:
                 f"MPC takes a Rollout (RolloutCost, TrajectorySampler, SequenceRolloutCost), got "
                 f"{type(rollout).__name__}; through a model: MPC.for_model(model, cost, planner, horizon)"
             )
-        if int(horizon) < 1:
-            raise ValueError(f"horizon must be at least 1, got {horizon}")
+        _check_horizon_and_pad(horizon, pad)
         if int(replan_every) < 1:
             raise ValueError(f"replan_every must be at least 1, got {replan_every}")
-        if pad not in ("last", "center"):
-            raise ValueError(f"pad must be 'last' or 'center', got {pad!r}")
         self.rollout = rollout
         self.planner = planner
         self.horizon = int(horizon)
@@ -169,21 +199,7 @@ class MPC:
         (NaN for the other planners); with proposals, ``plan_proposal_share`` is how
         much of each plan came from them (:attr:`~mbplan.types.PlanResult.proposal_share`).
         """
-        nan = math.nan
-        stats = self.step_stats
-        out = {
-            "plan_best_cost": np.array([s.best_cost if s else nan for s in stats], dtype=np.float64),
-            "plan_mean_cost": np.array([s.mean_cost if s else nan for s in stats], dtype=np.float64),
-        }
-        if any(s is not None and s.ess is not None for s in stats):
-            out["plan_ess"] = np.array(
-                [s.ess if s and s.ess is not None else nan for s in stats], dtype=np.float64
-            )
-        if any(s is not None for s in self.step_shares):
-            out["plan_proposal_share"] = np.array(
-                [s if s is not None else nan for s in self.step_shares], dtype=np.float64
-            )
-        return out
+        return step_trace(self.step_stats, self.step_shares)
 
     def reset(self) -> None:
         """Start a new episode: forget the plan, the warm start and the planner's memory."""
@@ -236,8 +252,7 @@ class MPC:
             self.step_shares.append(None)
         assert self._plan is not None
         action = self._plan[0].clone()
-        tail = self._plan[-1:] if self.pad == "last" else planner.center.unsqueeze(0)
-        self._plan = torch.cat([self._plan[1:], tail], dim=0)
+        self._plan = shifted(self._plan, self.pad, planner.center)
         self._since_plan += 1
         planner.advance(1)
         if isinstance(state, np.ndarray):
@@ -279,10 +294,7 @@ class BatchMPC:
                 "many states at once are planned through known dynamics (RolloutCost), not "
                 f"{type(rollout).__name__}"
             )
-        if int(horizon) < 1:
-            raise ValueError(f"horizon must be at least 1, got {horizon}")
-        if pad not in ("last", "center"):
-            raise ValueError(f"pad must be 'last' or 'center', got {pad!r}")
+        _check_horizon_and_pad(horizon, pad)
         self.rollout, self.planner, self.horizon, self.pad = rollout, planner, int(horizon), pad
         self.plan_ms: list[float] = []
         self.last_result: Any = None
@@ -326,9 +338,7 @@ class BatchMPC:
         self.plan_ms.append((time.perf_counter() - t0) * 1e3)
         self.last_result = result
         plans = result.actions
-        tail = plans[:, -1:] if self.pad == "last" else planner.center.expand(b, 1, planner.nu)
-        shifted = torch.cat([plans[:, 1:], tail], dim=1)
-        self._plans = list(shifted.unbind(0))
+        self._plans = list(shifted(plans, self.pad, planner.center).unbind(0))
         planner.advance(1)  # every system executed one step of its plan
         action = plans[:, 0].clone()
         if isinstance(states, np.ndarray):

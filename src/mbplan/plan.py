@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from mbplan.agents.evaluation import Episode, play_episode
 from mbplan.models.simulator import MujocoSimulator
-from mbplan.mpc import MPC, BatchMPC
+from mbplan.mpc import MPC, BatchMPC, step_trace
 from mbplan.planners import PLANNERS, batch_planners, make_planner
 from mbplan.plotting import plot_episodes, write_trajectory
 from mbplan.rollout import RolloutCost, SequenceRolloutCost
@@ -330,7 +330,7 @@ def _play_vector(c: Controller, mpc: BatchMPC, quiet: bool) -> Iterator[PlayedEp
                     total = sum(rec["rewards"])  # in step order, as play_episode sums
                     episode = Episode(np.array(rec["obs"]), np.array(rec["rewards"]), bool(terminated[i]),
                                       total, np.array(rec["actions"]))  # fmt: skip
-                    trace = _trace(rec["stats"])
+                    trace = step_trace(rec["stats"])
                     done_eps[ep] = PlayedEpisode(
                         ep, episode, rec["ms"], trace, [], time.perf_counter() - t_start
                     )
@@ -344,17 +344,6 @@ def _play_vector(c: Controller, mpc: BatchMPC, quiet: bool) -> Iterator[PlayedEp
         bar.close()
     finally:
         venv.close()
-
-
-def _trace(stats: list[Any]) -> dict[str, np.ndarray]:
-    """An episode's per-step planner figures (as :meth:`MPC.trace` gives them)."""
-    out = {
-        "plan_best_cost": np.array([s.best_cost if s else math.nan for s in stats], dtype=np.float64),
-        "plan_mean_cost": np.array([s.mean_cost if s else math.nan for s in stats], dtype=np.float64),
-    }
-    if any(s is not None and s.ess is not None for s in stats):
-        out["plan_ess"] = np.array([s.ess if s and s.ess is not None else math.nan for s in stats])
-    return out
 
 
 @dataclass

@@ -129,6 +129,10 @@ class RunLoop(ABC):
         """An agent declares itself in its class line:
         ``class PETS(RunLoop, name="pets", config=PETSConfig, help="...")``."""
         super().__init_subclass__(**kwargs)
+        if cls.on_stop not in ON_STOP:
+            raise TypeError(
+                f"{cls.__qualname__}.on_stop must be one of {', '.join(ON_STOP)}, got {cls.on_stop!r}"
+            )
         for attr, value in (("name", name), ("config_class", config), ("label", label), ("help", help)):
             if value is not None:
                 setattr(cls, attr, value)

@@ -145,7 +145,6 @@ class RunLoop(ABC):
         self.config = config
         self.quiet = quiet
         self.run = RunDir(out, tensorboard=bool(getattr(config, "tensorboard", False)))
-        self.ckpt_dir = self.run.checkpoint_dir
         self.speed: dict[str, Choice[Any]] = speed if speed is not None else {}
         self.videos: EpisodeVideos | None = None
         self.wall_s = 0.0

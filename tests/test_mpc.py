@@ -237,3 +237,28 @@ def test_a_state_or_cost_of_the_wrong_shape_is_named_not_planned_on():
         rollout = RolloutCost(task.dynamics, task.cost, **kw)
         with pytest.raises(ValueError, match=name):
             rollout(torch.tensor([1.0, 0.0, 0.0]), torch.zeros(4, 3, 1))
+
+
+def test_the_0_1_form_mpc_model_cost_planner_horizon_warns_and_acts_as_for_model():
+    """Code written against mbplan 0.1's ``MPC(dynamics, cost, planner, horizon=H)`` still
+    runs, with a DeprecationWarning naming ``MPC.for_model``, and plans as ``for_model`` does."""
+
+    def planner():
+        return MPPI(-np.ones(1), np.ones(1), num_samples=64, noise_std=0.5, temperature=1.0, seed=3)
+
+    new = MPC.for_model(integrator, distance_cost, planner(), horizon=5)
+    with pytest.warns(DeprecationWarning, match=r"MPC\.for_model"):
+        old = MPC(integrator, distance_cost, planner(), horizon=5)
+    with pytest.warns(DeprecationWarning):
+        positional = MPC(integrator, distance_cost, planner(), 5, terminal_cost=lambda x: x[:, 0] ** 2)
+    assert isinstance(positional.rollout, RolloutCost) and positional.rollout.terminal_cost is not None
+    state = np.array([2.0])
+    assert np.array_equal(new.act(state), old.act(state))
+    # as in 0.1, a learned model's options are ignored for known dynamics
+    with pytest.warns(DeprecationWarning):
+        quiet = MPC(integrator, distance_cost, planner(), horizon=5, num_particles=3, risk=1.0)
+    assert np.array_equal(quiet.act(state), MPC.for_model(integrator, distance_cost, planner(), 5).act(state))
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="replan_every"):
+        MPC(integrator, distance_cost, planner(), horizon=5, replan_every=0)
+    with pytest.raises(TypeError, match="takes a Rollout"):
+        MPC(integrator, planner(), 5)

@@ -9,10 +9,12 @@ from a fresh measurement, MPC is feedback control even though each plan is open-
 
 from __future__ import annotations
 
+import functools
 import math
 import time
+import warnings
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -91,6 +93,55 @@ def step_trace(
     return out
 
 
+_Init = TypeVar("_Init", bound=Callable[..., None])
+_LEGACY_KEYWORDS = ("terminal_cost", "terminated", "compile", "num_particles", "propagation", "risk", "seed")
+
+
+def _accepts_the_model_form(init: _Init) -> _Init:
+    """Let ``MPC(model, cost, planner, horizon, ...)``, mbplan 0.1's form, still build an MPC.
+
+    It warns (``DeprecationWarning``) and builds what :meth:`MPC.for_model` builds from the
+    same arguments; the form goes in mbplan 0.3.
+    """
+
+    @functools.wraps(init)
+    def init_or_model_form(self: MPC, *args: Any, **kwargs: Any) -> None:
+        first = args[0] if args else kwargs.get("rollout", kwargs.get("model"))
+        if first is None or isinstance(first, Rollout) or "rollout" in kwargs:
+            init(self, *args, **kwargs)
+            return
+        names = ("model", "cost", "planner", "horizon")
+        if len(args) > len(names):
+            raise TypeError(f"MPC(model, cost, planner, horizon) takes 4 arguments, got {len(args)}")
+        given = dict(zip(names, args, strict=False))
+        for name in names:
+            if name in kwargs and name in given:
+                raise TypeError(f"MPC() got multiple values for argument {name!r}")
+        given.update({name: kwargs[name] for name in names if name in kwargs})
+        if not isinstance(given.get("planner"), Planner) or "cost" not in given or "horizon" not in given:
+            init(self, *args, **kwargs)  # neither form: MPC's own error names what it takes
+            return
+        kwargs = {k: v for k, v in kwargs.items() if k not in names}
+        warnings.warn(
+            "MPC(model, cost, planner, horizon, ...) is deprecated and goes in mbplan 0.3: use "
+            "MPC.for_model(model, cost, planner, horizon, ...), or MPC(rollout, planner, horizon)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        options = {k: kwargs.pop(k) for k in _LEGACY_KEYWORDS if k in kwargs}
+        terminal_cost = options.pop("terminal_cost", None)
+        terminated = options.pop("terminated", None)
+        # 0.1 took every rollout's options and used those of the model's kind: so here.
+        learned = isinstance(given["model"], DynamicsModel)
+        options = {k: v for k, v in options.items() if (k != "compile") == learned}
+        rollout = rollout_for(
+            given["model"], given["cost"], terminal_cost=terminal_cost, terminated=terminated, **options
+        )
+        init(self, rollout, given["planner"], given["horizon"], **kwargs)
+
+    return init_or_model_form  # type: ignore[return-value]
+
+
 class MPC:
     """Receding-horizon controller around any planner and any rollout.
 
@@ -114,6 +165,7 @@ class MPC:
             planner's samples and can win (:meth:`trace` reports their share).
     """
 
+    @_accepts_the_model_form
     def __init__(
         self,
         rollout: Rollout,
@@ -170,7 +222,12 @@ class MPC:
                 learned :class:`~mbplan.models.base.DynamicsModel`, or a
                 :class:`~mbplan.models.base.SequenceModel` such as the MuJoCo simulator.
             cost: step cost ``c(state, action, next_state) -> (B,)``.
-            planner, horizon, replan_every, open_loop, pad, proposals: as for :class:`MPC`.
+            planner: as for :class:`MPC`.
+            horizon: as for :class:`MPC`.
+            replan_every: as for :class:`MPC`.
+            open_loop: as for :class:`MPC`.
+            pad: as for :class:`MPC`.
+            proposals: as for :class:`MPC`.
             terminal_cost: optional ``V(x_H) -> (B,)``.
             terminated: optional ``done(next_state) -> (B,) bool``.
             **options: the chosen rollout's own options (``compile`` for known dynamics;

@@ -315,7 +315,8 @@ def policy_proposals(
             planner's action units (known dynamics, a learned model's mean, the simulator
             one step at a time: :func:`simulator_step`).
         num: ``M >= 1``.
-        low, high: ``(nu,)`` the planner's action bounds.
+        low: ``(nu,)`` the planner's lower action bounds.
+        high: ``(nu,)`` the planner's upper action bounds.
         observe: the observation of a model state; identity when None.
         generator: the policy noise's generator (a fixed seed when None).
     """

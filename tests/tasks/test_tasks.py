@@ -166,3 +166,41 @@ def test_unknown_env_id_and_bad_actions():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="NaN"):
         env.step(np.array([np.nan], dtype=np.float32))
+
+
+def test_the_0_1_per_agent_dicts_become_task_settings_with_a_deprecation_warning():
+    """Code written against mbplan 0.1 (``pets_defaults={...}`` and the rest, as keywords
+    of ``from_functions`` or class attributes) keeps its settings, warned, for one version;
+    the dicts never reach the env's constructor."""
+    import warnings
+
+    import mbplan.agents  # noqa: F401 - the configs the settings are checked against
+    from mbplan.tasks import PendulumTask
+
+    def cost(s, a, n):
+        return s[:, 0]
+
+    with pytest.warns(DeprecationWarning, match=r"pets_defaults .*TaskSettings"):
+        task = mbplan.Task.from_functions(
+            "Pendulum-v1", cost, env_id="t/Old-v0", pets_defaults={"horizon": 7}, defaults={"samples": 50}
+        )
+    assert task.settings_for("pets") == {"horizon": 7} and task.settings_for("plan") == {"samples": 50}
+    assert task.env_kwargs == {}
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="horizon"):
+        mbplan.Task.from_functions("Pendulum-v1", cost, env_id="t/Old-v1", pets_defaults={"horizon": 0})
+
+    with pytest.warns(DeprecationWarning, match="class Old: mbpo_defaults"):
+
+        class Old(PendulumTask):
+            env_id = "t/Old-v2"
+            mbpo_defaults = {"gradient_steps": 3}  # noqa: RUF012
+
+    assert Old().settings_for("mbpo")["gradient_steps"] == 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+
+        class New(PendulumTask):  # the 0.2 form: no warning
+            env_id = "t/New-v0"
+            settings = (mbplan.TaskSettings("mbpo", gradient_steps=3),)
+
+    assert New().settings_for("mbpo") == {"gradient_steps": 3}

@@ -23,10 +23,10 @@ import dataclasses
 from mbplan.agents.loop import RunLoop
 from mbplan.settings import claim_name, declare_task_settings
 
-#: The entry-point group through which an installed package adds its agents.
 ENTRY_POINT_GROUP = "mbplan.agents"
-#: Every agent by name (read it through :func:`agents`, which adds the installed packages' ones).
+"""The entry-point group through which an installed package adds its agents."""
 AGENTS: dict[str, type[RunLoop]] = {}
+"""Every agent by name (read it through :func:`agents`, which adds the installed packages' ones)."""
 _loaded_entry_points = False
 
 

@@ -2,18 +2,18 @@
 
 from typing import Any
 
-from mbplan.planners.base import Planner, make_generator
+from mbplan.planners.base import BatchPlanResult, Planner, make_generator
 from mbplan.planners.cem import CEM, ICEM, cem_refit, colored_noise
 from mbplan.planners.mppi import MPPI, mppi_weights
 from mbplan.planners.random_shooting import RandomShooting
 
-#: The planners by name; each builds itself with ``from_settings`` (see :func:`make_planner`).
 PLANNERS: dict[str, type[Planner]] = {
     "random": RandomShooting,
     "cem": CEM,
     "icem": ICEM,
     "mppi": MPPI,
 }
+"""The planners by name; each builds itself with ``from_settings`` (see :func:`make_planner`)."""
 
 
 def batch_planners() -> list[str]:
@@ -23,6 +23,7 @@ def batch_planners() -> list[str]:
 
 
 __all__ = [
+    "BatchPlanResult",
     "CEM",
     "ICEM",
     "MPPI",

@@ -36,10 +36,10 @@ from mbplan.tasks.pendulum import PendulumTask
 from mbplan.tasks.point_obstacle import PointObstacleEnv, PointObstacleTask
 
 _ALL: tuple[type[Task], ...] = (PendulumTask, CartPoleSwingUpTask, PointObstacleTask, Cart1DTask)
-#: Every task mbplan can find by id: classes (built with the env settings) or instances.
 TASKS: dict[str, type[Task] | Task] = {t.env_id: t for t in (*_ALL, *MUJOCO_TASKS)}
-#: The entry-point group through which an installed package adds its tasks.
+"""Every task mbplan can find by id: classes (built with the env settings) or instances."""
 ENTRY_POINT_GROUP = "mbplan.tasks"
+"""The entry-point group through which an installed package adds its tasks."""
 _loaded_entry_points = False
 
 _REGISTRATIONS = {

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import inspect
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -78,6 +79,27 @@ def signals_for(task: Task | None, obs_dim: int, most: int = 4) -> list[Signal]:
     return [Signal(labels[i], index=i) for i in range(min(most, obs_dim))]
 
 
+# mbplan 0.1's per-agent dicts, and the agent each one's settings are for.
+_OLD_SETTINGS = {
+    "defaults": "plan",
+    "pets_defaults": "pets",
+    "mbpo_defaults": "mbpo",
+    "vmpc_defaults": "vmpc",
+}
+
+
+def _settings_of_old_dicts(where: str, old: dict[str, Any]) -> tuple[TaskSettings, ...]:
+    """0.1's ``pets_defaults={...}`` (and the rest) as ``TaskSettings``, with a DeprecationWarning."""
+    names = ", ".join(sorted(old))
+    warnings.warn(
+        f"{where}: {names} {'is' if len(old) == 1 else 'are'} deprecated, gone in mbplan 0.3: use "
+        'settings=[mbplan.TaskSettings("pets", ...), ...] (one per agent, "plan" for the planner)',
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    return tuple(TaskSettings(_OLD_SETTINGS[name], **(values or {})) for name, values in old.items())
+
+
 class Task(ABC):
     """A control task: the one place that knows an env.
 
@@ -106,6 +128,12 @@ class Task(ABC):
     #: The few quantities ``trajectory.png`` draws, with units (:class:`Signal`); every
     #: observation entry goes to ``trajectory.csv`` whatever is drawn.
     signals: ClassVar[Sequence[Signal]] = ()
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        old = {name: vars(cls)[name] for name in _OLD_SETTINGS if isinstance(vars(cls).get(name), dict)}
+        if old:
+            cls.settings = (*cls.settings, *_settings_of_old_dicts(f"class {cls.__name__}", old))
 
     def __init__(self, **env_kwargs: Any) -> None:
         self.env_kwargs = env_kwargs
@@ -162,7 +190,9 @@ class Task(ABC):
             cost_to_go: a terminal cost ``V(x_H) (B,)``, if there is one.
             settings: the planner's and the agents' settings for this env, e.g.
                 ``[TaskSettings("pets", horizon=15), TaskSettings("plan", samples=200)]``.
-            pilco_spec, obs_labels, signals: as the class attributes of the same names.
+            pilco_spec: as the class attribute of the same name.
+            obs_labels: as the class attribute of the same name.
+            signals: as the class attribute of the same name.
             **env_kwargs: settings of the env, passed to ``gymnasium.make`` or the factory.
 
         Raises:
@@ -179,6 +209,9 @@ class Task(ABC):
             not isinstance(t, TaskSettings) for t in settings
         ):
             raise ValueError(f"task {env_id!r}: settings must be a list of TaskSettings, got {settings!r}")
+        old = {name: env_kwargs.pop(name) for name in _OLD_SETTINGS if name in env_kwargs}
+        if old:
+            settings = (*settings, *_settings_of_old_dicts(f"Task.from_functions({env_id!r})", old))
         return FunctionTask(
             env_id, env, cost, terminated=terminated, dynamics=dynamics, preprocess=preprocess,
             cost_to_go=cost_to_go, settings=tuple(settings), pilco_spec=pilco_spec,

@@ -352,3 +352,4 @@ MUJOCO_TASKS: tuple[type[MujocoTask], ...] = (
     InvertedPendulumTask,
     ReacherTask,
 )
+"""The Gymnasium MuJoCo envs mbplan has a task for (each with a physics-state reward too)."""

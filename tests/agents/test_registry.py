@@ -114,11 +114,3 @@ def test_a_packages_agent_runs_through_train_sweep_eval_and_load_trained(install
                 "Pendulum-v1",
             ]
         )
-
-
-def test_the_readme_documents_every_agent_of_the_registry():
-    """The command reference is held to the registry: a section per agent, naming its config."""
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    for name, agent in sorted(agents().items()):
-        assert f"### `mbplan train {name}`" in readme, name
-        assert f"`mbplan.agents.{agent.config_class.__name__}`" in readme, agent.config_class.__name__

@@ -1,16 +1,16 @@
-"""MBPO on Hopper-v5 against the paper's official curve, every seed in one figure (issue 27).
+"""MBPO on Hopper-v5 against the paper's official curve, every seed in one figure.
 
-The official curve is issue 27's reading of the MBPO authors' released results (as
-plotted in ``Xingyu-Lin/mbpo_pytorch``'s ``results/hopper.png``, +-150): ~575 at 20 000
-env steps, ~1 700 at 50 000, ~3 300 at 100 000, ~3 375 at 120 000, drawn as a band
-through those points. The issue's targets are on the seeds' mean: >= 450 at 20 000,
->= 1 500 at 50 000, >= 3 000 at 100 000. Each run is a run directory (its
-``progress.csv``) or a CSV with ``env_steps`` and ``eval_return`` columns (the seed whose
-folder was lost: ``benchmarks/data/mbpo_hopper_paper_s0.csv``).
+The official curve is read off the MBPO authors' released results (as plotted in
+``Xingyu-Lin/mbpo_pytorch``'s ``results/hopper.png``, +-150): ~575 at 20 000 env steps,
+~1 700 at 50 000, ~3 300 at 100 000, ~3 375 at 120 000, drawn as a band through those
+points. Each run is a run directory (its ``progress.csv``) or a CSV with ``env_steps``
+and ``eval_return`` columns (``benchmarks/data/mbpo_hopper_paper_s*.csv``).
 
 Run: ``python benchmarks/hopper_curve.py --run "seed 0=benchmarks/data/mbpo_hopper_paper_s0.csv"
---run "seed 1=runs/mbpo_hopper_paper_s1" --out docs/gallery/mbpo_hopper_vs_paper.png``.
-Prints each run's return at the three points (the evaluation at that step) and the mean.
+--run "seed 1=benchmarks/data/mbpo_hopper_paper_s1.csv"
+--run "seed 2=benchmarks/data/mbpo_hopper_paper_s2.csv" --out docs/gallery/mbpo_hopper_vs_paper.png``.
+Prints each run's return at 20 000, 50 000 and 100 000 env steps (the evaluation at that
+step) and the seeds' mean there.
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-#: (env steps, return): issue 27's reading of the official curve, +-150 (only these four points).
+#: (env steps, return): the official curve read off its plot, +-150 (only these four points).
 OFFICIAL = [(20_000, 575.0), (50_000, 1_700.0), (100_000, 3_300.0), (120_000, 3_375.0)]
 BAND = 150.0
-TARGETS = {20_000: 450.0, 50_000: 1_500.0, 100_000: 3_000.0}
+POINTS = (20_000, 50_000, 100_000)  # where the printed table reads every run
 
 
 def read(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -74,16 +74,13 @@ def main() -> None:
     xs, ys = np.array([s for s, _ in OFFICIAL]), np.array([r for _, r in OFFICIAL])
     ax.fill_between(xs, ys - BAND, ys + BAND, color="0.85", label="official MBPO (read off its plot, ±150)")
     ax.plot(xs, ys, color="0.4", lw=1)
-    for step, level in TARGETS.items():
-        ax.plot([step], [level], marker="v", color="k", ls="none")
-    ax.plot([], [], marker="v", color="k", ls="none", label="issue 27's targets (seeds' mean)")
-    print("| run | " + " | ".join(f"{s // 1000}k" for s in TARGETS) + " | last evaluation |")
-    print("|---|" + "---:|" * (len(TARGETS) + 1))
-    at: dict[int, list[float]] = {s: [] for s in TARGETS}
+    print("| run | " + " | ".join(f"{s // 1000}k" for s in POINTS) + " | last evaluation |")
+    print("|---|" + "---:|" * (len(POINTS) + 1))
+    at: dict[int, list[float]] = {s: [] for s in POINTS}
     for label, (steps, returns) in runs.items():
         ax.plot(steps, returns, lw=1.2, label=f"mbplan, {label}")
         cells = []
-        for s in TARGETS:
+        for s in POINTS:
             v = at_step((steps, returns), s)
             cells.append("—" if v is None else f"{v:.0f}")
             if v is not None:

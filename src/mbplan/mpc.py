@@ -324,12 +324,14 @@ class BatchMPC:
     Each system keeps its own warm start (its shifted plan), forgotten by :meth:`reset`
     when its episode ends, and its own generator in the planner, so system ``b`` is
     controlled as an :class:`MPC` of its own would control it with a planner seeded
-    with the planner's seed + ``7919 b`` (:data:`~mbplan.planners.base.STATE_SEED_STRIDE`).
+    with the planner's seed + ``7919 b`` (:data:`~mbplan.types.STATE_SEED_STRIDE`).
     It replans every step.
 
     Args:
-        rollout: a :class:`~mbplan.rollout.RolloutCost` (known dynamics), whose batched
-            call rolls all ``B x N`` candidates at once.
+        rollout: a :class:`~mbplan.rollout.RolloutCost` (known dynamics) or a
+            :class:`~mbplan.rollout.TrajectorySampler` (a learned ensemble, each system's
+            particles drawn from its own generator), whose batched call rolls all
+            ``B x N`` candidates (times the particles) at once.
         planner: a planner that plans batches (:func:`~mbplan.planners.batch_planners`).
         horizon: H.
         pad: how each shifted plan's tail is filled, as for :class:`MPC`.
@@ -346,10 +348,10 @@ class BatchMPC:
                 f"planner {type(planner).__name__} plans one state at a time; many states at once take "
                 "a planner with a _search (mbplan.planners.batch_planners())"
             )
-        if not isinstance(rollout, RolloutCost):
+        if not isinstance(rollout, RolloutCost | TrajectorySampler):
             raise ValueError(
-                "many states at once are planned through known dynamics (RolloutCost), not "
-                f"{type(rollout).__name__}"
+                "many states at once are planned through known dynamics (RolloutCost) or a learned "
+                f"ensemble (TrajectorySampler), not {type(rollout).__name__}"
             )
         _check_horizon_and_pad(horizon, pad)
         self.rollout, self.planner, self.horizon, self.pad = rollout, planner, int(horizon), pad

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -16,7 +17,7 @@ from torch import Tensor
 
 from mbplan.models.ensemble import member_groups
 from mbplan.speed import Compiled
-from mbplan.types import Dynamics, Objective, StepCost, TerminalCost, Termination
+from mbplan.types import Dynamics, Objective, StepCost, TerminalCost, Termination, state_generators
 
 
 class Rollout(ABC):
@@ -52,6 +53,15 @@ def check_discount(discount: float) -> float:
 def _shape_of(value: Any) -> Any:
     """A returned tensor's shape, or the type of what came back instead, for an error."""
     return tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+
+
+def check_batch(states: Tensor, actions: Tensor) -> None:
+    """Refuse a batch whose states are not ``(B, nx)`` for actions ``(B, N, H, nu)``, naming both."""
+    if states.ndim != 2 or states.shape[0] != actions.shape[0]:
+        raise ValueError(
+            f"actions must have shape (N, H, nu) for a state (nx,), or (B, N, H, nu) for states "
+            f"(B, nx); got actions {tuple(actions.shape)} and states {tuple(states.shape)}"
+        )
 
 
 class RolloutCost(Rollout):
@@ -171,11 +181,7 @@ class RolloutCost(Rollout):
         one the unbatched call gives it)."""
         if actions.ndim == 4:
             b, n, h, nu = actions.shape
-            if state.ndim != 2 or state.shape[0] != b:
-                raise ValueError(
-                    f"actions must have shape (N, H, nu) for a state (nx,), or (B, N, H, nu) for states "
-                    f"(B, nx); got actions {tuple(actions.shape)} and states {tuple(state.shape)}"
-                )
+            check_batch(state, actions)
             x0 = state.to(actions.dtype)
             self._check_shapes(x0[:1], actions[0])
             step = max(1, self.max_rows // n)  # states per chunk; one chunk when they all fit
@@ -283,6 +289,10 @@ def rollout_states(dynamics: Dynamics, state: Tensor, actions: Tensor) -> Tensor
 PROPAGATIONS = ("mean", "ts1", "tsinf", "expectation")
 
 
+#: Rows grouped by member: ``idx (E, per)``, ``valid (E, per)`` and each state's width of ``per``.
+_Groups = tuple[Tensor, Tensor, list[int]]
+
+
 class TrajectorySampler(Rollout):
     """Cost of action sequences under a learned ensemble, by propagating particles.
 
@@ -314,6 +324,9 @@ class TrajectorySampler(Rollout):
             terminates stops accumulating cost.
         seed: seed of the sampler's generator (member assignment and noise).
         generator: an explicit generator instead of ``seed``.
+        max_rows: the most particle rows (``B x N x P``) a batched call propagates at
+            once; a larger batch is propagated a few states at a time, each state still
+            drawing from its own generator, so the costs are the same.
     """
 
     def __init__(
@@ -329,8 +342,12 @@ class TrajectorySampler(Rollout):
         seed: int | None = 0,
         generator: torch.Generator | None = None,
         discount: float = 1.0,
+        max_rows: int = 1 << 20,
     ) -> None:
         self.discount = check_discount(discount)
+        if int(max_rows) < 1:
+            raise ValueError(f"max_rows must be at least 1, got {max_rows}")
+        self.max_rows = int(max_rows)
         if propagation not in PROPAGATIONS:
             raise ValueError(f"unknown propagation {propagation!r}; choose one of {PROPAGATIONS}")
         self.propagation = propagation
@@ -344,8 +361,17 @@ class TrajectorySampler(Rollout):
             generator = torch.Generator()
             generator.manual_seed(0 if seed is None else int(seed))
         self.generator = generator
+        self._state_generators: list[torch.Generator] = [generator]  # a batch's, state 0 first
         #: The particles' cost std of the cheapest sequence of the last call (NaN before one).
         self.last_particle_std = math.nan
+        #: The same, per state, of the last batched call.
+        self.last_particle_stds: list[float] = []
+
+    def state_generators(self, batch: int) -> list[torch.Generator]:
+        """The generators of a batch's states (:func:`~mbplan.types.state_generators`):
+        :attr:`generator` for state 0, so a batch of one samples what the unbatched call
+        samples, and one of its own for each other state, kept from call to call."""
+        return state_generators(self._state_generators, batch)
 
     @property
     def num_particles(self) -> int:
@@ -358,11 +384,17 @@ class TrajectorySampler(Rollout):
             raise ValueError(f"num_particles must be at least 1, got {value}")
         self._num_particles = 1 if self.propagation == "mean" else int(value)
 
-    def _randn_like(self, t: Tensor) -> Tensor:
-        return torch.randn(t.shape, generator=self.generator, dtype=t.dtype).to(t.device)
+    def _noise(
+        self, shapes: Sequence[tuple[int, ...]], gens: list[torch.Generator], like: Tensor, dim: int
+    ) -> Tensor:
+        """Standard normal noise, state ``b``'s block of shape ``shapes[b]`` drawn from
+        ``gens[b]``, the blocks joined along ``dim``."""
+        blocks = [torch.randn(s, generator=g, dtype=like.dtype) for s, g in zip(shapes, gens, strict=True)]
+        noise = blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=dim)
+        return noise.to(like.device)
 
-    def _members(self, n: int, fixed: bool) -> Tensor:
-        """Member (index into the elites) of each of the ``n * P`` particle rows.
+    def _members(self, n: int, fixed: bool, generator: torch.Generator) -> Tensor:
+        """Member (index into the elites) of each of one state's ``n * P`` particle rows.
 
         Particle ``p`` of every sequence gets member ``(p + offset) % E`` for TS-inf
         (a random offset per plan), or a fresh random permutation of the P particles
@@ -371,19 +403,31 @@ class TrajectorySampler(Rollout):
         """
         p, e = self.num_particles, len(self.model.elites)
         if fixed:
-            offset = int(torch.randint(0, e, (1,), generator=self.generator))
+            offset = int(torch.randint(0, e, (1,), generator=generator))
             per_seq = (torch.arange(p) + offset) % e
             return per_seq.repeat(n)
-        perms = torch.argsort(torch.rand(n, p, generator=self.generator), dim=1)
+        perms = torch.argsort(torch.rand(n, p, generator=generator), dim=1)
         return (perms % e).flatten()
 
-    def _device_groups(self, members: Tensor, like: Tensor) -> tuple[Tensor, Tensor]:
-        idx, valid = member_groups(members, len(self.model.elites))
-        return idx.to(like.device), valid.to(like.device)
+    def _groups(self, n: int, fixed: bool, gens: list[torch.Generator], like: Tensor) -> _Groups:
+        """The rows of every state grouped by member: each state's own grouping of its
+        ``n * P`` rows (its members drawn from its generator), the states' joined along
+        the group dimension, so one ensemble forward serves the batch; with each state's
+        width of that dimension."""
+        rows = n * self.num_particles
+        parts = [member_groups(self._members(n, fixed, g), len(self.model.elites)) for g in gens]
+        if len(parts) == 1:
+            idx, valid = parts[0]
+        else:
+            idx = torch.cat([i + b * rows for b, (i, _) in enumerate(parts)], dim=1)
+            valid = torch.cat([v for _, v in parts], dim=1)
+        return idx.to(like.device), valid.to(like.device), [int(i.shape[1]) for i, _ in parts]
 
-    def _step(self, x: Tensor, u: Tensor, groups: tuple[Tensor, Tensor] | None) -> Tensor:
-        """One propagation step; ``groups`` is TS-inf's fixed grouping (None: draw anew)."""
+    def _step(self, x: Tensor, u: Tensor, groups: _Groups | None, gens: list[torch.Generator]) -> Tensor:
+        """One propagation step of every state's rows (state ``b``'s ``x.shape[0] / B``
+        rows drawing from ``gens[b]``); ``groups`` is TS-inf's fixed grouping (None: draw anew)."""
         elites = self.model.elites
+        rows = x.shape[0] // len(gens)
         if self.propagation in ("mean", "expectation"):
             mean, var = self.model.predict(x, u)
             mean, var = mean[elites], var[elites]
@@ -391,11 +435,12 @@ class TrajectorySampler(Rollout):
             if self.propagation == "mean":
                 return mix_mean
             total_var = var.mean(dim=0) + mean.var(dim=0, unbiased=False)
-            return mix_mean + total_var.sqrt() * self._randn_like(mix_mean)
+            noise = self._noise([(rows, x.shape[1])] * len(gens), gens, mix_mean, dim=0)
+            return mix_mean + total_var.sqrt() * noise
         e = len(elites)
         if groups is None:
-            groups = self._device_groups(self._members(x.shape[0] // self.num_particles, fixed=False), x)
-        idx, valid = groups
+            groups = self._groups(rows // self.num_particles, False, gens, x)
+        idx, valid, widths = groups
         xg, ug = x[idx], u[idx]  # (E, per, .)
         n_all = self.model.num_members
         if e < n_all:  # members outside the elites get zero rows and are ignored
@@ -406,26 +451,51 @@ class TrajectorySampler(Rollout):
             mean, var = mean[elites], var[elites]
         else:
             mean, var = self.model.predict(xg, ug)
-        sample = mean + var.sqrt() * self._randn_like(mean)
+        shapes = [(e, w, mean.shape[2]) for w in widths]
+        sample = mean + var.sqrt() * self._noise(shapes, gens, mean, dim=1)
         nxt = torch.empty_like(x)
         nxt[idx[valid]] = sample[valid]
         return nxt
 
     def particle_costs(self, state: Tensor, actions: Tensor) -> Tensor:
-        """Total cost of every particle ``(N, P)`` for actions ``(N, H, nu)``."""
+        """Total cost of every particle: ``(N, P)`` for actions ``(N, H, nu)`` from one
+        state ``(nx,)``; ``(B, N, P)`` for actions ``(B, N, H, nu)`` from states
+        ``(B, nx)``, state ``b``'s particles drawn from its own generator
+        (:meth:`state_generators`), so its costs do not depend on the other states."""
+        if actions.ndim == 4:
+            check_batch(state, actions)
+            b, n = actions.shape[:2]
+            gens = self.state_generators(b)
+            step = max(1, self.max_rows // (n * self.num_particles))  # states per chunk
+            if step >= b:
+                return self._particle_costs(state, actions, gens)
+            parts = [
+                self._particle_costs(state[i : i + step], actions[i : i + step], gens[i : i + step])
+                for i in range(0, b, step)
+            ]
+            return torch.cat(parts)
         if actions.ndim != 3:
-            raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
-        n, h, _ = actions.shape
+            raise ValueError(
+                f"actions must have shape (N, H, nu) or (B, N, H, nu), got {tuple(actions.shape)}"
+            )
+        return self._particle_costs(state.reshape(1, -1), actions[None], [self.generator])[0]
+
+    def _particle_costs(self, states: Tensor, actions: Tensor, gens: list[torch.Generator]) -> Tensor:
+        """``(B, N, P)`` particle costs of actions ``(B, N, H, nu)`` from states ``(B, nx)``."""
+        b, n, h, nu = actions.shape
         p = self.num_particles
-        x = state.reshape(1, -1).to(actions.dtype).expand(n * p, -1)
-        acts = actions.transpose(0, 1).repeat_interleave(p, dim=1)  # (H, N * P, nu)
-        total = torch.zeros(n * p, device=actions.device, dtype=actions.dtype)
-        alive = torch.ones(n * p, device=actions.device, dtype=torch.bool)
+        rows = b * n * p
+        x = states.to(actions.dtype)
+        x = x.expand(rows, -1) if b == 1 else x.repeat_interleave(n * p, dim=0)
+        # (H, B * N * P, nu): state-major, then sequence, then particle
+        acts = actions.permute(2, 0, 1, 3).repeat_interleave(p, dim=2).reshape(h, rows, nu)
+        total = torch.zeros(rows, device=actions.device, dtype=actions.dtype)
+        alive = torch.ones(rows, device=actions.device, dtype=torch.bool)
         # TS-inf's member assignment, and so its grouping, holds for the whole horizon.
-        fixed = self._device_groups(self._members(n, fixed=True), x) if self.propagation == "tsinf" else None
+        fixed = self._groups(n, True, gens, x) if self.propagation == "tsinf" else None
         for t in range(h):
             u = acts[t]
-            nxt = self._step(x, u, fixed)
+            nxt = self._step(x, u, fixed, gens)
             c = self.cost(x, u, nxt)
             if self.discount != 1.0:
                 c = c * self.discount**t
@@ -436,16 +506,23 @@ class TrajectorySampler(Rollout):
         if self.terminal_cost is not None:
             v = self.terminal_cost(x) * self.discount**h
             total = total + torch.where(alive, v, torch.zeros_like(v))
-        return total.reshape(n, p)
+        return total.reshape(b, n, p)
 
     def __call__(self, state: Tensor, actions: Tensor) -> Tensor:
-        """Costs ``(N,)``: mean over particles plus ``risk`` times their std."""
+        """Costs: mean over particles plus ``risk`` times their std; ``(N,)`` for actions
+        ``(N, H, nu)`` from a state ``(nx,)``, ``(B, N)`` for ``(B, N, H, nu)`` from ``(B, nx)``."""
         pc = self.particle_costs(state, actions)
-        cost = pc.mean(dim=1)
-        if self.risk != 0.0 and pc.shape[1] > 1:
-            cost = cost + self.risk * pc.std(dim=1, unbiased=False)
+        cost = pc.mean(dim=-1)
+        if self.risk != 0.0 and pc.shape[-1] > 1:
+            cost = cost + self.risk * pc.std(dim=-1, unbiased=False)
         # the spread of the cheapest sequence's particles: how much the members disagree
         # about the plan the planner is about to prefer (read by PETS's trajectory plot)
-        cheapest = pc[torch.nan_to_num(cost, nan=math.inf).argmin()]
-        self.last_particle_std = float(cheapest.std(unbiased=False)) if pc.shape[1] > 1 else 0.0
+        rows = pc[None] if pc.ndim == 2 else pc
+        costs = cost[None] if cost.ndim == 1 else cost
+        stds = []
+        for state_pc, state_cost in zip(rows, costs, strict=True):
+            cheapest = state_pc[torch.nan_to_num(state_cost, nan=math.inf).argmin()]
+            stds.append(float(cheapest.std(unbiased=False)) if pc.shape[-1] > 1 else 0.0)
+        self.last_particle_std = stds[0]
+        self.last_particle_stds = stds
         return cost

@@ -24,6 +24,26 @@ TerminalCost = Callable[[Tensor], Tensor]
 Termination = Callable[[Tensor], Tensor]
 
 
+#: State ``b`` of a batch draws from a generator seeded with its owner's seed + this x b.
+STATE_SEED_STRIDE = 7919
+
+
+def state_generators(kept: list[torch.Generator], batch: int) -> list[torch.Generator]:
+    """The generators of a batch's ``batch`` states, one per state, made once and kept.
+
+    ``kept[0]`` is the owner's own generator (so a batch of one draws exactly what the
+    unbatched call draws); state ``b``'s is seeded with its initial seed +
+    ``STATE_SEED_STRIDE b``. ``kept`` is extended in place, so each state's draws go on
+    from call to call. Planners and trajectory sampling share this rule.
+    """
+    base = int(kept[0].initial_seed())
+    while len(kept) < batch:
+        g = torch.Generator(device=kept[0].device)
+        g.manual_seed((base + STATE_SEED_STRIDE * len(kept)) % 2**63)
+        kept.append(g)
+    return kept[:batch]
+
+
 class PlanningError(ValueError):
     """Raised when a planner cannot return a valid plan (e.g. every cost is NaN)."""
 

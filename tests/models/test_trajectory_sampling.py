@@ -291,3 +291,91 @@ def test_rollout_py_survivors_of_the_rerun_defaults_keywords_one_particle_and_th
     counts = np.bincount(members, minlength=3)
     # within 5 sigma of 200 each; an offset drawn from -1 would give member 2 half the draws
     assert counts.sum() == 600 and np.all(np.abs(counts - 200) < 60), counts
+
+
+def _ensemble_sampler(propagation, particles, seed, elites=None):
+    """A small untrained probabilistic ensemble (5 members, 2 of them outside the elites
+    when ``elites`` is given) through a cost with a reduction, as PETS plans with."""
+    from mbplan.models import ProbabilisticEnsemble
+
+    net = ProbabilisticEnsemble(4, 3, num_members=5, hidden=16, depth=2, seed=3)
+    if elites is not None:
+        net._elites = list(elites)  # as a holdout would choose them
+    model = DynamicsModel(net, 3, 1)
+
+    def cost(x, u, nxt):
+        return (nxt**2).sum(dim=1) + 0.1 * (u**2).sum(dim=1)
+
+    ends = dict(terminal_cost=lambda x: x[:, 0].abs(), terminated=lambda x: x[:, 1] > 3.0)
+    return TrajectorySampler(model, cost, num_particles=particles, propagation=propagation, seed=seed, **ends)
+
+
+CASES = [
+    ("tsinf", 5, None),
+    ("tsinf", 7, [0, 2, 4]),
+    ("ts1", 4, None),
+    ("expectation", 3, None),
+    ("mean", 1, None),
+]
+
+
+@pytest.mark.parametrize("propagation, particles, elites", CASES)
+def test_a_batch_of_one_is_the_unbatched_call_bit_for_bit(propagation, particles, elites):
+    g = torch.Generator().manual_seed(0)
+    state, actions = torch.randn(3, generator=g), torch.rand(6, 8, 1, generator=g) * 2 - 1
+    single, batched = (_ensemble_sampler(propagation, particles, 11, elites) for _ in range(2))
+    for _ in range(3):  # the generators go on alike from call to call
+        want = single(state, actions)
+        got = batched(state[None], actions[None])
+        assert got.shape == (1, 6) and torch.equal(got[0], want)
+        assert batched.last_particle_stds == [single.last_particle_std]
+
+
+@pytest.mark.parametrize("propagation, particles, elites", CASES)
+def test_each_state_of_a_batch_is_sampled_as_its_own_unbatched_call(propagation, particles, elites):
+    """State b draws from a generator seeded with seed + 7919 b, as a sampler of its own
+    would; its costs are that sampler's (to the last bits a larger product may round
+    otherwise), and they do not move when the other states change."""
+    from mbplan.types import STATE_SEED_STRIDE
+
+    g = torch.Generator().manual_seed(1)
+    states, actions = torch.randn(4, 3, generator=g), torch.rand(4, 6, 8, 1, generator=g) * 2 - 1
+    batched = _ensemble_sampler(propagation, particles, 5, elites)
+    singles = [_ensemble_sampler(propagation, particles, 5 + STATE_SEED_STRIDE * b, elites) for b in range(4)]
+    for _ in range(2):
+        got = batched(states, actions)
+        for b, single in enumerate(singles):
+            torch.testing.assert_close(got[b], single(states[b], actions[b]), rtol=1e-5, atol=1e-5)
+    # the same batch again from fresh samplers, with state 3 changed: states 0-2 unchanged
+    first, second = (_ensemble_sampler(propagation, particles, 5, elites) for _ in range(2))
+    other_states, other_actions = states.clone(), actions.clone()
+    other_states[3] += 10.0
+    other_actions[3] = -other_actions[3]
+    a, b = first(states, actions), second(other_states, other_actions)
+    assert torch.equal(a[:3], b[:3]) and not torch.equal(a[3], b[3])
+
+
+def test_batch_mpc_plans_many_states_through_a_learned_ensemble():
+    from mbplan.mpc import BatchMPC
+
+    sampler = _ensemble_sampler("tsinf", 5, 0)
+    planner = mbplan.CEM([-1.0], [1.0], 40, iterations=2, seed=2)
+    mpc = BatchMPC(sampler, planner, horizon=6)
+    actions = mpc.act(np.zeros((3, 3), dtype=np.float32))
+    assert actions.shape == (3, 1) and np.all(np.abs(actions) <= 1.0)
+    assert len(sampler.last_particle_stds) == 3
+    mpc.reset([1])
+    assert mpc.act(np.ones((3, 3), dtype=np.float32)).shape == (3, 1)
+
+
+def test_a_batch_too_large_for_one_pass_is_propagated_a_few_states_at_a_time():
+    g = torch.Generator().manual_seed(2)
+    states, actions = torch.randn(5, 3, generator=g), torch.rand(5, 6, 8, 1, generator=g) * 2 - 1
+    whole = _ensemble_sampler("tsinf", 5, 9)
+    chunked = _ensemble_sampler("tsinf", 5, 9)
+    chunked.max_rows = 2 * 6 * 5  # two states' particle rows per pass
+    torch.testing.assert_close(chunked(states, actions), whole(states, actions), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match=r"states \(B, nx\).*got actions \(5, 6, 8, 1\) and states \(3,\)"):
+        whole(states[0], actions)
+    with pytest.raises(ValueError, match="max_rows"):
+        TrajectorySampler(whole.model, whole.cost, max_rows=0)

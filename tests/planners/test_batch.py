@@ -7,8 +7,7 @@ import torch
 
 from mbplan import CEM, ICEM, MPC, MPPI, Planner, PlanningError, RandomShooting, RolloutCost, make_task
 from mbplan.mpc import BatchMPC
-from mbplan.planners.base import STATE_SEED_STRIDE
-from mbplan.types import PlanResult
+from mbplan.types import STATE_SEED_STRIDE, PlanResult
 
 TASK = make_task("Pendulum-v1")
 ROLL = RolloutCost(TASK.dynamics, TASK.cost)

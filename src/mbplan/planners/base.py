@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mbplan.types import IterationStats, Objective, PlanningError, PlanResult
+from mbplan.types import IterationStats, Objective, PlanningError, PlanResult, state_generators
 
 #: A planner's search for one state: yields time-major samples ``(H, N, nu)``, is sent
 #: their ``(N,)`` costs (invalid ones as ``inf``), returns the :class:`PlanResult`.
@@ -40,8 +40,6 @@ Search = Generator[Tensor, Tensor, PlanResult]
 BatchSearch = Generator[Tensor, Tensor, list[PlanResult]]
 #: ``slot(n) -> (H, n, nu)``: the memory a state's samples may be drawn into.
 Slot = Callable[[int], Tensor]
-#: State ``b`` of a batch draws from a generator seeded with the planner's seed + this x b.
-STATE_SEED_STRIDE = 7919
 
 
 @dataclass
@@ -389,13 +387,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         """The generators of a batch's ``batch`` states: the planner's own for state 0,
         and for state ``b`` one seeded with the planner's seed + ``STATE_SEED_STRIDE b``,
         made once and kept, so each state's draws continue from plan to plan."""
-        base = int(self.generator.initial_seed())
-        while len(self._state_generators) < batch:
-            b = len(self._state_generators)
-            g = torch.Generator(device=self.device)
-            g.manual_seed((base + STATE_SEED_STRIDE * b) % 2**63)
-            self._state_generators.append(g)
-        return self._state_generators[:batch]
+        return state_generators(self._state_generators, batch)
 
     def plan_batch(
         self,

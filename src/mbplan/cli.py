@@ -218,6 +218,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--seed", type=_number(int), help="the first episode's start (default: the run's evaluation starts)"
     )
+    ev.add_argument(
+        "--num-envs",
+        type=_positive,
+        help="play the episodes this many at a time over Gymnasium's vector envs, each env's state "
+        "planned in one call per step (PETS runs); each episode's controller seeded by its start",
+    )
     ev.add_argument("--device", help="where the networks run (default: the run's own)")
     ev.add_argument("--quiet", action="store_true", help="only the summary line")
 
@@ -436,7 +442,12 @@ def run_eval_command(args: argparse.Namespace) -> dict[str, Any]:
         if not args.quiet:
             print(f"{args.run}: `mbplan {command}` at {agent.progress_text()}", flush=True)
         returns, lengths = [], []
-        for i, ep in enumerate(agent.play_episodes(args.episodes, args.seed)):
+        if args.num_envs is not None and not agent.plays_vector_envs:
+            raise UsageError(
+                f"--num-envs: `mbplan {command}` runs play one episode at a time (vector envs play PETS runs)"
+            )
+        more = {} if args.num_envs is None else {"num_envs": args.num_envs}
+        for i, ep in enumerate(agent.play_episodes(args.episodes, args.seed, **more)):
             returns.append(ep.total)
             lengths.append(len(ep.rewards))
             if not args.quiet:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mbplan.agents.evaluation import Episode, play_episode
+from mbplan.agents.evaluation import Episode, play_episode, play_vector
 from mbplan.models.simulator import MujocoSimulator
 from mbplan.mpc import MPC, BatchMPC, step_trace
 from mbplan.planners import PLANNERS, batch_planners, make_planner
@@ -277,73 +277,14 @@ def play_plans(controller: Controller, quiet: bool = True, frames: bool = False)
 
 
 def _play_vector(c: Controller, mpc: BatchMPC, quiet: bool) -> Iterator[PlayedEpisode]:
-    """The plan loop over ``num_envs`` envs of Gymnasium's vector API, their states planned
-    in one call per step: episode ``i`` starts from the reset with seed ``seed + i`` in
-    whichever env is free, and the episodes come out in their order."""
-    from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
-
-    cfg, b = c.config, c.config.num_envs
+    """The plan loop over ``num_envs`` envs of Gymnasium's vector API (:func:`play_vector`):
+    episode ``i`` starts from the reset with seed ``seed + i`` in whichever env is free,
+    and the episodes come out in their order."""
+    cfg = c.config
     kw = {"max_episode_steps": cfg.max_steps} if cfg.max_steps else {}
     make = partial(c.task.make_env, **kw)
-    kind = AsyncVectorEnv if cfg.vector == "async" else SyncVectorEnv
-    venv = kind([make] * b, autoreset_mode=AutoresetMode.DISABLED)  # each reset seeded here
-    try:
-        running: list[int | None] = [None] * b  # the episode each env plays (None: idle)
-        log: dict[int, dict[str, list[Any]]] = {}
-        done_eps: dict[int, PlayedEpisode] = {}
-        started, emitted = 0, 0
-        obs = np.zeros((b, *(venv.single_observation_space.shape or ())), dtype=np.float32)
-        bar = tqdm(total=cfg.episodes, desc=f"episodes, {b} at a time", leave=False, disable=quiet)
-        t_start = time.perf_counter()
-        stale = np.ones(b, dtype=bool)  # envs whose episode ended (or never began): to reset
-        while emitted < cfg.episodes:
-            if stale.any():  # a finished env takes the next episode, or idles (reset, unrecorded)
-                seeds: list[int | None] = [None] * b
-                for k in np.flatnonzero(stale).tolist():
-                    if started < cfg.episodes:
-                        seeds[k], running[k] = cfg.seed + started, started
-                        log[started] = {"obs": [], "actions": [], "rewards": [], "ms": [], "stats": []}
-                        started += 1
-                new, _ = venv.reset(seed=seeds, options={"reset_mask": stale.copy()})
-                obs[stale] = new[stale]
-                mpc.reset(np.flatnonzero(stale))
-                for k in np.flatnonzero(stale).tolist():
-                    if running[k] is not None:
-                        log[running[k]]["obs"].append(obs[k].copy())  # type: ignore[index]
-                stale[:] = False
-            action = mpc.act(obs)
-            nxt, reward, terminated, truncated, _ = venv.step(action)
-            ms = mpc.plan_ms[-1]
-            stale |= np.asarray(terminated) | np.asarray(truncated)
-            for i in range(b):
-                ep = running[i]
-                if ep is None:
-                    continue
-                rec = log[ep]
-                stats = mpc.last_result.states[i].iterations
-                rec["actions"].append(np.asarray(action[i], dtype=np.float64))
-                rec["rewards"].append(float(reward[i]))
-                rec["obs"].append(nxt[i].copy())
-                rec["ms"].append(ms)
-                rec["stats"].append(stats[-1] if stats else None)
-                if terminated[i] or truncated[i]:
-                    total = sum(rec["rewards"])  # in step order, as play_episode sums
-                    episode = Episode(np.array(rec["obs"]), np.array(rec["rewards"]), bool(terminated[i]),
-                                      total, np.array(rec["actions"]))  # fmt: skip
-                    trace = step_trace(rec["stats"])
-                    done_eps[ep] = PlayedEpisode(
-                        ep, episode, rec["ms"], trace, [], time.perf_counter() - t_start
-                    )
-                    del log[ep]
-                    running[i] = None
-                    bar.update(1)
-            obs = np.asarray(nxt, dtype=np.float32).copy()
-            while emitted in done_eps:  # in the episodes' order, as they finish
-                yield done_eps.pop(emitted)
-                emitted += 1
-        bar.close()
-    finally:
-        venv.close()
+    for ep in play_vector(make, mpc, cfg.episodes, cfg.seed, cfg.num_envs, vector=cfg.vector, quiet=quiet):
+        yield PlayedEpisode(ep.index, ep.episode, ep.plan_ms, step_trace(ep.stats), [], ep.wall_s)
 
 
 @dataclass

@@ -226,3 +226,31 @@ def test_a_run_in_a_folder_this_process_cannot_write_is_read_but_not_continued(s
     assert isinstance(agent, SAC) and agent.steps == 200
     with pytest.raises(RunError, match=f"--out {run}: {run} is not writable"):
         agent.train(resume=True)
+
+
+def test_mbplan_eval_plays_a_pets_run_many_envs_at_a_time_with_the_same_returns(tmp_path, capsys) -> None:
+    """``--num-envs B`` plays the episodes B at a time through the batched trajectory
+    sampling; each episode's controller is seeded by its start, so the returns are the
+    same for every B (and an episode the same whichever env plays it)."""
+    run = tmp_path / "pets"
+    _train("pets", run)
+    before = _files(run)
+    agent = load_trained(run)
+    by_b = {b: [e.total for e in agent.play_episodes(4, seed=3, num_envs=b)] for b in (1, 2, 4)}
+    np.testing.assert_allclose(by_b[2], by_b[1], rtol=1e-6)
+    np.testing.assert_allclose(by_b[4], by_b[1], rtol=1e-6)
+    later = [e.total for e in agent.play_episodes(2, seed=5, num_envs=2)]  # episodes 2 and 3 alone
+    np.testing.assert_allclose(later, by_b[1][2:], rtol=1e-6)
+    assert main(["eval", str(run), "--episodes", "3", "--num-envs", "2", "--seed", "3"]) == 0
+    assert "episode 2: return " in capsys.readouterr().out
+    assert _files(run) == before  # read, not changed
+
+
+def test_eval_many_envs_at_a_time_is_refused_in_one_line_where_the_agent_plays_one(sac_run, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["eval", str(sac_run), "--num-envs", "2"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "error: --num-envs: `mbplan train sac` runs play one episode at a time (vector envs play PETS runs)"
+    ]

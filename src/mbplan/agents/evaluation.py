@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,3 +86,119 @@ def episode_returns(
     same ``seed`` face the same starts; ``on_reset`` runs before each episode's first step.
     """
     return [play_episode(env, act, seed + i, on_reset=on_reset).total for i in range(episodes)]
+
+
+@dataclass
+class VectorEpisode:
+    """One episode of :func:`play_vector`.
+
+    Attributes:
+        index: the episode's number ``i`` (it started from the reset with seed ``seed + i``).
+        episode: the episode.
+        plan_ms: the milliseconds of each of its steps' plan (one plan for every env).
+        stats: each step's last planner iteration's statistics for this env (or None).
+        wall_s: seconds from the loop's start to the episode's end.
+    """
+
+    index: int
+    episode: Episode
+    plan_ms: list[float]
+    stats: list[Any]
+    wall_s: float
+
+
+def play_vector(
+    make_env: Callable[[], gym.Env],
+    mpc: Any,
+    episodes: int,
+    seed: int,
+    num_envs: int,
+    *,
+    vector: str = "sync",
+    quiet: bool = True,
+    seed_of: Callable[[int], int] | None = None,
+) -> Iterator[VectorEpisode]:
+    """Episodes of a :class:`~mbplan.mpc.BatchMPC` over ``num_envs`` envs of Gymnasium's
+    vector API, every env's state planned in one call per step.
+
+    Episode ``i`` starts from the reset with seed ``seed + i`` in whichever env is free
+    (an env whose episode ends takes the next one; autoreset is off, each reset seeded
+    here), and the episodes come out in their order.
+
+    Args:
+        make_env: makes one env (its time limit ends the episodes).
+        mpc: the controller, ``act(states (B, nx)) -> (B, nu)``, ``reset(systems)``.
+        episodes: how many.
+        seed: the first episode's reset seed.
+        num_envs: ``B``.
+        vector: ``"sync"`` (one process) or ``"async"`` (an env per process).
+        quiet: no progress bar.
+        seed_of: when given, the env that starts episode ``i`` has its controller's
+            generators reseeded with ``seed_of(i)`` (``mpc.reseed``), so an episode is
+            played the same whichever env plays it and however many there are.
+    """
+    from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+    from tqdm import tqdm
+
+    b = num_envs
+    kind = AsyncVectorEnv if vector == "async" else SyncVectorEnv
+    venv = kind([make_env] * b, autoreset_mode=AutoresetMode.DISABLED)
+    try:
+        running: list[int | None] = [None] * b  # the episode each env plays (None: idle)
+        log: dict[int, dict[str, list[Any]]] = {}
+        done_eps: dict[int, VectorEpisode] = {}
+        started, emitted = 0, 0
+        obs = np.zeros((b, *(venv.single_observation_space.shape or ())), dtype=np.float32)
+        bar = tqdm(total=episodes, desc=f"episodes, {b} at a time", leave=False, disable=quiet)
+        t_start = time.perf_counter()
+        stale = np.ones(b, dtype=bool)  # envs whose episode ended (or never began): to reset
+        while emitted < episodes:
+            if stale.any():  # a finished env takes the next episode, or idles (reset, unrecorded)
+                seeds: list[int | None] = [None] * b
+                for k in np.flatnonzero(stale).tolist():
+                    if started < episodes:
+                        seeds[k], running[k] = seed + started, started
+                        log[started] = {"obs": [], "actions": [], "rewards": [], "ms": [], "stats": []}
+                        started += 1
+                new, _ = venv.reset(seed=seeds, options={"reset_mask": stale.copy()})
+                obs[stale] = new[stale]
+                mpc.reset(np.flatnonzero(stale))
+                for k in np.flatnonzero(stale).tolist():
+                    ep = running[k]
+                    if ep is not None:
+                        log[ep]["obs"].append(obs[k].copy())
+                        if seed_of is not None and seeds[k] is not None:
+                            mpc.reseed(k, seed_of(ep), num_envs=b)
+                stale[:] = False
+            action = mpc.act(obs)
+            nxt, reward, terminated, truncated, _ = venv.step(action)
+            ms = mpc.plan_ms[-1]
+            stale |= np.asarray(terminated) | np.asarray(truncated)
+            for i in range(b):
+                ep = running[i]
+                if ep is None:
+                    continue
+                rec = log[ep]
+                stats = mpc.last_result.states[i].iterations
+                rec["actions"].append(np.asarray(action[i], dtype=np.float64))
+                rec["rewards"].append(float(reward[i]))
+                rec["obs"].append(nxt[i].copy())
+                rec["ms"].append(ms)
+                rec["stats"].append(stats[-1] if stats else None)
+                if terminated[i] or truncated[i]:
+                    total = sum(rec["rewards"])  # in step order, as play_episode sums
+                    episode = Episode(np.array(rec["obs"]), np.array(rec["rewards"]), bool(terminated[i]),
+                                      total, np.array(rec["actions"]))  # fmt: skip
+                    done_eps[ep] = VectorEpisode(
+                        ep, episode, rec["ms"], rec["stats"], time.perf_counter() - t_start
+                    )
+                    del log[ep]
+                    running[i] = None
+                    bar.update(1)
+            obs = np.asarray(nxt, dtype=np.float32).copy()
+            while emitted in done_eps:  # in the episodes' order, as they finish
+                yield done_eps.pop(emitted)
+                emitted += 1
+        bar.close()
+    finally:
+        venv.close()

@@ -116,6 +116,9 @@ class RunLoop(ABC):
     bar_unit: ClassVar[str | None] = None
     #: Command-line defaults where they differ from the config's (``--reward auto``).
     cli_defaults: ClassVar[dict[str, Any]] = {}
+    #: Whether :meth:`play_episodes` takes ``num_envs`` (``mbplan eval --num-envs``):
+    #: episodes played many at a time over Gymnasium's vector envs.
+    plays_vector_envs: ClassVar[bool] = False
 
     def __init_subclass__(
         cls,

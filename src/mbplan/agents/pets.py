@@ -23,19 +23,20 @@ import dataclasses
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from mbplan.agents.evaluation import Episode, play_episode
+from mbplan.agents.evaluation import Episode, play_episode, play_vector
 from mbplan.agents.loop import RunLoop
 from mbplan.buffer import ReplayBuffer
 from mbplan.models.ensemble import ensemble_dynamics
 from mbplan.models.learned_task import REWARDS, refit, task_for
-from mbplan.mpc import MPC
-from mbplan.planners import PLANNERS, make_planner
+from mbplan.mpc import MPC, BatchMPC
+from mbplan.planners import PLANNERS, Planner, make_planner
 from mbplan.rollout import PROPAGATIONS, TrajectorySampler
 from mbplan.runs import read_file
 from mbplan.settings import check_settings, device_setting, setting
@@ -43,6 +44,7 @@ from mbplan.speed import Choice, choose_bfloat16, choose_particles
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.tasks.base import signals_for
 from mbplan.training import STOP_ON
+from mbplan.types import STATE_SEED_STRIDE
 from mbplan.video import EpisodeVideos, env_fps, recording_env
 
 
@@ -167,6 +169,7 @@ class PETS(RunLoop, name="pets", config=PETSConfig, label="PETS"):
     LEGACY_SETTINGS = {"stop_on": "nll", "reward": "task", "risk": 0.0, "holdout_ratio": 0.1,
                        "bfloat16": False, "particles": 20}  # fmt: skip
     KEPT_CHOICES = ("bfloat16", "particles")
+    plays_vector_envs = True
 
     @classmethod
     def report(cls, summary: dict[str, Any]) -> str:
@@ -199,24 +202,7 @@ class PETS(RunLoop, name="pets", config=PETSConfig, label="PETS"):
             depth=config.depth, seed=config.seed, device=config.device,
             inference_dtype=torch.bfloat16 if config.bfloat16 else None,
         )  # fmt: skip
-        self.planner = make_planner(
-            config.planner,
-            act_space,
-            samples=config.population,
-            iterations=config.iterations,
-            elite_fraction=config.elite_fraction,
-            seed=config.seed,
-            device=config.device,
-        )
-        self.sampler = TrajectorySampler(
-            self.model,
-            self.task.cost,
-            num_particles=particles,
-            propagation=config.propagation,
-            risk=config.risk,
-            terminated=self.task.terminated if self.task.can_terminate else None,
-            seed=config.seed,
-        )
+        self.planner, self.sampler = self._planner_and_sampler(act_space)
         self.mpc = MPC(self.sampler, self.planner, config.horizon)
         self.action_rng = np.random.default_rng(config.seed + 7919)
         self.episodes_done = 0
@@ -347,19 +333,65 @@ class PETS(RunLoop, name="pets", config=PETSConfig, label="PETS"):
         """
         return [ep.total for ep in self.play_episodes(episodes, seed)]
 
-    def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
+    def _planner_and_sampler(self, act_space: Any) -> tuple[Planner, TrajectorySampler]:
+        """A fresh planner and trajectory sampler of the run's settings, over its model."""
+        config = self.config
+        planner = make_planner(
+            config.planner,
+            act_space,
+            samples=config.population,
+            iterations=config.iterations,
+            elite_fraction=config.elite_fraction,
+            seed=config.seed,
+            device=config.device,
+        )
+        sampler = TrajectorySampler(
+            self.model,
+            self.task.cost,
+            num_particles=int(config.particles),
+            propagation=config.propagation,
+            risk=config.risk,
+            terminated=self.task.terminated if self.task.can_terminate else None,
+            seed=config.seed,
+        )
+        return planner, sampler
+
+    def play_episodes(
+        self, episodes: int, seed: int | None = None, num_envs: int | None = None
+    ) -> Iterator[Episode]:
         """The episodes behind :meth:`evaluate` (``seed`` 10 000 when None): MPC over the
         model as it stands, on a separate env, each played as the iterator is advanced;
         nothing is stored or refitted.
+
+        With ``num_envs`` B, the episodes are played B at a time over Gymnasium's vector
+        envs, every env's state planned in one call per step (:class:`~mbplan.mpc.BatchMPC`
+        through the batched trajectory sampling, a planner and sampler of their own), and
+        the episode from start ``s`` has its controller seeded by ``s`` alone: it is played
+        the same for any B, in any env (up to the last bits a larger batch's arithmetic can
+        round otherwise), though not as the one-at-a-time episodes, whose draws go on from
+        episode to episode.
 
         Raises:
             ValueError: the model was never fitted (the run ended in its random episodes).
         """
         if self.episodes_done <= self.config.seed_episodes:
             raise ValueError("evaluate needs a fitted model: train past the random seed episodes first")
-        env = self.task.make_env(**self._env_kwargs)
         start = 10_000 if seed is None else seed
-        return (play_episode(env, self.mpc.act, start + i, on_reset=self.mpc.reset) for i in range(episodes))
+        if num_envs is None:
+            env = self.task.make_env(**self._env_kwargs)
+            return (
+                play_episode(env, self.mpc.act, start + i, on_reset=self.mpc.reset) for i in range(episodes)
+            )
+        planner, sampler = self._planner_and_sampler(self.env.action_space)
+        mpc = BatchMPC(sampler, planner, self.config.horizon)
+        make = partial(self.task.make_env, **self._env_kwargs)
+        base = int(self.config.seed)
+
+        def seed_of(i: int) -> int:
+            return base + STATE_SEED_STRIDE * (start + i + 1)
+
+        played = play_vector(make, mpc, episodes, start, num_envs, seed_of=seed_of)
+        return (p.episode for p in played)
 
     def _write_trajectory(
         self,

@@ -54,7 +54,7 @@ def main() -> None:
     same = one["returns"] == many["returns"]
     speedup = one["wall_s"] / many["wall_s"]
     print(
-        f"--num-envs {args.num_envs}: {speedup:.2f}x the wall time of --num-envs 1; returns the same: {same}"
+        f"--num-envs {args.num_envs}: {speedup:.2f}x faster than --num-envs 1; the same returns: {same}"
     )
     if args.out:
         script = "python benchmarks/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])

@@ -53,9 +53,7 @@ def main() -> None:
     one, many = figures["1"], figures[str(args.num_envs)]
     same = one["returns"] == many["returns"]
     speedup = one["wall_s"] / many["wall_s"]
-    print(
-        f"--num-envs {args.num_envs}: {speedup:.2f}x faster than --num-envs 1; the same returns: {same}"
-    )
+    print(f"--num-envs {args.num_envs}: {speedup:.2f}x faster than --num-envs 1; the same returns: {same}")
     if args.out:
         script = "python benchmarks/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
         trained = " ".join(["mbplan", *train[3:]])

@@ -137,3 +137,34 @@ def test_cli_refuses_the_simulator_for_an_env_without_mujoco():
         main(["plan", "--env", "Pendulum-v1", "--model", "simulator", "--quiet"])
     with pytest.raises(SystemExit, match="no known dynamics"):
         main(["plan", "--env", "Hopper-v5", "--model", "true", "--quiet"])
+
+
+def test_the_simulator_rolls_many_physics_states_at_once_as_it_rolls_each():
+    """``SequenceRolloutCost`` over B physics states is one ``mujoco.rollout`` call of all
+    B x N sequences, each starting the solver from its env's warm start: every state's
+    costs are its unbatched costs bit for bit, and a batch of one is the unbatched call."""
+    from mbplan import SequenceRolloutCost
+    from mbplan.mpc import BatchMPC
+
+    task = make_task("Hopper-v5")
+    envs = [task.make_env() for _ in range(3)]
+    sim = MujocoSimulator(envs[0], nthread=2)
+    for i, env in enumerate(envs):  # three states mid-motion, with contacts
+        env.reset(seed=i)
+        for _ in range(20 + 5 * i):
+            env.step(env.action_space.sample() * 0 + 0.3 * (-1) ** i)
+    states = torch.as_tensor(np.stack([sim.get_state(e) for e in envs]))
+    g = torch.Generator().manual_seed(0)
+    actions = torch.rand(3, 16, 10, envs[0].action_space.shape[0], generator=g) * 2 - 1
+    rollout = SequenceRolloutCost(sim, task.physics_cost, terminated=task.physics_terminated)
+    batched = rollout(states, actions)
+    assert batched.shape == (3, 16)
+    for b in range(3):
+        assert torch.equal(batched[b], rollout(states[b], actions[b]))
+    assert torch.equal(rollout(states[:1], actions[:1])[0], rollout(states[0], actions[0]))
+    with pytest.raises(ValueError, match=r"states \(B, nx\)"):
+        rollout(states[0], actions)
+    planner = CEM.from_space(envs[0].action_space, num_samples=16, iterations=2, seed=1, keep_nominal=True)
+    acts = BatchMPC(rollout, planner, horizon=10).act(states.numpy())
+    assert acts.shape == (3, envs[0].action_space.shape[0])
+    sim.close()

@@ -70,3 +70,22 @@ def test_what_many_envs_cannot_do_is_refused_in_one_line(tmp_path, capsys, extra
         len(err) == 1 and why in err[0] and "many envs at once take planner cem, icem, mppi, random" in err[0]
     )
     assert not (tmp_path / "x").exists()
+
+
+def test_the_simulator_model_plans_many_envs_from_their_physics_states(tmp_path, capsys):
+    """``--model simulator --num-envs B``: each env's full physics state is read and all
+    B x N sequences go through one ``mujoco.rollout`` call per planner iteration; env 0
+    plays as the unbatched run (its planner's generator is the same, its rollouts too)."""
+    sim_args = ["plan", "--env", "Hopper-v5", "--model", "simulator", "--planner", "cem", "--samples", "16",
+                "--horizon", "5", "--iterations", "2", "--max-steps", "15", "--threads", "1",
+                "--quiet"]  # fmt: skip
+    vec, one = tmp_path / "vec", tmp_path / "one"
+    assert main([*sim_args, "--episodes", "3", "--num-envs", "2", "--out", str(vec)]) == 0
+    assert main([*sim_args, "--episodes", "1", "--out", str(one)]) == 0
+    returns = json.loads((vec / "summary.json").read_text())["episode_returns"]
+    alone = json.loads((one / "summary.json").read_text())["episode_returns"]
+    assert len(returns) == 3 and returns[0] == pytest.approx(alone[0], abs=1e-6)
+    with pytest.raises(SystemExit):
+        main([*sim_args, "--num-envs", "2", "--vector", "async", "--out", str(tmp_path / "a")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "physics state" in err[0] and not (tmp_path / "a").exists()

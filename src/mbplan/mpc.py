@@ -330,8 +330,10 @@ class BatchMPC:
     Args:
         rollout: a :class:`~mbplan.rollout.RolloutCost` (known dynamics) or a
             :class:`~mbplan.rollout.TrajectorySampler` (a learned ensemble, each system's
-            particles drawn from its own generator), whose batched call rolls all
-            ``B x N`` candidates (times the particles) at once.
+            particles drawn from its own generator) or a
+            :class:`~mbplan.rollout.SequenceRolloutCost` over the MuJoCo simulator (each
+            system's physics state), whose batched call rolls all ``B x N`` candidates
+            (times the particles) at once.
         planner: a planner that plans batches (:func:`~mbplan.planners.batch_planners`).
         horizon: H.
         pad: how each shifted plan's tail is filled, as for :class:`MPC`.
@@ -348,10 +350,10 @@ class BatchMPC:
                 f"planner {type(planner).__name__} plans one state at a time; many states at once take "
                 "a planner with a _search (mbplan.planners.batch_planners())"
             )
-        if not isinstance(rollout, RolloutCost | TrajectorySampler):
+        if not isinstance(rollout, RolloutCost | TrajectorySampler | SequenceRolloutCost):
             raise ValueError(
-                "many states at once are planned through known dynamics (RolloutCost) or a learned "
-                f"ensemble (TrajectorySampler), not {type(rollout).__name__}"
+                "many states at once are planned through known dynamics (RolloutCost), a learned ensemble "
+                f"(TrajectorySampler) or a simulator (SequenceRolloutCost), not {type(rollout).__name__}"
             )
         _check_horizon_and_pad(horizon, pad)
         self.rollout, self.planner, self.horizon, self.pad = rollout, planner, int(horizon), pad

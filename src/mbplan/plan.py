@@ -147,14 +147,18 @@ def check_plan(config: PlanConfig, task: Task) -> None:
         batching = batch_planners()
         for refused, why in (
             (config.planner not in batching, f"planner {config.planner} plans one state at a time"),
-            (config.model == "simulator", "the simulator model plans one physics state at a time"),
+            (
+                config.model == "simulator" and config.vector == "async",
+                "the simulator model reads each env's physics state, kept in its own process by async envs",
+            ),
             (config.open_loop or config.replan_every > 1, "every env replans every step"),
             (config.video, "videos are filmed of one env"),
         ):
             if refused:
                 raise SettingError(
                     f"num_envs {config.num_envs}: {why}; many envs at once take planner "
-                    f"{', '.join(batching)}, model true, replan_every 1, no open_loop or video"
+                    f"{', '.join(batching)}, replan_every 1, no open_loop or video, and sync envs for "
+                    "the simulator model"
                 )
 
 
@@ -283,7 +287,12 @@ def _play_vector(c: Controller, mpc: BatchMPC, quiet: bool) -> Iterator[PlayedEp
     cfg = c.config
     kw = {"max_episode_steps": cfg.max_steps} if cfg.max_steps else {}
     make = partial(c.task.make_env, **kw)
-    for ep in play_vector(make, mpc, cfg.episodes, cfg.seed, cfg.num_envs, vector=cfg.vector, quiet=quiet):
+    sim = c.sim
+    states_of = None if sim is None else (lambda venv: np.stack([sim.get_state(e) for e in venv.envs]))
+    played = play_vector(
+        make, mpc, cfg.episodes, cfg.seed, cfg.num_envs, vector=cfg.vector, quiet=quiet, states_of=states_of
+    )
+    for ep in played:
         yield PlayedEpisode(ep.index, ep.episode, ep.plan_ms, step_trace(ep.stats), [], ep.wall_s)
 
 

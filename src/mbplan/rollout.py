@@ -12,6 +12,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -233,13 +234,32 @@ class SequenceRolloutCost(Rollout):
         self.discount = check_discount(discount)
 
     def __call__(self, state: Tensor, actions: Tensor) -> Tensor:
-        """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``."""
+        """Costs ``(N,)`` of actions ``(N, H, nu)`` from ``state (nx,)``; or ``(B, N)`` of
+        actions ``(B, N, H, nu)`` from states ``(B, nx)``, all ``B x N`` rolled out in one
+        call of the model's ``rollout_batch`` (each row's cost the unbatched call's)."""
+        if actions.ndim == 4:
+            check_batch(state, actions)
+            if not hasattr(self.model, "rollout_batch"):
+                raise ValueError(f"{type(self.model).__name__} rolls out one start state at a time")
+            b, n, h, nu = actions.shape
+            rolled = self.model.rollout_batch(state, actions)  # (B, N, H, nx)
+            nxt = torch.from_numpy(np.ascontiguousarray(rolled)).to(actions.device)
+            nx = nxt.shape[-1]
+            starts = state.to(nxt.dtype).repeat_interleave(n, dim=0).reshape(b * n, 1, nx)
+            flat = self._costs(starts, actions.reshape(b * n, h, nu), nxt.reshape(b * n, h, nx))
+            return flat.reshape(b, n)
         if actions.ndim != 3:
             raise ValueError(f"actions must have shape (N, H, nu), got {tuple(actions.shape)}")
         n, h, nu = actions.shape
         nxt = self.model.rollout_sequences(state, actions)  # (N, H, nx)
         nx = nxt.shape[-1]
-        start = state.reshape(1, 1, nx).to(nxt.dtype).expand(n, 1, nx)
+        return self._costs(state.reshape(1, 1, nx).to(nxt.dtype).expand(n, 1, nx), actions, nxt)
+
+    def _costs(self, start: Tensor, actions: Tensor, nxt: Tensor) -> Tensor:
+        """``(N,)`` costs of the rolled-out sequences: starts ``(N, 1, nx)``, actions
+        ``(N, H, nu)``, the visited states ``(N, H, nx)``."""
+        n, h, nu = actions.shape
+        nx = nxt.shape[-1]
         prev = torch.cat([start, nxt[:, :-1]], dim=1)
         acts = actions.to(nxt.dtype)
         c = self.cost(prev.reshape(n * h, nx), acts.reshape(n * h, nu), nxt.reshape(n * h, nx)).reshape(n, h)

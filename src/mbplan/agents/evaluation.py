@@ -117,6 +117,7 @@ def play_vector(
     vector: str = "sync",
     quiet: bool = True,
     seed_of: Callable[[int], int] | None = None,
+    states_of: Callable[[Any], Any] | None = None,
 ) -> Iterator[VectorEpisode]:
     """Episodes of a :class:`~mbplan.mpc.BatchMPC` over ``num_envs`` envs of Gymnasium's
     vector API, every env's state planned in one call per step.
@@ -136,6 +137,8 @@ def play_vector(
         seed_of: when given, the env that starts episode ``i`` has its controller's
             generators reseeded with ``seed_of(i)`` (``mpc.reseed``), so an episode is
             played the same whichever env plays it and however many there are.
+        states_of: what the controller measures, ``states_of(vector_env) -> (B, nx)``; the
+            observations when None (the simulator model plans from each env's physics state).
     """
     from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
     from tqdm import tqdm
@@ -170,7 +173,7 @@ def play_vector(
                         if seed_of is not None and seeds[k] is not None:
                             mpc.reseed(k, seed_of(ep), num_envs=b)
                 stale[:] = False
-            action = mpc.act(obs)
+            action = mpc.act(obs if states_of is None else states_of(venv))
             nxt, reward, terminated, truncated, _ = venv.step(action)
             ms = mpc.plan_ms[-1]
             stale |= np.asarray(terminated) | np.asarray(truncated)

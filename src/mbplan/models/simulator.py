@@ -23,6 +23,10 @@ from mbplan.models.base import SequenceModel
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
+#: How many states' solver warm starts :meth:`MujocoSimulator.get_state` keeps (a batch's envs).
+WARM_STATES = 256
+
+
 class MujocoSimulator(SequenceModel):
     """Batched open-loop rollouts of a MuJoCo model, behind the planners' interface.
 
@@ -70,7 +74,8 @@ class MujocoSimulator(SequenceModel):
         self._pool: mj_rollout.Rollout | None = mj_rollout.Rollout(nthread=pool_threads)
         self._datas = [mujoco.MjData(model) for _ in range(max(pool_threads, 1))]
         self._out: np.ndarray | None = None
-        self._warm: tuple[np.ndarray, np.ndarray] | None = None  # (state, its qacc_warmstart)
+        # the qacc_warmstart of each state get_state read lately, by the state's bytes
+        self._warm: dict[bytes, np.ndarray] = {}
         self.physics_steps = 0  # counted for throughput reports
 
     @property
@@ -89,7 +94,9 @@ class MujocoSimulator(SequenceModel):
         data = getattr(env, "unwrapped", env).data
         state = np.empty(self.nstate, dtype=np.float64)
         mujoco.mj_getState(self.model, data, state, FULLPHYSICS)
-        self._warm = (state.copy(), np.array(data.qacc_warmstart, dtype=np.float64))
+        if len(self._warm) >= WARM_STATES:  # the oldest first: a batch's envs read in turn
+            del self._warm[next(iter(self._warm))]
+        self._warm[state.tobytes()] = np.array(data.qacc_warmstart, dtype=np.float64)
         return state
 
     def set_state(self, env: Any, state: Any) -> None:
@@ -132,19 +139,58 @@ class MujocoSimulator(SequenceModel):
         ctrl = np.repeat(np.asarray(u, dtype=np.float64), fs, axis=1) if fs > 1 else u.astype(np.float64)
         ctrl = np.ascontiguousarray(ctrl)
         s0 = np.ascontiguousarray(np.broadcast_to(s.reshape(-1, self.nstate), (n, self.nstate)))
+        kwargs: dict[str, Any] = {}
+        warm = self._warm.get(s.tobytes()) if s.ndim == 1 else None
+        if warm is not None:
+            kwargs["initial_warmstart"] = np.ascontiguousarray(np.broadcast_to(warm, (n, self.model.nv)))
+        return self._rollout(s0, ctrl, (n, h), kwargs)
+
+    def _rollout(
+        self, s0: np.ndarray, ctrl: np.ndarray, nh: tuple[int, int], kwargs: dict[str, Any]
+    ) -> np.ndarray:
+        n, h = nh
+        fs = self.frame_skip
         shape = (n, h * fs, self.nstate)
         if self._out is None or self._out.shape != shape:
             self._out = np.empty(shape, dtype=np.float64)
-        kwargs: dict[str, Any] = {} if self.chunk_size is None else {"chunk_size": int(self.chunk_size)}
-        if self._warm is not None and s.ndim == 1 and np.array_equal(s, self._warm[0]):
-            kwargs["initial_warmstart"] = np.ascontiguousarray(
-                np.broadcast_to(self._warm[1], (n, self.model.nv))
-            )
+        if self.chunk_size is not None:
+            kwargs["chunk_size"] = int(self.chunk_size)
         if self._pool is None:
             raise RuntimeError("the simulator was closed")
         self._pool.rollout(self.model, self._datas, s0, ctrl, state=self._out, **kwargs)
         self.physics_steps += n * h * fs
         return self._out[:, fs - 1 :: fs]
+
+    def rollout_batch(self, states: Any, actions: Any) -> np.ndarray:
+        """States after each env step of ``N`` sequences from each of ``B`` start states, in
+        one ``mujoco.rollout`` call of all ``B x N``.
+
+        Args:
+            states: ``(B, nstate)`` start states; each one :meth:`get_state` read lately
+                starts the constraint solver from that env's warm start, as an unbatched
+                rollout from it does, so the rollouts are the unbatched ones bit for bit.
+            actions: ``(B, N, H, nu)`` actions, state ``b``'s sequences in row ``b``.
+
+        Returns:
+            ``(B, N, H, nstate)`` float64 states (reused by the next call; copy to keep).
+        """
+        s = self._check_states(states)
+        u = actions.detach().cpu().numpy() if isinstance(actions, Tensor) else np.asarray(actions)
+        if s.ndim != 2 or u.ndim != 4 or u.shape[0] != s.shape[0] or u.shape[-1] != self.nu:
+            raise ValueError(
+                f"states (B, nstate={self.nstate}) and actions (B, N, H, nu={self.nu}) expected, "
+                f"got {s.shape} and {u.shape}"
+            )
+        b, n, h, _ = u.shape
+        fs = self.frame_skip
+        flat = u.reshape(b * n, h, self.nu).astype(np.float64)
+        ctrl = np.ascontiguousarray(np.repeat(flat, fs, axis=1) if fs > 1 else flat)
+        s0 = np.ascontiguousarray(np.repeat(s, n, axis=0))
+        kwargs: dict[str, Any] = {}
+        warms = [self._warm.get(row.tobytes()) for row in s]
+        if all(w is not None for w in warms):
+            kwargs["initial_warmstart"] = np.ascontiguousarray(np.repeat(np.stack(warms), n, axis=0))  # type: ignore[arg-type]
+        return self._rollout(s0, ctrl, (b * n, h), kwargs).reshape(b, n, h, self.nstate)
 
     def rollout_sequences(self, state: Tensor, actions: Tensor) -> Tensor:
         """As :meth:`rollout_numpy`, for the planners: ``(N, H, nstate)`` float64 on the actions' device."""

@@ -19,16 +19,14 @@ plan (median over rounds) and states planned per second.
 from __future__ import annotations
 
 import argparse
-import csv
 import math
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
 from planners import time_interleaved  # the same interleaved timing as the single-state table
-from records import machine, steal_jiffies, steal_pct
+from records import append_rows, steal_jiffies, steal_pct
 
 import mbplan
 from mbplan import MPPI, RolloutCost
@@ -122,14 +120,7 @@ def main() -> None:
             print(f"B={b:4d}  {what:36s} {t:9.2f} ms  {t / b:7.3f} ms/state  {peer / t:5.2f}x the peer",
                   flush=True)  # fmt: skip
     if args.record:
-        new = not args.record.exists()
-        command = "python benchmarks/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
-        with args.record.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=FIELDS)
-            if new:
-                w.writeheader()
-            for row in rows:
-                w.writerow({**machine(), "command": command, **row})
+        append_rows(args.record, rows, FIELDS)
 
 
 if __name__ == "__main__":

@@ -12,15 +12,13 @@ call). Both warm-started from their previous plans, timed interleaved round by r
 from __future__ import annotations
 
 import argparse
-import csv
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from planners import time_interleaved
-from records import machine, steal_jiffies, steal_pct
+from records import append_rows, steal_jiffies, steal_pct
 
 import mbplan
 from mbplan import CEM, SequenceRolloutCost
@@ -87,14 +85,7 @@ def main() -> None:
     print(f"loop / plan_batch: {ms['loop of B plans'] / ms['plan_batch']:.2f}x")
     sim.close()
     if args.record:
-        new = not args.record.exists()
-        command = "python benchmarks/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
-        with args.record.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=FIELDS)
-            if new:
-                w.writeheader()
-            for row in rows:
-                w.writerow({**machine(), "threads": torch.get_num_threads(), "command": command, **row})
+        append_rows(args.record, rows, FIELDS, threads=torch.get_num_threads())
 
 
 if __name__ == "__main__":

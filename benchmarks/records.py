@@ -56,14 +56,17 @@ def machine() -> dict[str, str]:
     return dict(cpu_description(), date=datetime.date.today().isoformat(), commit=commit())
 
 
-def append_rows(path: str | Path, rows: list[dict[str, Any]], **common: Any) -> None:
-    """Append ``rows`` (each with ``common`` and this CPU's description) to the CSV ``path``."""
+def append_rows(
+    path: str | Path, rows: list[dict[str, Any]], fields: list[str] = FIELDS, **common: Any
+) -> None:
+    """Append ``rows`` (each with ``common``, the command and this CPU's description) to the
+    CSV ``path``, whose columns are ``fields`` (the floors' by default)."""
     path = Path(path)
     new = not path.exists()
     command = "python benchmarks/" + " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
     base = dict(machine(), command=command)
     with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=FIELDS)
+        w = csv.DictWriter(f, fieldnames=fields)
         if new:
             w.writeheader()
         for row in rows:

@@ -73,10 +73,9 @@ def _blocks(path: Path) -> tuple[int, int]:
     return len(RUNNABLE.findall(text)) - skipped, skipped
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("path", DOCUMENTS, ids=lambda p: str(p.relative_to(ROOT)))
-def test_every_code_block_of_the_document_runs(path, tmp_path, monkeypatch):
-    """Each Python and bash block runs (in order, as a reader would), unless marked skipped."""
+def run_blocks(path: Path, tmp_path: Path, monkeypatch: Any) -> None:
+    """Each Python and bash block of ``path`` runs (in order, as a reader would), unless
+    marked skipped; the number that ran is the number the page holds."""
     import mbplan.tasks
 
     document = SYBIL.parse(path)
@@ -85,12 +84,11 @@ def test_every_code_block_of_the_document_runs(path, tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT))
     monkeypatch.setattr(mbplan.tasks, "TASKS", dict(mbplan.tasks.TASKS))  # ids a document registers
     monkeypatch.setenv("MPLBACKEND", "Agg")
-    ran = skipped = 0
+    ran = 0
     for example in document:
         try:
             example.evaluate()
         except unittest.SkipTest:
-            skipped += 1
             continue
         if example.region.evaluator is not None and not isinstance(example.parsed, tuple):
             ran += 1

@@ -241,6 +241,7 @@ def test_mbplan_eval_plays_a_pets_run_many_envs_at_a_time_with_the_same_returns(
     np.testing.assert_allclose(by_b[4], by_b[1], rtol=1e-6)
     later = [e.total for e in agent.play_episodes(2, seed=5, num_envs=2)]  # episodes 2 and 3 alone
     np.testing.assert_allclose(later, by_b[1][2:], rtol=1e-6)
+    np.testing.assert_allclose(agent.evaluate(2, seed=3, num_envs=2), by_b[1][:2], rtol=1e-6)
     assert main(["eval", str(run), "--episodes", "3", "--num-envs", "2", "--seed", "3"]) == 0
     assert "episode 2: return " in capsys.readouterr().out
     assert _files(run) == before  # read, not changed

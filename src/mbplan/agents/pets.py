@@ -325,13 +325,14 @@ class PETS(RunLoop, name="pets", config=PETSConfig, label="PETS"):
             self.videos.save(f"episode-{episode:04d}", frames, rewards, label, env_fps(self.env))
         return total, holdout_nll, list(self.mpc.plan_ms)
 
-    def evaluate(self, episodes: int, seed: int = 10_000) -> list[float]:
+    def evaluate(self, episodes: int, seed: int = 10_000, num_envs: int | None = None) -> list[float]:
         """Returns of ``episodes`` MPC episodes with the current model (env seeds ``seed, seed + 1, ...``).
 
-        Played on a separate env; nothing is added to the buffer and the model is not
-        refitted, so this measures the controller the last episode ended with.
+        Played on a separate env (``num_envs`` of Gymnasium's vector envs at a time, as
+        :meth:`play_episodes` plays them, when given); nothing is added to the buffer and
+        the model is not refitted, so this measures the controller the last episode ended with.
         """
-        return [ep.total for ep in self.play_episodes(episodes, seed)]
+        return [ep.total for ep in self.play_episodes(episodes, seed, num_envs)]
 
     def _planner_and_sampler(self, act_space: Any) -> tuple[Planner, TrajectorySampler]:
         """A fresh planner and trajectory sampler of the run's settings, over its model."""

@@ -94,9 +94,11 @@ class MujocoSimulator(SequenceModel):
         data = getattr(env, "unwrapped", env).data
         state = np.empty(self.nstate, dtype=np.float64)
         mujoco.mj_getState(self.model, data, state, FULLPHYSICS)
-        if len(self._warm) >= WARM_STATES:  # the oldest first: a batch's envs read in turn
+        key = state.tobytes()
+        self._warm.pop(key, None)  # read again: the newest
+        if len(self._warm) >= WARM_STATES:  # the oldest first: a batch's envs are read in turn
             del self._warm[next(iter(self._warm))]
-        self._warm[state.tobytes()] = np.array(data.qacc_warmstart, dtype=np.float64)
+        self._warm[key] = np.array(data.qacc_warmstart, dtype=np.float64)
         return state
 
     def set_state(self, env: Any, state: Any) -> None:

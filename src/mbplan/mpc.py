@@ -376,7 +376,7 @@ class BatchMPC:
             self._plans[b] = None
         self.planner.reset_states(which)  # e.g. CEM's elites kept for them
 
-    def reseed(self, system: int, seed: int, *, num_envs: int) -> None:
+    def reseed(self, system: int, seed: int) -> None:
         """Seed ``system``'s generators, in the planner and, for trajectory sampling, in the
         rollout, with ``seed``: what it draws from now on depends on ``seed`` alone, not on
         what it or the batch drew before (``mbplan eval --num-envs`` seeds each episode so).
@@ -384,11 +384,10 @@ class BatchMPC:
         Args:
             system: the system's index in the batch.
             seed: the seed.
-            num_envs: B, the batch's size (so every system's generator exists).
         """
-        self.planner.state_generators(num_envs)[system].manual_seed(int(seed))
+        self.planner.state_generators(system + 1)[system].manual_seed(int(seed))
         if isinstance(self.rollout, TrajectorySampler):
-            self.rollout.state_generators(num_envs)[system].manual_seed(int(seed) + 1)
+            self.rollout.state_generators(system + 1)[system].manual_seed(int(seed) + 1)
 
     def act(self, states: Any) -> Any:
         """Plan every system and return each one's first action, each plan shifted by one step.

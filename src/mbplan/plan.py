@@ -71,8 +71,8 @@ class PlanConfig:
         video: record every episode to DIR/videos (MP4 and GIF, the step and return on
             each frame).
         num_envs: envs played at once, through Gymnasium's vector API, their states
-            planned in one batched call per step (through the task's equations);
-            episode i still starts from seed + i.
+            planned in one batched call per step (through the task's equations, or the
+            simulator from each env's physics state); episode i still starts from seed + i.
         vector: the vector env: sync (the envs stepped in this process, one after
             another) or async (each env in a process of its own).
     """

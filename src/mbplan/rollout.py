@@ -537,12 +537,13 @@ class TrajectorySampler(Rollout):
             cost = cost + self.risk * pc.std(dim=-1, unbiased=False)
         # the spread of the cheapest sequence's particles: how much the members disagree
         # about the plan the planner is about to prefer (read by PETS's trajectory plot)
-        rows = pc[None] if pc.ndim == 2 else pc
-        costs = cost[None] if cost.ndim == 1 else cost
-        stds = []
-        for state_pc, state_cost in zip(rows, costs, strict=True):
-            cheapest = state_pc[torch.nan_to_num(state_cost, nan=math.inf).argmin()]
-            stds.append(float(cheapest.std(unbiased=False)) if pc.shape[-1] > 1 else 0.0)
+        rows = pc[None] if pc.ndim == 2 else pc  # (B, N, P)
+        pick = torch.nan_to_num(cost, nan=math.inf).reshape(rows.shape[0], -1).argmin(dim=1)
+        cheapest = rows[torch.arange(rows.shape[0], device=rows.device), pick]  # (B, P)
+        if pc.shape[-1] > 1:  # one read of all the states' spreads, not one per state
+            stds = cheapest.std(dim=1, unbiased=False).tolist()
+        else:
+            stds = [0.0] * rows.shape[0]
         self.last_particle_std = stds[0]
         self.last_particle_stds = stds
         return cost

@@ -170,8 +170,8 @@ def play_vector(
                     ep = running[k]
                     if ep is not None:
                         log[ep]["obs"].append(obs[k].copy())
-                        if seed_of is not None and seeds[k] is not None:
-                            mpc.reseed(k, seed_of(ep), num_envs=b)
+                        if seed_of is not None:
+                            mpc.reseed(k, seed_of(ep))
                 stale[:] = False
             action = mpc.act(obs if states_of is None else states_of(venv))
             nxt, reward, terminated, truncated, _ = venv.step(action)

@@ -435,3 +435,27 @@ def test_a_td_value_gets_a_short_horizon_round_the_wall() -> None:
         td.update(x, -task.cost_to_go(torch.as_tensor(x)).numpy(), x, np.zeros(512, np.float32))
     ok, dist = _reaches_goal(task, td)
     assert ok, f"the fitted TD value should lead round the wall (ended {dist:.2f} from the goal)"
+
+
+def test_policy_proposals_of_a_batch_are_each_states_own() -> None:
+    """On ``(B, nx)`` states: ``(B, M, H, nu)``, state b's the one-state call's with the
+    generator seeded for state b, bit for bit; a batch of one is the one-state call."""
+    from mbplan.types import STATE_SEED_STRIDE
+
+    task = make_task("mbplan/Cart1D-v0")
+    actor = SquashedGaussianActor(2, 1, [16], torch.Generator().manual_seed(0))
+
+    def make(seed):
+        g = torch.Generator().manual_seed(seed)
+        return policy_proposals(actor, task.dynamics, num=3, low=[-2.0], high=[1.0], generator=g)
+
+    states = torch.tensor([[0.1, 0.0], [-0.4, 0.2], [0.3, -0.1]])
+    batch = make(5)
+    for _ in range(2):  # the generators go on from call to call
+        got = batch(states, 4)
+        assert got.shape == (3, 3, 4, 1)
+        if _ == 0:
+            singles = [make(5 + STATE_SEED_STRIDE * b) for b in range(3)]
+        for b, one in enumerate(singles):
+            assert torch.equal(got[b], one(states[b], 4))
+    assert torch.equal(make(8)(states[:1], 4)[0], make(8)(states[0], 4))

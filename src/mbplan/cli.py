@@ -222,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--num-envs",
         type=_positive,
         help="play the episodes this many at a time over Gymnasium's vector envs, each env's state "
-        "planned in one call per step (PETS runs); each episode's controller seeded by its start",
+        "planned in one call per step (MPC runs: pets, vmpc); each episode's controller seeded by its start",
     )
     ev.add_argument("--device", help="where the networks run (default: the run's own)")
     ev.add_argument("--quiet", action="store_true", help="only the summary line")
@@ -443,8 +443,10 @@ def run_eval_command(args: argparse.Namespace) -> dict[str, Any]:
             print(f"{args.run}: `mbplan {command}` at {agent.progress_text()}", flush=True)
         returns, lengths = [], []
         if args.num_envs is not None and not agent.plays_vector_envs:
+            vector = ", ".join(f"`train {n}`" for n, a in sorted(_agents().items()) if a.plays_vector_envs)
             raise UsageError(
-                f"--num-envs: `mbplan {command}` runs play one episode at a time (vector envs play PETS runs)"
+                f"--num-envs: `mbplan {command}` runs play one episode at a time (vector envs play "
+                f"{vector} runs)"
             )
         more = {} if args.num_envs is None else {"num_envs": args.num_envs}
         for i, ep in enumerate(agent.play_episodes(args.episodes, args.seed, **more)):

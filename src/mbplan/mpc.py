@@ -337,13 +337,28 @@ class BatchMPC:
         planner: a planner that plans batches (:func:`~mbplan.planners.batch_planners`).
         horizon: H.
         pad: how each shifted plan's tail is filled, as for :class:`MPC`.
+        proposals: optional ``proposals(states (B, nx), horizon) -> (B, M, H, nu)``, each
+            system's extra candidate sequences, scored beside its own samples only (as
+            :class:`MPC`'s ``proposals`` for one system). :func:`mbplan.value.policy_proposals`
+            makes one, each system's policy noise drawn from its own generator, which
+            :meth:`reseed` seeds too.
+        seed_offsets: what :meth:`reseed` adds to a system's seed for its trajectory
+            sampling's and its proposals' generators (``(0, 0)``: the seed itself, as
+            an :class:`MPC` whose parts were all given that seed).
 
     Raises:
         ValueError: a planner or rollout that plans one state at a time (named).
     """
 
     def __init__(
-        self, rollout: Rollout, planner: Planner, horizon: int, *, pad: Literal["last", "center"] = "last"
+        self,
+        rollout: Rollout,
+        planner: Planner,
+        horizon: int,
+        *,
+        pad: Literal["last", "center"] = "last",
+        proposals: Callable[[Tensor, int], Tensor] | None = None,
+        seed_offsets: tuple[int, int] = (1, 2),
     ) -> None:
         if not planner.plans_batches():
             raise ValueError(
@@ -357,6 +372,9 @@ class BatchMPC:
             )
         _check_horizon_and_pad(horizon, pad)
         self.rollout, self.planner, self.horizon, self.pad = rollout, planner, int(horizon), pad
+        self.proposals = proposals
+        self.seed_offsets = (int(seed_offsets[0]), int(seed_offsets[1]))
+        self.seed_offsets = (int(seed_offsets[0]), int(seed_offsets[1]))
         self.plan_ms: list[float] = []
         self.last_result: Any = None
         self._plans: list[Tensor | None] = []
@@ -377,17 +395,22 @@ class BatchMPC:
         self.planner.reset_states(which)  # e.g. CEM's elites kept for them
 
     def reseed(self, system: int, seed: int) -> None:
-        """Seed ``system``'s generators, in the planner and, for trajectory sampling, in the
-        rollout, with ``seed``: what it draws from now on depends on ``seed`` alone, not on
+        """Seed ``system``'s generators: the planner's with ``seed``, and the trajectory
+        sampling's and the proposals' where they draw with ``seed`` plus
+        :attr:`seed_offsets`: what it draws from now on depends on ``seed`` alone, not on
         what it or the batch drew before (``mbplan eval --num-envs`` seeds each episode so).
 
         Args:
             system: the system's index in the batch.
             seed: the seed.
         """
-        self.planner.state_generators(system + 1)[system].manual_seed(int(seed))
+        seed = int(seed)
+        self.planner.state_generators(system + 1)[system].manual_seed(seed)
         if isinstance(self.rollout, TrajectorySampler):
-            self.rollout.state_generators(system + 1)[system].manual_seed(int(seed) + 1)
+            self.rollout.state_generators(system + 1)[system].manual_seed(seed + self.seed_offsets[0])
+        gens = getattr(self.proposals, "state_generators", None)
+        if gens is not None:
+            gens(system + 1)[system].manual_seed(seed + self.seed_offsets[1])
 
     def act(self, states: Any) -> Any:
         """Plan every system and return each one's first action, each plan shifted by one step.
@@ -399,14 +422,18 @@ class BatchMPC:
             ``(B, nu)`` actions, a numpy array when ``states`` was one, else a tensor.
         """
         planner = self.planner
-        x = as_tensor(states, device=planner.device, dtype=planner.dtype, name="states")
+        dtype = self.rollout.state_dtype or planner.dtype  # MuJoCo's physics states: float64, as MPC's
+        x = as_tensor(states, device=planner.device, dtype=dtype, name="states")
         if x.ndim != 2:
             raise ValueError(f"states must have shape (B, nx), got {tuple(x.shape)}")
         b = x.shape[0]
         if len(self._plans) != b:
             self._plans = [None] * b
         t0 = time.perf_counter()
-        result = planner.plan_batch(lambda a: self.rollout(x, a), list(self._plans), horizon=self.horizon)
+        extra = self.proposals(x, self.horizon) if self.proposals is not None else None
+        result = planner.plan_batch(
+            lambda a: self.rollout(x, a), list(self._plans), horizon=self.horizon, proposals=extra
+        )
         if planner.device.type == "cuda":
             torch.cuda.synchronize(planner.device)
         self.plan_ms.append((time.perf_counter() - t0) * 1e3)

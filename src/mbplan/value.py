@@ -293,6 +293,69 @@ class TDValue(_LearnedValue):
         self.updates = int(state["updates"])
 
 
+class PolicyProposals:
+    """``proposals(state, H)``: the policy rolled ``H`` steps through a one-step model
+    (what :func:`policy_proposals` makes; see there).
+
+    Called on one state ``(nx,)`` it returns ``(M, H, nu)``, drawing the policy's noise
+    from :attr:`generator`; on a batch ``(B, nx)`` (:class:`~mbplan.mpc.BatchMPC`'s
+    call) it returns ``(B, M, H, nu)``, state ``b`` drawing from its own generator
+    (:meth:`state_generators`: :attr:`generator` for state 0, as the planners'), and the
+    model stepping every state's ``M`` rows in one call. So a batch of one proposes what
+    the one-state call proposes, and a state's noise never depends on the others.
+    """
+
+    def __init__(
+        self,
+        actor: nn.Module,
+        step: Callable[[Tensor, Tensor], Tensor],
+        num: int,
+        low: Any,
+        high: Any,
+        observe: Observe | None,
+        generator: torch.Generator,
+    ) -> None:
+        self.actor, self.step, self.num, self.observe = actor, step, int(num), observe
+        self.low = torch.as_tensor(low, dtype=torch.float64).reshape(-1)
+        self.high = torch.as_tensor(high, dtype=torch.float64).reshape(-1)
+        self.generator = generator
+        self._state_generators: list[torch.Generator] = [generator]
+
+    def state_generators(self, batch: int) -> list[torch.Generator]:
+        """The policy noise's generators of a batch's ``batch`` states
+        (:func:`~mbplan.types.state_generators`)."""
+        from mbplan.types import state_generators
+
+        return state_generators(self._state_generators, batch)
+
+    @torch.no_grad()
+    def __call__(self, state: Tensor, horizon: int) -> Tensor:
+        """``(M, H, nu)`` sequences from ``state`` ``(nx,)``, or ``(B, M, H, nu)`` from
+        ``(B, nx)``: the first of each state's ``M`` follows the policy's mean action."""
+        batched = state.ndim == 2
+        states = state if batched else state.reshape(1, -1)
+        b, m = states.shape[0], self.num
+        gens = self.state_generators(b) if batched else [self.generator]
+        param = next(self.actor.parameters())
+        x = states.repeat_interleave(m, dim=0)  # (B M, nx): state b's rows together
+        seqs = []
+        for _ in range(int(horizon)):
+            obs = self.observe(x) if self.observe is not None else x
+            obs = obs.to(device=param.device, dtype=param.dtype)
+            rows = []
+            for k, g in enumerate(gens):
+                own = obs[k * m : (k + 1) * m]
+                sampled, _ = self.actor(own, deterministic=False, generator=g)
+                mean, _ = self.actor(own[:1], deterministic=True)
+                rows.append(torch.cat([mean, sampled[1:]], dim=0))
+            a = torch.cat(rows) if b > 1 else rows[0]
+            u = self.low.to(a) + (a + 1.0) * 0.5 * (self.high - self.low).to(a)
+            seqs.append(u)
+            x = self.step(x, u.to(device=x.device, dtype=x.dtype))
+        out = torch.stack(seqs, dim=1).to(state.device)  # (B M, H, nu)
+        return out.reshape(b, m, *out.shape[1:]) if batched else out
+
+
 def policy_proposals(
     actor: nn.Module,
     step: Callable[[Tensor, Tensor], Tensor],
@@ -302,12 +365,14 @@ def policy_proposals(
     high: Any,
     observe: Observe | None = None,
     generator: torch.Generator | None = None,
-) -> Callable[[Tensor, int], Tensor]:
+) -> PolicyProposals:
     """``proposals(state, H) -> (M, H, nu)``: the policy rolled ``H`` steps through ``step``.
 
     The first of the ``M`` sequences follows the policy's mean action, the others sample
     it (different futures for a stochastic policy); actions are mapped from the actor's
-    ``[-1, 1]`` to the bounds ``[low, high]`` the planner plans in.
+    ``[-1, 1]`` to the bounds ``[low, high]`` the planner plans in. Called on a batch of
+    states ``(B, nx)`` it proposes ``(B, M, H, nu)``, each state's noise its own
+    (:class:`PolicyProposals`), which is what :class:`~mbplan.mpc.BatchMPC` asks for.
 
     Args:
         actor: ``actor(obs, deterministic, generator) -> (action in [-1, 1], log_prob)``.
@@ -322,27 +387,9 @@ def policy_proposals(
     """
     if int(num) < 1:
         raise ValueError(f"num must be at least 1, got {num}")
-    lo = torch.as_tensor(low, dtype=torch.float64).reshape(-1)
-    hi = torch.as_tensor(high, dtype=torch.float64).reshape(-1)
     device = next(actor.parameters()).device
     gen = generator if generator is not None else torch.Generator(device=device).manual_seed(0)
-
-    @torch.no_grad()
-    def propose(state: Tensor, horizon: int) -> Tensor:
-        x = state.reshape(1, -1).expand(int(num), -1).clone()
-        param = next(actor.parameters())
-        seqs = []
-        for _ in range(int(horizon)):
-            obs = (observe(x) if observe is not None else x).to(device=param.device, dtype=param.dtype)
-            sampled, _ = actor(obs, deterministic=False, generator=gen)
-            mean, _ = actor(obs[:1], deterministic=True)
-            a = torch.cat([mean, sampled[1:]], dim=0)
-            u = lo.to(a) + (a + 1.0) * 0.5 * (hi - lo).to(a)
-            seqs.append(u)
-            x = step(x, u.to(device=x.device, dtype=x.dtype))
-        return torch.stack(seqs, dim=1).to(state.device)
-
-    return propose
+    return PolicyProposals(actor, step, num, low, high, observe, gen)
 
 
 def simulator_step(simulator: Any) -> Callable[[Tensor, Tensor], Tensor]:

@@ -253,5 +253,18 @@ def test_eval_many_envs_at_a_time_is_refused_in_one_line_where_the_agent_plays_o
     assert stop.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
-        "error: --num-envs: `mbplan train sac` runs play one episode at a time (vector envs play PETS runs)"
+        "error: --num-envs: `mbplan train sac` runs play one episode at a time (vector envs play `train pets`, `train vmpc` runs)"
     ]
+
+
+def test_mbplan_eval_plays_a_vmpc_run_many_envs_at_a_time_as_one_at_a_time(tmp_path, capsys) -> None:
+    """A value-guided MPC run's ``mbplan eval --num-envs B``: the episodes of ``--num-envs``
+    left out (each episode's fresh controller), over the simulator to the last bit."""
+    run = tmp_path / "vmpc"
+    _train("vmpc", run)
+    before = _files(run)
+    assert main(["eval", str(run), "--episodes", "3", "--seed", "2", "--quiet"]) == 0
+    one = capsys.readouterr().out
+    assert main(["eval", str(run), "--episodes", "3", "--seed", "2", "--num-envs", "2", "--quiet"]) == 0
+    assert capsys.readouterr().out == one
+    assert _files(run) == before

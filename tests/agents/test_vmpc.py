@@ -250,3 +250,41 @@ def test_the_play_benchmark_reads_a_finished_run_without_changing_it(tmp_path, m
     episode = agent.play_mpc(agent.evaluation_mpc(0), agent.eval_seed)
     assert 0 < len(episode.rewards) <= TD["max_steps"]
     assert _files(tmp_path / "run") == before
+
+
+@pytest.mark.parametrize("base", [SIM, ENS], ids=["simulator", "ensemble"])
+def test_eval_many_envs_at_a_time_plays_the_one_at_a_time_episodes(tmp_path, base) -> None:
+    """``play_episodes(num_envs=B)`` (``mbplan eval --num-envs``): each episode's
+    controller is seeded as its fresh one-at-a-time controller, so the returns are the
+    same episodes (over the simulator to the last bit: its physics is per state)."""
+    agent = ValueMPC(ValueMPCConfig(**base), tmp_path / "run", quiet=True)
+    agent.train()
+    one = list(agent.play_episodes(3, seed=5))
+    many = list(agent.play_episodes(3, seed=5, num_envs=2))
+    assert [ep.total for ep in many] == [ep.total for ep in one]
+    for a, b in zip(one, many, strict=True):
+        if base is SIM:
+            assert np.array_equal(a.actions, b.actions)
+        else:  # the ensemble's products over 2 states' rows may round a last bit otherwise
+            np.testing.assert_allclose(b.actions, a.actions, rtol=1e-4, atol=1e-5)
+    assert not np.array_equal(one[0].actions, one[1].actions)  # each its own controller's
+
+
+@pytest.mark.parametrize("base", [SIM, {**ENS, "total_steps": 20}], ids=["simulator", "ensemble"])
+def test_evaluations_over_vector_envs_play_the_same_first_episode(tmp_path, base) -> None:
+    """``eval_num_envs``: each evaluation's episodes are played B at a time; its first
+    episode's controller is seeded as the one-at-a-time evaluation's, so with one episode
+    per evaluation the figures are the same, bit for bit; with more, every figure is there."""
+    plain = ValueMPC(ValueMPCConfig(**base), tmp_path / "a", quiet=True)
+    plain.train()
+    vector = ValueMPC(ValueMPCConfig(**base, eval_num_envs=1), tmp_path / "b", quiet=True)
+    vector.train()
+    a, b = rows(tmp_path / "a"), rows(tmp_path / "b")
+    keys = ("eval_return", "eval_length", "value_predicted", "value_realised", "eval_proposal_share")
+    assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
+    three = ValueMPC(ValueMPCConfig(**base, eval_episodes=3, eval_num_envs=2), tmp_path / "c", quiet=True)
+    three.train()
+    for row in rows(tmp_path / "c"):
+        for key in (*keys, "policy_return", "plan_ms_median"):
+            assert np.isfinite(float(row[key])), key
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["eval_num_envs"] == 2

@@ -170,3 +170,69 @@ def test_cem_and_icem_plan_a_batch_each_state_with_its_own_kept_elites(cls):
     for k, m in zip(kept, singles, strict=True):
         assert (k is None and m.planner._kept is None) or torch.equal(k, m.planner._kept)
     assert (kept[0] is not None) == (cls is ICEM)  # iCEM keeps elites between plans, CEM none
+
+
+@pytest.mark.parametrize("cls", [CEM, ICEM, MPPI, RandomShooting])
+def test_each_state_scores_its_own_proposals_beside_its_samples_only(cls):
+    """Per-state proposals ``(B, M, H, nu)``: each state's search is its unbatched search
+    with its own ``M`` proposals, bit for bit, and the other states' proposals never enter it."""
+    roll = RolloutCost(_linear, _quadratic)
+    starts = torch.tensor([[1.0, 0.0], [-0.5, 0.3], [0.2, -1.0]])
+    props = torch.stack([torch.full((2, 5, 1), v) for v in (-0.8, 0.1, 0.9)])  # (3, 2, 5, 1)
+    props[:, 1] *= -0.5
+    make = (lambda s: cls([-1.0], [1.0], 32, iterations=2, seed=s)) if cls is not RandomShooting else (
+        lambda s: cls([-1.0], [1.0], 32, seed=s))  # fmt: skip
+    got = make(3).plan_batch(lambda a: roll(starts, a), horizon=5, batch=3, proposals=props)
+    for b in range(3):
+        want = make(3 + STATE_SEED_STRIDE * b).plan(roll.objective(starts[b]), horizon=5, proposals=props[b])
+        _same(got.states[b], want)
+        assert got.states[b].proposal_share == want.proposal_share is not None
+    others = props.clone()
+    others[[0, 2]] = 0.3  # other states' proposals changed: state 1's plan is the same
+    again = make(3).plan_batch(lambda a: roll(starts, a), horizon=5, batch=3, proposals=others)
+    _same(again.states[1], got.states[1])
+    assert got.states[0].proposal_share is not None
+    with pytest.raises(ValueError, match=r"proposals of a batch must have shape \(B=3, M, H=5, nu=1\)"):
+        make(3).plan_batch(lambda a: roll(starts, a), horizon=5, batch=3, proposals=props[0])
+    with pytest.raises(ValueError, match="proposals hold NaN"):
+        make(3).plan_batch(lambda a: roll(starts, a), horizon=5, batch=3, proposals=props * math.nan)
+    plain = make(3).plan_batch(lambda a: roll(starts, a), horizon=5, batch=3)
+    assert plain.states[0].proposal_share is None  # none left behind for the next plan
+
+
+def test_a_batch_mpc_with_the_policys_proposals_is_each_systems_mpc():
+    """BatchMPC with policy proposals: system b is the MPC whose planner and proposals were
+    seeded for it (its proposals from its own generator), step after step, bit for bit."""
+    from mbplan.agents.sac.networks import SquashedGaussianActor
+    from mbplan.value import policy_proposals
+
+    roll = RolloutCost(_linear, _quadratic)
+    starts = torch.tensor([[1.0, 0.0], [-0.5, 0.3], [0.2, -1.0]])
+    actor = SquashedGaussianActor(2, 1, [8], torch.Generator().manual_seed(0))
+
+    def proposals(seed):
+        return policy_proposals(actor, _linear, num=3, low=[-1.0], high=[1.0],
+                                generator=torch.Generator().manual_seed(seed))  # fmt: skip
+
+    batch = BatchMPC(roll, CEM([-1.0], [1.0], 24, iterations=2, seed=1), 6, proposals=proposals(7))
+    singles = [
+        MPC(roll, CEM([-1.0], [1.0], 24, iterations=2, seed=1 + STATE_SEED_STRIDE * b), 6,
+            proposals=proposals(7 + STATE_SEED_STRIDE * b))
+        for b in range(3)
+    ]  # fmt: skip
+    x = starts.clone()
+    for _ in range(4):
+        u = batch.act(x)
+        assert torch.equal(u, torch.stack([m.act(x[b]) for b, m in enumerate(singles)]))
+        for b, m in enumerate(singles):
+            assert batch.last_result.states[b].proposal_share == m.last_result.proposal_share
+        x = _linear(x, u)
+    # reseed: system 2 from now on is a fresh MPC whose parts were all given seed 99
+    batch.seed_offsets = (0, 0)
+    batch.reset([2])
+    batch.reseed(2, 99)
+    fresh = MPC(roll, CEM([-1.0], [1.0], 24, iterations=2, seed=99), 6, proposals=proposals(99))
+    for _ in range(2):
+        u = batch.act(x)
+        assert torch.equal(u[2], fresh.act(x[2]))
+        x = _linear(x, u)

@@ -98,6 +98,9 @@ class VectorEpisode:
         plan_ms: the milliseconds of each of its steps' plan (one plan for every env).
         stats: each step's last planner iteration's statistics for this env (or None).
         wall_s: seconds from the loop's start to the episode's end.
+        shares: each step's plan's proposal share for this env (None without proposals).
+        frames: its env's render after every step, where :func:`play_vector` was asked
+            to keep them (else None).
     """
 
     index: int
@@ -105,6 +108,8 @@ class VectorEpisode:
     plan_ms: list[float]
     stats: list[Any]
     wall_s: float
+    shares: list[float | None]
+    frames: list[np.ndarray] | None = None
 
 
 def play_vector(
@@ -118,6 +123,7 @@ def play_vector(
     quiet: bool = True,
     seed_of: Callable[[int], int] | None = None,
     states_of: Callable[[Any], Any] | None = None,
+    frames_of: Callable[[int], bool] | None = None,
 ) -> Iterator[VectorEpisode]:
     """Episodes of a :class:`~mbplan.mpc.BatchMPC` over ``num_envs`` envs of Gymnasium's
     vector API, every env's state planned in one call per step.
@@ -139,6 +145,8 @@ def play_vector(
             played the same whichever env plays it and however many there are.
         states_of: what the controller measures, ``states_of(vector_env) -> (B, nx)``; the
             observations when None (the simulator model plans from each env's physics state).
+        frames_of: when given, the episodes ``i`` with ``frames_of(i)`` keep their env's
+            ``render()`` after every step (sync envs made with ``render_mode="rgb_array"``).
     """
     from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
     from tqdm import tqdm
@@ -148,7 +156,7 @@ def play_vector(
     venv = kind([make_env] * b, autoreset_mode=AutoresetMode.DISABLED)
     try:
         running: list[int | None] = [None] * b  # the episode each env plays (None: idle)
-        log: dict[int, dict[str, list[Any]]] = {}
+        log: dict[int, dict[str, Any]] = {}
         done_eps: dict[int, VectorEpisode] = {}
         started, emitted = 0, 0
         obs = np.zeros((b, *(venv.single_observation_space.shape or ())), dtype=np.float32)
@@ -161,7 +169,9 @@ def play_vector(
                 for k in np.flatnonzero(stale).tolist():
                     if started < episodes:
                         seeds[k], running[k] = seed + started, started
-                        log[started] = {"obs": [], "actions": [], "rewards": [], "ms": [], "stats": []}
+                        keep = frames_of is not None and frames_of(started)
+                        log[started] = {"obs": [], "actions": [], "rewards": [], "ms": [], "stats": [],
+                                        "shares": [], "frames": [] if keep else None}  # fmt: skip
                         started += 1
                 new, _ = venv.reset(seed=seeds, options={"reset_mask": stale.copy()})
                 obs[stale] = new[stale]
@@ -182,19 +192,24 @@ def play_vector(
                 if ep is None:
                     continue
                 rec = log[ep]
-                stats = mpc.last_result.states[i].iterations
+                planned = mpc.last_result.states[i]
+                stats = planned.iterations
                 rec["actions"].append(np.asarray(action[i], dtype=np.float64))
                 rec["rewards"].append(float(reward[i]))
                 rec["obs"].append(nxt[i].copy())
                 rec["ms"].append(ms)
                 rec["stats"].append(stats[-1] if stats else None)
+                rec["shares"].append(planned.proposal_share)
+                if rec["frames"] is not None:
+                    rec["frames"].append(venv.envs[i].render())  # type: ignore[union-attr]
                 if terminated[i] or truncated[i]:
                     total = sum(rec["rewards"])  # in step order, as play_episode sums
                     episode = Episode(np.array(rec["obs"]), np.array(rec["rewards"]), bool(terminated[i]),
                                       total, np.array(rec["actions"]))  # fmt: skip
                     done_eps[ep] = VectorEpisode(
-                        ep, episode, rec["ms"], rec["stats"], time.perf_counter() - t_start
-                    )
+                        ep, episode, rec["ms"], rec["stats"], time.perf_counter() - t_start, rec["shares"],
+                        rec["frames"],
+                    )  # fmt: skip
                     del log[ep]
                     running[i] = None
                     bar.update(1)

@@ -28,24 +28,27 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from mbplan.agents.evaluation import Episode, episode_returns, play_episode
+from mbplan.agents.evaluation import Episode, VectorEpisode, episode_returns, play_episode, play_vector
 from mbplan.agents.sac.agent import SAC
 from mbplan.agents.sac.config import SACConfig
 from mbplan.models import ProbabilisticEnsemble
 from mbplan.models.ensemble import ensemble_dynamics
 from mbplan.models.simulator import MujocoSimulator
-from mbplan.mpc import MPC
+from mbplan.mpc import MPC, BatchMPC
 from mbplan.planners import PLANNERS, make_planner
 from mbplan.rollout import Rollout, SequenceRolloutCost, TrajectorySampler
 from mbplan.settings import SettingError, check_settings, setting
 from mbplan.tasks import MujocoTask, Task, agent_settings, make_task
-from mbplan.value import CriticValue, TDValue, policy_proposals, simulator_step
+from mbplan.types import STATE_SEED_STRIDE
+from mbplan.value import CriticValue, PolicyProposals, TDValue, policy_proposals, simulator_step
+from mbplan.video import recording_env
 
 MODELS = ("simulator", "ensemble")
 VALUE_FITS = ("critic", "td")
@@ -56,6 +59,10 @@ class ValueMPCConfig(SACConfig):
     """Every setting of a value-guided MPC run: SAC's, then the planner's and the model's.
 
     Attributes:
+        eval_num_envs: play each evaluation's MPC episodes this many at a time over
+            Gymnasium's vector envs, every env's state planned in one call per step, each
+            episode's controller seeded by its number (None: one at a time, one controller
+            carried from episode to episode).
         model: plan through MuJoCo itself (simulator) or a probabilistic ensemble refitted
             from the run's data (ensemble).
         planner: a planner of the registry (mbplan.planners.PLANNERS).
@@ -94,6 +101,7 @@ class ValueMPCConfig(SACConfig):
 
     env: str = setting("InvertedPendulum-v5", task=False)
     eval_episodes: int = setting(1, low=1)
+    eval_num_envs: int | None = setting(None, low=1)
     model: str = setting("simulator", choices=MODELS)
     planner: str = setting("cem", choices=lambda: sorted(PLANNERS))
     horizon: int = setting(10, low=1)
@@ -175,7 +183,9 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
         "value_steps": 10,
         "explore_noise": 0.0,
         "explore_optimism": 0.0,
+        "eval_num_envs": None,
     }
+    plays_vector_envs = True
 
     def __init__(
         self, config: ValueMPCConfig, out: str | Path, quiet: bool = False, task: Task | None = None
@@ -220,6 +230,7 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
             self.planner, self.sim, self.proposal_gen, config.seed + 303, optimism=config.explore_optimism
         )
         self._shares: list[float] = []
+        self._eval_plan_ms: list[float] = []  # the last evaluation's plans (progress.csv's median)
 
     # ------------------------------------------------------------------ parts
     def make_planner(self, seed: int) -> Any:
@@ -244,17 +255,54 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
         state = self.eval_sim.get_state if self.sim is not None else None  # the ensemble plans from obs
         return play_episode(self.eval_env, mpc.act, start, on_reset=mpc.reset, state=state)
 
-    def play_episodes(self, episodes: int, seed: int | None = None) -> Iterator[Episode]:
+    def play_episodes(
+        self, episodes: int, seed: int | None = None, num_envs: int | None = None
+    ) -> Iterator[Episode]:
         """``episodes`` episodes of the value-guided MPC controller as it stands, each played
         as the iterator is advanced; nothing is stored or written.
 
         Episode ``i`` starts from the env's reset with seed ``seed + i`` (the run's
         evaluation starts by default) under a fresh controller (:meth:`evaluation_mpc`)
         seeded with the run's seed + 90 000 + ``i``, as ``benchmarks/vmpc_play.py`` plays.
+        With ``num_envs`` B they are played B at a time over Gymnasium's vector envs, every
+        env's state planned in one call per step (:class:`~mbplan.mpc.BatchMPC`), each
+        episode's controller seeded as its fresh one: the same episodes, up to the last
+        bits a batch's arithmetic can round otherwise.
+
+        Raises:
+            ValueError: a planner that plans one state at a time, with ``num_envs``.
         """
         start = self.eval_seed if seed is None else seed
-        seeds = [self.config.seed + 90_000 + i for i in range(episodes)]
-        return (self.play_mpc(self.evaluation_mpc(s), start + i) for i, s in enumerate(seeds))
+        base = self.config.seed + 90_000
+        if num_envs is None:
+            seeds = [base + i for i in range(episodes)]
+            return (self.play_mpc(self.evaluation_mpc(s), start + i) for i, s in enumerate(seeds))
+        mpc = self.evaluation_batch_mpc(base, seed_offsets=(0, 0))
+        played = play_vector(
+            self.make_eval_env, mpc, episodes, start, num_envs, seed_of=lambda i: base + i,
+            states_of=self._vector_states(),
+        )  # fmt: skip
+        return (p.episode for p in played)
+
+    def evaluation_batch_mpc(
+        self, seed: int, optimism: float = 0.0, seed_offsets: tuple[int, int] = (0, 0)
+    ) -> BatchMPC:
+        """:meth:`evaluation_mpc` for many envs at once: a :class:`~mbplan.mpc.BatchMPC` over
+        the same model, value and proposals, its first system's planner, proposals and
+        sampler seeded with ``seed`` (``seed_offsets``: its ``reseed``'s, see there)."""
+        gen = torch.Generator(device=self.config.device).manual_seed(seed)
+        sim = self.eval_sim if self.sim is not None else None
+        rollout, proposals = self._mpc_parts(sim, gen, seed, optimism=optimism)
+        planner = self.make_planner(seed)
+        return BatchMPC(rollout, planner, self.config.horizon, proposals=proposals, seed_offsets=seed_offsets)
+
+    def _vector_states(self) -> Any:
+        """What a batch plans from in a vector env: each env's physics state (the
+        simulator model), or the observations (None)."""
+        if self.sim is None:
+            return None
+        sim = self.eval_sim
+        return lambda venv: np.stack([sim.get_state(e) for e in venv.envs])
 
     def _make_mpc(
         self,
@@ -266,6 +314,13 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
     ) -> MPC:
         """MPC over the run's model with the learned value as its terminal cost: the
         pessimistic value, or with ``optimism > 0`` the optimistic ``mean + optimism std``."""
+        rollout, proposals = self._mpc_parts(sim, gen, sampler_seed, optimism=optimism)
+        return MPC(rollout, planner, self.config.horizon, proposals=proposals)
+
+    def _mpc_parts(
+        self, sim: MujocoSimulator | None, gen: torch.Generator, sampler_seed: int, optimism: float = 0.0
+    ) -> tuple[Rollout, PolicyProposals | None]:
+        """:meth:`_make_mpc`'s rollout (the model with the value) and policy proposals."""
         cfg, task = self.config, self.task
         lo, hi = self.env.action_space.low, self.env.action_space.high  # type: ignore[attr-defined]
         rollout: Rollout
@@ -299,7 +354,7 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
             proposals = policy_proposals(
                 self.learner.actor, step, num=cfg.proposals, low=lo, high=hi, observe=observe, generator=gen
             )
-        return MPC(rollout, planner, cfg.horizon, proposals=proposals)
+        return rollout, proposals
 
     def _value(self, observe: Any, optimism: float = 0.0) -> CriticValue | TDValue:
         """The learned ``V`` (its terminal cost ``-V``) reading model states through
@@ -364,10 +419,6 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
         cfg = self.config
         seed = self.eval_seed
         n = len(self.evals)
-        planner = self.make_planner(cfg.seed + 50_000 + n)
-        gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 60_000 + n)
-        sim = self.eval_sim if self.sim is not None else None
-        mpc = self._make_mpc(planner, sim, gen, cfg.seed + 70_000 + n)
         value = self._value(None)
         returns: list[float] = []
         lengths: list[int] = []
@@ -375,18 +426,13 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
         realised: list[float] = []
         shares: list[float] = []
         record = self.videos is not None and self.videos.wants(n)
-        for i in range(cfg.eval_episodes):
-            frames: list[np.ndarray] | None = [] if record and i == 0 else None
-            ep = play_episode(
-                self.eval_env, mpc.act, seed + i, on_reset=mpc.reset,
-                state=sim.get_state if sim is not None else None, frames=frames,
-            )  # fmt: skip
+        for ep, ep_shares, frames in self._evaluation_episodes(n, record):
+            shares.extend(s for s in ep_shares if s is not None)
             returns.append(ep.total)
             lengths.append(len(ep.rewards))
             v = value.value(torch.as_tensor(ep.observations[:-1], dtype=torch.float32))
             predicted.append(float(v.mean()))
             realised.append(float(np.mean(_discounted_to_go(ep.rewards, cfg.gamma))))
-            shares.extend(s for s in mpc.step_shares if s is not None)
             if frames and self.videos is not None:
                 label = f"value-guided MPC at {self.steps} steps"
                 self.videos.save(f"eval-{self.steps:08d}", frames, ep.rewards, label, _fps(self.eval_env))
@@ -407,7 +453,7 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
             value_realised=float(np.mean(realised)),
             eval_proposal_share=float(np.mean(shares)) if shares else math.nan,
             train_proposal_share=float(np.mean(self._shares)) if self._shares else math.nan,
-            plan_ms_median=float(np.median(mpc.plan_ms)) if mpc.plan_ms else math.nan,
+            plan_ms_median=float(np.median(self._eval_plan_ms)) if self._eval_plan_ms else math.nan,
             wall_s=self.wall_s,
             **self._progress_extra(),
         )
@@ -418,6 +464,49 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
             f"proposals' share {row['eval_proposal_share']:.2f}"
         )
         self.log(row, step=self.steps, line=line)
+
+    def _evaluation_episodes(
+        self, n: int, record: bool
+    ) -> Iterator[tuple[Episode, list[float | None], list[np.ndarray] | None]]:
+        """Evaluation ``n``'s MPC episodes, each with its plans' proposal shares and (the
+        first, when ``record``) its frames; their plans' milliseconds go to ``_eval_plan_ms``.
+
+        One at a time: one controller, its planner, proposals and sampler seeded with the
+        run's seed + 50 000, 60 000 and 70 000 + ``n``, carried from episode to episode.
+        With ``eval_num_envs`` B: B at a time (:meth:`evaluation_batch_mpc`), episode
+        ``i``'s controller seeded as the one-at-a-time controller's first episode, plus
+        ``7919 i``.
+        """
+        cfg = self.config
+        seed = self.eval_seed
+        sim = self.eval_sim if self.sim is not None else None
+        self._eval_plan_ms = []
+        if cfg.eval_num_envs is None:
+            planner = self.make_planner(cfg.seed + 50_000 + n)
+            gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 60_000 + n)
+            mpc = self._make_mpc(planner, sim, gen, cfg.seed + 70_000 + n)
+            for i in range(cfg.eval_episodes):
+                frames: list[np.ndarray] | None = [] if record and i == 0 else None
+                ep = play_episode(
+                    self.eval_env, mpc.act, seed + i, on_reset=mpc.reset,
+                    state=sim.get_state if sim is not None else None, frames=frames,
+                )  # fmt: skip
+                self._eval_plan_ms = list(mpc.plan_ms)  # reset each episode: the last one's, as before
+                yield ep, list(mpc.step_shares), frames
+            return
+        first = cfg.seed + 50_000 + n
+        batch = self.evaluation_batch_mpc(first, seed_offsets=(20_000, 10_000))
+        make = self.make_eval_env
+        if record and self.videos is not None:
+            make = partial(recording_env, self.videos, self.make_eval_env)
+        played: Iterator[VectorEpisode] = play_vector(
+            make, batch, cfg.eval_episodes, seed, cfg.eval_num_envs,
+            seed_of=lambda i: first + STATE_SEED_STRIDE * i, states_of=self._vector_states(),
+            frames_of=(lambda i: i == 0) if record else None,
+        )  # fmt: skip
+        for p in played:
+            self._eval_plan_ms = list(batch.plan_ms)
+            yield p.episode, p.shares, p.frames
 
     def _progress_extra(self) -> dict[str, Any]:
         if self.ensemble is None:

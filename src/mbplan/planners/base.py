@@ -147,6 +147,9 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         self._state_generators: list[torch.Generator] = [self.generator]  # a batch's, state 0 first
         self._batch_buffer: _BatchBuffer | None = None
         self._proposals: Tensor | None = None  # time-major, set for the length of one plan()
+        # plan_batch's, one per state; _search_batch sets _proposals to a state's own
+        # before it advances that state's search (the searches run one at a time)
+        self._batch_proposals: list[Tensor] | None = None
 
     @classmethod
     def from_space(cls, space: Any, **kwargs: Any) -> Planner:
@@ -293,6 +296,20 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             p = torch.round(p)
         return p.transpose(0, 1).contiguous()
 
+    def _check_batch_proposals(
+        self, proposals: Tensor | None, batch: int, horizon: int
+    ) -> list[Tensor] | None:
+        """Each state's time-major ``(H, M, nu)`` clipped proposals, or None."""
+        if proposals is None:
+            return None
+        p = torch.as_tensor(proposals, device=self.device, dtype=self.dtype)
+        if p.ndim != 4 or p.shape[0] != batch:
+            raise ValueError(
+                f"proposals of a batch must have shape (B={batch}, M, H={horizon}, nu={self.nu}), "
+                f"got {tuple(p.shape)}"
+            )
+        return [self._check_proposals(q, horizon) for q in p.unbind(0)]  # type: ignore[misc]
+
     def with_proposals(self, samples: Tensor) -> tuple[Tensor, int]:
         """``samples (H, N, nu)`` with this plan's proposals appended as the last ``M``, and ``M``."""
         p = self._proposals
@@ -349,16 +366,22 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             self._state_search(i, w, horizon, g, buffer.slot(i))
             for i, (w, g) in enumerate(zip(warm_starts, generators, strict=True))
         ]
-        samples = [next(s) for s in searches]
+        own = self._batch_proposals
+        samples = []
+        for i, s in enumerate(searches):
+            self._proposals = own[i] if own is not None else None  # what its with_proposals adds
+            samples.append(next(s))
         while True:
             sizes = [s.shape[1] for s in samples]
             costs = yield buffer.gather(samples)
             following, results = [], []
             for i, search in enumerate(searches):  # the states run the same iterations
+                self._proposals = own[i] if own is not None else None
                 try:
                     following.append(search.send(costs[i, : sizes[i]]))
                 except StopIteration as done:
                     results.append(done.value)
+            self._proposals = None
             if results:
                 return results
             samples = following
@@ -396,6 +419,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         *,
         horizon: int | None = None,
         batch: int | None = None,
+        proposals: Tensor | None = None,
     ) -> BatchPlanResult:
         """Minimise the objective of ``B`` states at once (see the module docstring).
 
@@ -407,6 +431,9 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 begun has none).
             horizon: ``H``; needed when ``warm_start`` is None.
             batch: ``B``; needed when ``warm_start`` is None.
+            proposals: ``(B, M, H, nu)`` each state's extra candidate sequences (e.g. the
+                policy rolled from that state), handled as :meth:`plan`'s ``proposals``:
+                state ``b``'s ``M`` are scored beside its own samples only.
 
         Returns:
             Each state's plan ``(B, H, nu)``, its cost and its own :class:`PlanResult`.
@@ -453,18 +480,22 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 )
             b, h = int(ws.shape[0]), int(ws.shape[1])
             starts = [self._check_warm(w, h) for w in ws.unbind(0)]
+        self._batch_proposals = self._check_batch_proposals(proposals, b, h)
         with torch.inference_mode():
             if self._batch_buffer is None or self._batch_buffer.shape != (b, h, self.nu):
                 self._batch_buffer = _BatchBuffer(b, h, self.nu, self.device, self.dtype)
             buffer = self._batch_buffer  # kept: a fresh 4 MB each plan costs its page faults
-            search = self._search_batch(starts, h, self.state_generators(b), buffer)
-            samples = next(search)
-            while True:
-                try:
-                    samples = search.send(self._evaluate_batch(objective, samples))
-                except StopIteration as done:
-                    results: list[PlanResult] = done.value
-                    break
+            try:
+                search = self._search_batch(starts, h, self.state_generators(b), buffer)
+                samples = next(search)
+                while True:
+                    try:
+                        samples = search.send(self._evaluate_batch(objective, samples))
+                    except StopIteration as done:
+                        results: list[PlanResult] = done.value
+                        break
+            finally:
+                self._batch_proposals, self._proposals = None, None
             if self.keep_nominal and any(w is not None for w in starts):
                 self._keep_nominal_batch(objective, starts, results)
         results = [_outside_inference(r) for r in results]

@@ -104,7 +104,8 @@ class MPPI(Planner):
         operation over the batch, each state's noise from its own generator and its
         weighted mean and statistics as :meth:`_search` computes them, so each state's
         result is its own search's (the tests hold them equal)."""
-        if self.control_cost_weight > 0:  # its per-state einsum: the states one by one
+        if self.control_cost_weight > 0 or self._batch_proposals is not None:
+            # its per-state einsum, or each state's own proposals: the states one by one
             return (yield from super()._search_batch(warm_starts, horizon, generators, buffer))
         b = len(warm_starts)
         mean = torch.stack([self.initial_mean(w, horizon) for w in warm_starts])  # (B, H, nu)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -69,6 +69,8 @@ class SAC(RunLoop, name="sac", config=SACConfig, label="SAC"):
             self.videos = EpisodeVideos(out, n_evals, config.video_every, say=self.say)
         # with videos, the evaluation env renders: the first episode of a recorded evaluation is filmed
         self.eval_env = recording_env(self.videos, make, **kw)
+        #: makes one more evaluation env (without rendering): a vector env's, for instance
+        self.make_eval_env: Callable[[], gym.Env] = partial(make, **kw)
         space = self.env.action_space
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"SAC needs a continuous (Box) action space, got {space}")

@@ -1,11 +1,13 @@
-"""``mbplan eval --num-envs B`` against ``--num-envs 1`` on a PETS run: wall time and returns.
+"""``mbplan eval --num-envs B`` against ``--num-envs 1`` on a trained run: wall time and returns.
 
-Trains a short PETS run on Pendulum-v1 with its defaults (``--episodes E``, so the model
-is fitted), then plays the same episodes with ``mbplan eval RUN --episodes N --seed S``
+Trains a short run with its defaults (PETS on Pendulum-v1 for ``--train-episodes``
+episodes, so the model is fitted; or ``--algo vmpc`` on ``--env`` for ``--train-steps``
+env steps), then plays the same episodes with ``mbplan eval RUN --episodes N --seed S``
 at ``--num-envs 1`` and at ``--num-envs B``, each a fresh process timed from start to
 exit, one after the other, and checks that every episode's return is the same.
 
     python benchmarks/eval_vector.py --episodes 8 --num-envs 8 --out benchmarks/data/eval_num_envs.json
+    python benchmarks/eval_vector.py --algo vmpc --env Hopper-v5 --train-steps 2000 --episodes 8 --num-envs 8
 """
 
 from __future__ import annotations
@@ -30,15 +32,24 @@ def timed(cmd: list[str]) -> tuple[float, str]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--train-episodes", type=int, default=3)
+    p.add_argument("--algo", choices=("pets", "vmpc"), default="pets")
+    p.add_argument("--env", help="the env (default: Pendulum-v1 for pets, Hopper-v5 for vmpc)")
+    p.add_argument("--train-episodes", type=int, default=3, help="pets: episodes trained")
+    p.add_argument("--train-steps", type=int, default=2000, help="vmpc: env steps trained")
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="write the figures to this JSON")
     args = p.parse_args()
     mbplan = [sys.executable, "-m", "mbplan.cli"]
-    run = Path(tempfile.mkdtemp(prefix="eval_vector_")) / "pets"
-    train = [*mbplan, "train", "pets", "--env", "Pendulum-v1", "--episodes", str(args.train_episodes),
+    run = Path(tempfile.mkdtemp(prefix="eval_vector_")) / args.algo
+    if args.algo == "pets":
+        length = ["--episodes", str(args.train_episodes)]
+        env = args.env or "Pendulum-v1"
+    else:
+        length = ["--steps", str(args.train_steps), "--eval-every", str(args.train_steps)]  # ends checkpointed
+        env = args.env or "Hopper-v5"
+    train = [*mbplan, "train", args.algo, "--env", env, *length,
              "--seed", str(args.seed), "--quiet", "--out", str(run)]  # fmt: skip
     train_s, _ = timed(train)
     print(f"trained in {train_s:.0f} s: {' '.join(train[2:])}", flush=True)

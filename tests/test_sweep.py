@@ -92,6 +92,19 @@ def test_a_local_sweep_writes_each_run_and_the_report_and_skips_finished_runs(tm
     assert (out / "sweep.md").exists()
 
 
+def test_a_sweep_plays_its_runs_over_vector_envs_where_the_command_asks(tmp_path):
+    """A sweep is its commands: ``--num-envs`` swept like any setting, each run's episodes
+    many at a time, the report as for any run."""
+    out = tmp_path / "sw"
+    argv = ["sweep", "--out", str(out), "--quiet", "--set", "num-envs=1,3", "--", *PLAN, "--episodes", "3"]
+    assert main(argv) == 0
+    rows = {r["setting"]: r for r in _rows(out)}
+    assert set(rows) == {"num-envs=1", "num-envs=3"} and all(r["status"] == "finished" for r in rows.values())
+    for setting, b in (("num-envs=1", 1), ("num-envs=3", 3)):
+        summary = json.loads((out / "runs" / setting / "seed=0" / "summary.json").read_text())
+        assert summary["num_envs"] == b and len(summary["episode_returns"]) == 3
+
+
 def test_a_failing_run_is_reported_and_the_others_finish(tmp_path):
     out = tmp_path / "sw"
     code = main(

@@ -99,8 +99,8 @@ def test_a_sweep_plays_its_runs_over_vector_envs_where_the_command_asks(tmp_path
     argv = ["sweep", "--out", str(out), "--quiet", "--set", "num-envs=1,3", "--", *PLAN, "--episodes", "3"]
     assert main(argv) == 0
     rows = {r["setting"]: r for r in _rows(out)}
-    assert set(rows) == {"num-envs=1", "num-envs=3"} and all(r["status"] == "finished" for r in rows.values())
-    for setting, b in (("num-envs=1", 1), ("num-envs=3", 3)):
+    assert set(rows) == {"num_envs=1", "num_envs=3"} and all(r["status"] == "finished" for r in rows.values())
+    for setting, b in (("num_envs=1", 1), ("num_envs=3", 3)):
         summary = json.loads((out / "runs" / setting / "seed=0" / "summary.json").read_text())
         assert summary["num_envs"] == b and len(summary["episode_returns"]) == 3
 

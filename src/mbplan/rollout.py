@@ -443,9 +443,10 @@ class TrajectorySampler(Rollout):
             valid = torch.cat([v for _, v in parts], dim=1)
         return idx.to(like.device), valid.to(like.device), [int(i.shape[1]) for i, _ in parts]
 
-    def _step(self, x: Tensor, u: Tensor, groups: _Groups | None, gens: list[torch.Generator]) -> Tensor:
-        """One propagation step of every state's rows (state ``b``'s ``x.shape[0] / B``
-        rows drawing from ``gens[b]``); ``groups`` is TS-inf's fixed grouping (None: draw anew)."""
+    def _step(self, x: Tensor, u: Tensor, gens: list[torch.Generator]) -> Tensor:
+        """One propagation step of every state's rows in row order (state ``b``'s
+        ``x.shape[0] / B`` rows drawing from ``gens[b]``), for every propagation but
+        TS-inf (whose rows stay grouped, :meth:`_particle_costs`): TS-1 groups anew."""
         elites = self.model.elites
         rows = x.shape[0] // len(gens)
         if self.propagation in ("mean", "expectation"):
@@ -457,12 +458,17 @@ class TrajectorySampler(Rollout):
             total_var = var.mean(dim=0) + mean.var(dim=0, unbiased=False)
             noise = self._noise([(rows, x.shape[1])] * len(gens), gens, mix_mean, dim=0)
             return mix_mean + total_var.sqrt() * noise
-        e = len(elites)
-        if groups is None:
-            groups = self._groups(rows // self.num_particles, False, gens, x)
-        idx, valid, widths = groups
-        xg, ug = x[idx], u[idx]  # (E, per, .)
-        n_all = self.model.num_members
+        idx, valid, widths = self._groups(rows // self.num_particles, False, gens, x)
+        sample = self._grouped_step(x[idx], u[idx], widths, gens)
+        nxt = torch.empty_like(x)
+        nxt[idx[valid]] = sample[valid]
+        return nxt
+
+    def _grouped_step(self, xg: Tensor, ug: Tensor, widths: list[int], gens: list[torch.Generator]) -> Tensor:
+        """One TS step of rows grouped by member, ``(E, per, .)`` (state ``b``'s ``widths[b]``
+        of ``per``): each row's sample from its member's Gaussian, ``(E, per, nx)``."""
+        elites = self.model.elites
+        e, n_all = len(elites), self.model.num_members
         if e < n_all:  # members outside the elites get zero rows and are ignored
             full_x = xg.new_zeros(n_all, *xg.shape[1:])
             full_u = ug.new_zeros(n_all, *ug.shape[1:])
@@ -472,10 +478,7 @@ class TrajectorySampler(Rollout):
         else:
             mean, var = self.model.predict(xg, ug)
         shapes = [(e, w, mean.shape[2]) for w in widths]
-        sample = mean + var.sqrt() * self._noise(shapes, gens, mean, dim=1)
-        nxt = torch.empty_like(x)
-        nxt[idx[valid]] = sample[valid]
-        return nxt
+        return mean + var.sqrt() * self._noise(shapes, gens, mean, dim=1)
 
     def particle_costs(self, state: Tensor, actions: Tensor) -> Tensor:
         """Total cost of every particle: ``(N, P)`` for actions ``(N, H, nu)`` from one
@@ -511,11 +514,23 @@ class TrajectorySampler(Rollout):
         acts = actions.permute(2, 0, 1, 3).repeat_interleave(p, dim=2).reshape(h, rows, nu)
         total = torch.zeros(rows, device=actions.device, dtype=actions.dtype)
         alive = torch.ones(rows, device=actions.device, dtype=torch.bool)
-        # TS-inf's member assignment, and so its grouping, holds for the whole horizon.
-        fixed = self._groups(n, True, gens, x) if self.propagation == "tsinf" else None
+        # TS-inf's member assignment, and so its grouping, holds for the whole horizon:
+        # the particles stay grouped from step to step (one gather of all the actions,
+        # one of the start, and one per step back to row order for the cost), each
+        # row's arithmetic the same as grouping it anew every step
+        grouped = self._groups(n, True, gens, x) if self.propagation == "tsinf" else None
+        if grouped is not None:
+            idx, valid, widths = grouped
+            xg, ug = x[idx], acts[:, idx]  # (E, per, nx), (H, E, per, nu)
+            back = torch.empty(rows, dtype=torch.long, device=idx.device)  # row -> its grouped place
+            back[idx[valid]] = torch.arange(idx.numel(), device=idx.device).reshape(idx.shape)[valid]
         for t in range(h):
             u = acts[t]
-            nxt = self._step(x, u, fixed, gens)
+            if grouped is not None:
+                sample = self._grouped_step(xg, ug[t], widths, gens)
+                nxt, xg = sample.reshape(-1, sample.shape[-1])[back], sample
+            else:
+                nxt = self._step(x, u, gens)
             c = self.cost(x, u, nxt)
             if self.discount != 1.0:
                 c = c * self.discount**t

@@ -87,14 +87,15 @@ def _q_backward(
     gradients (when ``weights``) and the gradient at the first layer's output."""
     d = dq.unsqueeze(-1)
     grads: list[Tensor] = []
-    last = len(q.weights) - 1
+    layers = q.layers()
+    last = len(layers) - 1
     for i in range(last, -1, -1):
         mm = low_product if low and 0 < i < last else torch.bmm
         if weights:
             grads.append(d.sum(1, keepdim=True))
             grads.append(mm(inputs[i].transpose(1, 2), d))
         if i > 0:
-            d = relu_grad(mm(d, q.weights[i].transpose(1, 2)), inputs[i])
+            d = relu_grad(mm(d, layers[i][0].transpose(1, 2)), inputs[i])
     return grads[::-1], d
 
 
@@ -110,4 +111,4 @@ def twin_q_input_grad(q: TwinQ, inputs: list[Tensor], dq: Tensor, start: int, lo
     """``dL/dx[:, start:]`` ``(B, d - start)`` summed over both networks, from
     ``dL/dQ`` ``(2, B)``; the weights' gradients are not formed."""
     _, d = _q_backward(q, inputs, dq, weights=False, low=low)
-    return torch.bmm(d, q.weights[0][:, start:, :].transpose(1, 2)).sum(0)
+    return torch.bmm(d, q.layers()[0][0][:, start:, :].transpose(1, 2)).sum(0)

@@ -8,7 +8,7 @@ from an explicit generator, drawn as ``nn.Linear`` draws them.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -102,10 +102,12 @@ class SquashedGaussianActor(nn.Module):
         self.body.append(nn.ReLU())
         self.mu = linear(hidden[-1], act_dim, generator)
         self.log_std = linear(hidden[-1], act_dim, generator)
+        self._body_layers = [m for m in self.body if isinstance(m, nn.Linear)]
 
     def body_layers(self) -> list[nn.Linear]:
-        """The body's linear layers, input first (each is followed by a ReLU)."""
-        return [m for m in self.body if isinstance(m, nn.Linear)]
+        """The body's linear layers, input first (each is followed by a ReLU); listed once,
+        as the layers stay the same modules (``to`` moves their parameters in place)."""
+        return self._body_layers
 
     def forward(
         self, obs: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
@@ -170,6 +172,18 @@ class TwinQ(nn.Module):
                 nn.Parameter(torch.empty(2, d_in, d_out).uniform_(-bound, bound, generator=gen))
             )
             self.biases.append(nn.Parameter(torch.empty(2, 1, d_out).uniform_(-bound, bound, generator=gen)))
+        self._pairs = list(zip(self.weights, self.biases, strict=True))
+
+    def layers(self) -> list[tuple[Tensor, Tensor]]:
+        """Each layer's ``(weight, bias)``, input first: the parameters themselves, listed
+        once (a ``ParameterList``'s indexing costs microseconds, six times per pass)."""
+        return self._pairs
+
+    def _apply(self, fn: Any, recurse: bool = True) -> Any:
+        """As ``nn.Module._apply`` (``to``, ``cuda``, ...), listing :meth:`layers` again."""
+        out = super()._apply(fn, recurse)
+        self._pairs = list(zip(self.weights, self.biases, strict=True))
+        return out
 
     def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
         """``(B,)`` and ``(B,)``."""
@@ -183,8 +197,9 @@ class TwinQ(nn.Module):
         (the first layer and the one that makes ``Q`` stay float32)."""
         h = x.expand(2, *x.shape)
         inputs = [h]
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+        layers = self.layers()
+        last = len(layers) - 1
+        for i, (w, b) in enumerate(layers):
             product = low_product(h, w) if low and 0 < i < last else torch.bmm(h, w)
             h = product.add_(b)  # cheaper than baddbmm's broadcast copy of b
             if i < last:

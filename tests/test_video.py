@@ -267,3 +267,18 @@ def test_choose_gl_keeps_a_users_working_backend(monkeypatch) -> None:
         assert video.choose_gl() == ("egl", "")
     finally:
         video.choose_gl.cache_clear()
+
+
+def test_vmpc_films_the_first_episode_of_an_evaluation_played_over_vector_envs(tmp_path) -> None:
+    from mbplan.agents import ValueMPC, ValueMPCConfig
+
+    base = dict(env="mbplan/Cart1D-v0", model="ensemble", total_steps=20, learning_starts=10, eval_every=20,
+                batch_size=8, hidden=(8,), samples=8, iterations=1, horizon=3, proposals=2, model_every=10,
+                ensemble_size=2, model_hidden=8, model_depth=1, model_epochs=2, particles=2, max_steps=12,
+                eval_episodes=3, eval_num_envs=2)  # fmt: skip
+    plain = ValueMPC(ValueMPCConfig(**base), tmp_path / "plain", quiet=True).train()
+    filmed = ValueMPC(ValueMPCConfig(**base, video=True, video_every=1), tmp_path / "filmed", quiet=True).train()
+    assert filmed["eval_returns"] == plain["eval_returns"]
+    clips = sorted((tmp_path / "filmed/videos").glob("eval-*.mp4"))
+    assert [p.name for p in clips] == ["eval-00000020.mp4"]
+    assert len(mp4_frames(clips[0])) == 12  # the evaluation's first episode, every step

@@ -374,7 +374,6 @@ class BatchMPC:
         self.rollout, self.planner, self.horizon, self.pad = rollout, planner, int(horizon), pad
         self.proposals = proposals
         self.seed_offsets = (int(seed_offsets[0]), int(seed_offsets[1]))
-        self.seed_offsets = (int(seed_offsets[0]), int(seed_offsets[1]))
         self.plan_ms: list[float] = []
         self.last_result: Any = None
         self._plans: list[Tensor | None] = []

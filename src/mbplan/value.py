@@ -35,6 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from mbplan.buffer import ReplayBuffer
+from mbplan.types import state_generators
 
 Observe = Callable[[Tensor], Tensor]
 
@@ -324,8 +325,6 @@ class PolicyProposals:
     def state_generators(self, batch: int) -> list[torch.Generator]:
         """The policy noise's generators of a batch's ``batch`` states
         (:func:`~mbplan.types.state_generators`)."""
-        from mbplan.types import state_generators
-
         return state_generators(self._state_generators, batch)
 
     @torch.no_grad()

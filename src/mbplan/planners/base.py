@@ -308,7 +308,8 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 f"proposals of a batch must have shape (B={batch}, M, H={horizon}, nu={self.nu}), "
                 f"got {tuple(p.shape)}"
             )
-        return [self._check_proposals(q, horizon) for q in p.unbind(0)]  # type: ignore[misc]
+        checked = [self._check_proposals(q, horizon) for q in p.unbind(0)]
+        return [q for q in checked if q is not None]  # every one: none was None
 
     def with_proposals(self, samples: Tensor) -> tuple[Tensor, int]:
         """``samples (H, N, nu)`` with this plan's proposals appended as the last ``M``, and ``M``."""
@@ -359,8 +360,10 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         ``(B, H, N, nu)``, is sent their ``(B, N)`` costs, returns their results.
 
         By default each state's own :meth:`_search`, in lockstep, each drawing into its
-        place in ``buffer``; a planner may override it with the same searches written
-        across the batch (MPPI), which the tests hold equal to these.
+        place in ``buffer``, and each seeing its own :meth:`plan_batch` proposals (set
+        where :meth:`with_proposals` reads them before its search is advanced); a planner
+        may override it with the same searches written across the batch (MPPI), which
+        the tests hold equal to these.
         """
         searches = [
             self._state_search(i, w, horizon, g, buffer.slot(i))

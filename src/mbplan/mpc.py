@@ -286,10 +286,19 @@ class MPC:
 
         Returns:
             ``(nu,)`` action, a numpy array when ``state`` was one, else a tensor.
+
+        Raises:
+            ValueError: a batch of states ``(B, nx)`` (:class:`BatchMPC` plans those).
         """
         planner = self.planner
         dtype = self.rollout.state_dtype or planner.dtype
-        x = as_tensor(state, device=planner.device, dtype=dtype, name="state").reshape(-1)
+        x = as_tensor(state, device=planner.device, dtype=dtype, name="state")
+        if x.ndim > 1 and sorted(x.shape)[-2] > 1:  # (B, nx): not one state flattened
+            raise ValueError(
+                f"MPC.act takes one measured state (nx,), got {tuple(x.shape)}; many states at once: "
+                "BatchMPC(rollout, planner, horizon).act(states (B, nx))"
+            )
+        x = x.reshape(-1)
         if self._needs_plan():
             t0 = time.perf_counter()
             extra = self.proposals(x, self.horizon) if self.proposals is not None else None

@@ -277,7 +277,8 @@ def test_vmpc_films_the_first_episode_of_an_evaluation_played_over_vector_envs(t
                 ensemble_size=2, model_hidden=8, model_depth=1, model_epochs=2, particles=2, max_steps=12,
                 eval_episodes=3, eval_num_envs=2)  # fmt: skip
     plain = ValueMPC(ValueMPCConfig(**base), tmp_path / "plain", quiet=True).train()
-    filmed = ValueMPC(ValueMPCConfig(**base, video=True, video_every=1), tmp_path / "filmed", quiet=True).train()
+    filmed_config = ValueMPCConfig(**base, video=True, video_every=1)
+    filmed = ValueMPC(filmed_config, tmp_path / "filmed", quiet=True).train()
     assert filmed["eval_returns"] == plain["eval_returns"]
     clips = sorted((tmp_path / "filmed/videos").glob("eval-*.mp4"))
     assert [p.name for p in clips] == ["eval-00000020.mp4"]

@@ -253,7 +253,8 @@ def test_eval_many_envs_at_a_time_is_refused_in_one_line_where_the_agent_plays_o
     assert stop.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
-        "error: --num-envs: `mbplan train sac` runs play one episode at a time (vector envs play `train pets`, `train vmpc` runs)"
+        "error: --num-envs: `mbplan train sac` runs play one episode at a time "
+        "(vector envs play `train pets`, `train vmpc` runs)"
     ]
 
 

@@ -240,6 +240,7 @@ def test_a_batch_mpc_with_the_policys_proposals_is_each_systems_mpc():
 
 def test_mpc_refuses_a_batch_of_states_in_one_line_naming_batch_mpc():
     mpc = MPC(ROLL, MPPI([-2.0], [2.0], 16, seed=0), 5)
-    with pytest.raises(ValueError, match=r"MPC.act takes one measured state \(nx,\), got \(4, 3\); many states"):
+    refused = r"MPC.act takes one measured state \(nx,\), got \(4, 3\); many states"
+    with pytest.raises(ValueError, match=refused):
         mpc.act(STATES)
     assert mpc.act(STATES[:1]).shape == (1,)  # one state in a row of one is still one state

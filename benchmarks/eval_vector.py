@@ -47,7 +47,8 @@ def main() -> None:
         length = ["--episodes", str(args.train_episodes)]
         env = args.env or "Pendulum-v1"
     else:
-        length = ["--steps", str(args.train_steps), "--eval-every", str(args.train_steps)]  # ends checkpointed
+        # an evaluation at the end: the run ends checkpointed, as mbplan eval needs
+        length = ["--steps", str(args.train_steps), "--eval-every", str(args.train_steps)]
         env = args.env or "Hopper-v5"
     train = [*mbplan, "train", args.algo, "--env", env, *length,
              "--seed", str(args.seed), "--quiet", "--out", str(run)]  # fmt: skip

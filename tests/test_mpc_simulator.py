@@ -167,6 +167,7 @@ def test_the_simulator_rolls_many_physics_states_at_once_as_it_rolls_each():
     planner = CEM.from_space(envs[0].action_space, num_samples=16, iterations=2, seed=1, keep_nominal=True)
     acts = BatchMPC(rollout, planner, horizon=10).act(states.numpy())
     assert acts.shape == (3, envs[0].action_space.shape[0])
+
     # the physics states are planned from in float64, as MPC plans: a batch of one is MPC
     def make():
         return CEM.from_space(envs[0].action_space, num_samples=16, iterations=2, seed=1)

@@ -288,3 +288,24 @@ def test_evaluations_over_vector_envs_play_the_same_first_episode(tmp_path, base
         for key in (*keys, "policy_return", "plan_ms_median"):
             assert np.isfinite(float(row[key])), key
     assert json.loads((tmp_path / "c" / "config.json").read_text())["eval_num_envs"] == 2
+
+
+def test_evaluations_over_vector_envs_with_a_one_state_planner_are_refused_before_the_run(
+    tmp_path, monkeypatch
+) -> None:
+    from mbplan.planners import PLANNERS, Planner, RandomShooting
+    from mbplan.types import PlanResult
+
+    class OneAtATime(RandomShooting):
+        """Random shooting's settings, with only a _plan: it plans one state at a time."""
+
+        _search = Planner._search  # no search of its own to batch
+
+        def _plan(self, objective, warm_start, horizon, rec):
+            mean = self.initial_mean(warm_start, horizon)
+            return PlanResult(actions=mean, cost=0.0, mean=mean, std=mean.clone())
+
+    monkeypatch.setitem(PLANNERS, "one-at-a-time", OneAtATime)
+    with pytest.raises(SettingError, match="eval_num_envs: planner one-at-a-time plans one state at a time"):
+        ValueMPC(ValueMPCConfig(**SIM, planner="one-at-a-time", eval_num_envs=2), tmp_path / "a", quiet=True)
+    assert not (tmp_path / "a" / "progress.csv").exists()

@@ -206,6 +206,11 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
         config = self.config  # with compile and bfloat16 settled
         self.config: ValueMPCConfig = config
         self.planner = self.make_planner(config.seed + 101)
+        if config.eval_num_envs is not None and not self.planner.plans_batches():
+            raise SettingError(
+                f"eval_num_envs: planner {config.planner} plans one state at a time; many envs at once "
+                "take a planner with a _search (mbplan.planners.batch_planners())"
+            )
         self.proposal_gen = torch.Generator(device=config.device).manual_seed(config.seed + 202)
         self.td: TDValue | None = None
         if config.value_fit == "td":

@@ -288,7 +288,7 @@ def _play_vector(c: Controller, mpc: BatchMPC, quiet: bool) -> Iterator[PlayedEp
     kw = {"max_episode_steps": cfg.max_steps} if cfg.max_steps else {}
     make = partial(c.task.make_env, **kw)
     sim = c.sim
-    states_of = None if sim is None else (lambda venv: np.stack([sim.get_state(e) for e in venv.envs]))
+    states_of = None if sim is None else (lambda venv: sim.get_states(venv.envs))
     played = play_vector(
         make, mpc, cfg.episodes, cfg.seed, cfg.num_envs, vector=cfg.vector, quiet=quiet, states_of=states_of
     )

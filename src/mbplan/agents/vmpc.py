@@ -255,10 +255,11 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
         sim = self.eval_sim if self.sim is not None else None
         return self._make_mpc(self.make_planner(seed), sim, gen, seed, optimism=optimism)
 
-    def play_mpc(self, mpc: MPC, start: int) -> Episode:
-        """One episode of ``mpc`` on the evaluation env from its reset with seed ``start``."""
+    def play_mpc(self, mpc: MPC, start: int, frames: list[np.ndarray] | None = None) -> Episode:
+        """One episode of ``mpc`` on the evaluation env from its reset with seed ``start``
+        (``frames``: its renders appended, as :func:`~mbplan.agents.evaluation.play_episode`)."""
         state = self.eval_sim.get_state if self.sim is not None else None  # the ensemble plans from obs
-        return play_episode(self.eval_env, mpc.act, start, on_reset=mpc.reset, state=state)
+        return play_episode(self.eval_env, mpc.act, start, on_reset=mpc.reset, state=state, frames=frames)
 
     def play_episodes(
         self, episodes: int, seed: int | None = None, num_envs: int | None = None
@@ -307,7 +308,7 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
         if self.sim is None:
             return None
         sim = self.eval_sim
-        return lambda venv: np.stack([sim.get_state(e) for e in venv.envs])
+        return lambda venv: sim.get_states(venv.envs)
 
     def _make_mpc(
         self,
@@ -492,10 +493,7 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
             mpc = self._make_mpc(planner, sim, gen, cfg.seed + 70_000 + n)
             for i in range(cfg.eval_episodes):
                 frames: list[np.ndarray] | None = [] if record and i == 0 else None
-                ep = play_episode(
-                    self.eval_env, mpc.act, seed + i, on_reset=mpc.reset,
-                    state=sim.get_state if sim is not None else None, frames=frames,
-                )  # fmt: skip
+                ep = self.play_mpc(mpc, seed + i, frames)
                 self._eval_plan_ms = list(mpc.plan_ms)  # reset each episode: the last one's, as before
                 yield ep, list(mpc.step_shares), frames
             return

@@ -101,6 +101,11 @@ class MujocoSimulator(SequenceModel):
         self._warm[key] = np.array(data.qacc_warmstart, dtype=np.float64)
         return state
 
+    def get_states(self, envs: Any) -> np.ndarray:
+        """``(B, nstate)``: :meth:`get_state` of each of ``envs`` (a sync vector env's
+        ``envs``, whose states a batch plans from), each one's warm start remembered."""
+        return np.stack([self.get_state(env) for env in envs])
+
     def set_state(self, env: Any, state: Any) -> None:
         """Put a MuJoCo env's data into ``state (nstate,)`` and recompute derived quantities."""
         data = getattr(env, "unwrapped", env).data

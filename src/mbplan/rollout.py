@@ -534,13 +534,15 @@ class TrajectorySampler(Rollout):
             c = self.cost(x, u, nxt)
             if self.discount != 1.0:
                 c = c * self.discount**t
-            total = total + torch.where(alive, c, torch.zeros_like(c))
-            if self.terminated is not None:
+            if self.terminated is None:  # every particle stays alive: no selection to make
+                total = total + c
+            else:
+                total = total + torch.where(alive, c, torch.zeros_like(c))
                 alive = alive & ~self.terminated(nxt)
             x = nxt
         if self.terminal_cost is not None:
             v = self.terminal_cost(x) * self.discount**h
-            total = total + torch.where(alive, v, torch.zeros_like(v))
+            total = total + (v if self.terminated is None else torch.where(alive, v, torch.zeros_like(v)))
         return total.reshape(b, n, p)
 
     def __call__(self, state: Tensor, actions: Tensor) -> Tensor:

@@ -196,6 +196,25 @@ def test_predict_reuses_its_buffers_yet_reads_the_current_weights():
     assert torch.allclose(after, before + 1.0, atol=1e-6)
 
 
+def test_predict_follows_the_weights_after_the_module_is_moved_or_cast():
+    ens = ProbabilisticEnsemble(2, 1, num_members=2, hidden=4, depth=1, seed=0)
+    x = torch.randn(5, 2)
+    ens.set_inference_dtype(torch.bfloat16)
+    ens.predict(x)  # makes the bfloat16 copies of the float32 weights
+    ens.to(torch.float64)
+    with torch.no_grad():
+        ens.weights[-1] += 1.0  # the float64 weights, edited in place
+    ens.set_inference_dtype(None)
+    mean, _ = ens.predict(x.double())
+    with torch.no_grad():
+        mean_n, _ = ens(((x.double() - ens.x_mean) / ens.x_std).expand(2, -1, -1))
+    assert mean.dtype == torch.float64
+    assert torch.allclose(mean, mean_n * ens.y_std + ens.y_mean, atol=1e-12)
+    ens.set_inference_dtype(torch.bfloat16)  # copies of the float64 weights, edit included
+    low, _ = ens.predict(x.double())
+    assert torch.allclose(low, mean, atol=0.1)
+
+
 def test_buffers_made_under_a_planners_inference_mode_do_not_break_a_predict_outside_it():
     ens = ProbabilisticEnsemble(2, 1, num_members=2, hidden=4, depth=1, seed=0)
     x = torch.randn(5, 2)

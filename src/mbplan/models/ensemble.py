@@ -104,6 +104,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
                                   b=1.0 / math.sqrt(d_in), generator=g)  # fmt: skip
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(num_members, 1, d_out)))
+        self._pairs = list(zip(self.weights, self.biases, strict=True))
         self.max_logvar = nn.Parameter(torch.full((1, 1, out_dim), 0.5))
         self.min_logvar = nn.Parameter(torch.full((1, 1, out_dim), -10.0))
         self.register_buffer("x_mean", torch.zeros(in_dim))
@@ -148,15 +149,22 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         self.inference_dtype = dtype
         self._cast = None
 
+    def _apply(self, fn: Any, recurse: bool = True) -> Any:
+        """As ``nn.Module._apply`` (``to``, ``cuda``, ...), listing the layers again."""
+        out = super()._apply(fn, recurse)
+        self._pairs = list(zip(self.weights, self.biases, strict=True))
+        self._cast = None
+        return out
+
     def _inference_weights(self) -> list[tuple[Tensor, Tensor]]:
+        """Each layer's ``(weight, bias)`` for :meth:`_infer`, which runs without autograd:
+        the parameters themselves, listed once (a ``ParameterList``'s indexing costs
+        microseconds, eight times a forward), or their copies in ``inference_dtype``."""
         dtype = self.inference_dtype
-        if dtype is None or dtype == self.weights[0].dtype:
-            return [(w.detach(), b.detach()) for w, b in zip(self.weights, self.biases, strict=True)]
+        if dtype is None or dtype == self._pairs[0][0].dtype:
+            return self._pairs
         if self._cast is None:
-            self._cast = [
-                (w.detach().to(dtype), b.detach().to(dtype))
-                for w, b in zip(self.weights, self.biases, strict=True)
-            ]
+            self._cast = [(w.detach().to(dtype), b.detach().to(dtype)) for w, b in self._pairs]
         return self._cast
 
     def _buffer(self, layer: int, shape: tuple[int, ...], like: Tensor) -> Tensor:
@@ -171,7 +179,10 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         return buf
 
     def _infer(self, x_norm: Tensor) -> tuple[Tensor, Tensor]:
-        """:meth:`forward` without autograd, into reused buffers, in ``inference_dtype``."""
+        """:meth:`forward` without autograd, into reused buffers, in ``inference_dtype``.
+
+        The mean it returns is a view of the last layer's buffer, which the next call
+        overwrites: :meth:`predict` reads it at once."""
         weights = self._inference_weights()
         h = x_norm.to(weights[0][0].dtype)
         act_ = INPLACE_ACTIVATIONS[self.activation]
@@ -184,21 +195,23 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
             h = out
         h = h.to(self.max_logvar.dtype)
         if not self.probabilistic:
-            return h.clone(), torch.full_like(h, -math.inf)
+            return h, torch.full_like(h, -math.inf)
         raw = h[..., self.out_dim :]
-        logvar = self.max_logvar - F.softplus(self.max_logvar - raw)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
-        return h[..., : self.out_dim].clone(), logvar
+        max_logvar, min_logvar = self.max_logvar, self.min_logvar
+        logvar = max_logvar - F.softplus(max_logvar - raw)
+        logvar = min_logvar + F.softplus(logvar - min_logvar)
+        return h[..., : self.out_dim], logvar
 
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Denormalised mean and variance ``(E, B, out)``; no gradient."""
         xe = self._as_members(x.to(self.x_mean.dtype))
         if xe.shape[-1] != self.in_dim:
             raise ValueError(f"inputs must have {self.in_dim} features, got {xe.shape[-1]}")
+        y_std = self.y_std
         with torch.no_grad():
             mean_n, logvar_n = self._infer((xe - self.x_mean) / self.x_std)
-            mean = mean_n * self.y_std + self.y_mean
-            var = torch.exp(logvar_n) * self.y_std**2
+            mean = mean_n * y_std + self.y_mean  # a new tensor: the buffer's view is read here
+            var = torch.exp(logvar_n) * y_std**2
         return mean, var
 
     def load_state_dict(self, *args: Any, **kwargs: Any) -> Any:

@@ -23,8 +23,8 @@ Run: ``python benchmarks/mbpo.py --env InvertedPendulum-v5 --steps 3000 --seeds 
 ``--speed --env Hopper-v5`` only times 500 env steps at G = 20 after 1 000 random ones
 (a refit and 100 000-state rollouts every 250 steps), split into SAC updates, model
 work and the rest; ``--record FILE`` adds the floor (the updates' matrix products alone at
-the run's sizes, timed in the same process, plus the products' share of one more model
-round applied to the model's seconds) and appends both to a CSV
+the run's sizes, timed through the protocol after every 25 learning steps, plus the
+products' share of one more model round applied to the model's seconds) and appends both to a CSV
 (``benchmarks/records.py``). Runs go one after another; two at once on a 2-core machine only
 with ``OMP_NUM_THREADS=1`` each (two multi-threaded torch jobs slow each other ~40×).
 """
@@ -78,6 +78,10 @@ def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> di
     )
 
 
+#: With ``--record``, the updates' products alone are timed after every this many learning steps.
+FLOOR_EVERY = 25
+
+
 def speed(
     env: str,
     learning_steps: int,
@@ -89,7 +93,13 @@ def speed(
 ) -> None:
     """Seconds per env step at G = 20 once learning runs, with where the time goes
     (``compile``: the SAC update compiled before the clock starts; ``bfloat16``:
-    its hidden-to-hidden products in bfloat16)."""
+    its hidden-to-hidden products in bfloat16).
+
+    With ``record``, the updates' floor is measured through the protocol, not after
+    it: after every :data:`FLOOR_EVERY` learning steps, G updates' products alone
+    (:class:`sac_update.Products`) run and are timed, so a slower spell of a shared
+    machine slows the floor as much as the steps beside it. That time is taken out of
+    the protocol's wall clock."""
     starts = 1000
     every = math.gcd(starts, learning_steps)  # an evaluation row where learning starts and at the end
     cfg = MBPOConfig.for_env(env, total_steps=starts + learning_steps, seed=seed, learning_starts=starts,
@@ -98,14 +108,27 @@ def speed(
     agent = MBPO(cfg, out / f"speed_{env}_seed{seed}", quiet=True)
     print(f"{env}: " + "; ".join(c.line(k) for k, c in agent.speed.items()), flush=True)
     agent.learner.warm_up(cfg.batch_size)
-    update = agent.learner.update
-    spent = [0.0]
+    update, g = agent.learner.update, cfg.gradient_steps
+    products = None
+    if record is not None:
+        from sac_update import Learner, Products, batches, ms_per_update
+
+        fresh = type(agent.learner)(agent.obs_dim, agent.act_dim, agent.config, seed)
+        products = Products(Learner(fresh, batches(20, seed, agent.obs_dim, agent.act_dim)))
+        ms_per_update(products, 10)  # its operands warm
+    spent = dict(updates=0.0, floor=0.0, samples=0, count=0)
 
     def timed(batch: Any) -> dict[str, float]:
         t0 = time.perf_counter()
         result = update(batch)
         if agent.steps > starts:  # the updates of the timed steps only
-            spent[0] += time.perf_counter() - t0
+            spent["updates"] += time.perf_counter() - t0
+            spent["count"] += 1
+            if products is not None and spent["count"] % (g * FLOOR_EVERY) == 0:
+                t1 = time.perf_counter()
+                products.run(g)
+                spent["floor"] += time.perf_counter() - t1
+                spent["samples"] += 1
         return result
 
     agent.learner.update = timed
@@ -113,17 +136,22 @@ def speed(
     with (agent.run.path / "progress.csv").open() as f:
         rows = list(csv.DictReader(f))
     start = next(r for r in rows if int(r["env_steps"]) == starts)
-    learn_s = float(rows[-1]["wall_s"]) - float(start["wall_s"])
+    learn_s = float(rows[-1]["wall_s"]) - float(start["wall_s"]) - spent["floor"]
     per_step = learn_s / learning_steps
     model = (summary["model_s"] - float(start["model_s"])) / learn_s
-    sac = spent[0] / learn_s
-    ms_update = 1e3 * spent[0] / (20 * learning_steps)
-    print(f"{env}: {per_step:.3f} s per env step at G=20 over {learning_steps} learning steps "
+    sac = spent["updates"] / learn_s
+    ms_update = 1e3 * spent["updates"] / (g * learning_steps)
+    print(f"{env}: {per_step:.3f} s per env step at G={g} over {learning_steps} learning steps "
           f"({ms_update:.1f} ms per SAC update; SAC updates {100 * sac:.0f}%, model refits and "
           f"rollouts {100 * model:.0f}%, the rest {100 * (1 - sac - model):.0f}%)", flush=True)  # fmt: skip
-    if record is not None:
+    if record is not None and products is not None:
+        if not spent["samples"]:
+            raise SystemExit(f"--speed-steps {learning_steps} is too few to time the floor "
+                             f"(it is timed every {FLOOR_EVERY} steps)")  # fmt: skip
         model_floor_s = model_floor(agent, summary["model_s"] - float(start["model_s"]), learning_steps)
-        update_floor(agent, cfg, seed, per_step, sac, model, learning_steps, model_floor_s, record)
+        products_ms = 1e3 * spent["floor"] / (spent["samples"] * g)
+        update_floor(agent, cfg, per_step, sac, model, ms_update, learning_steps, model_floor_s,
+                     products_ms, products.flop, int(spent["samples"]), record)  # fmt: skip
 
 
 def model_floor(agent: MBPO, model_s: float, learning_steps: int) -> float:
@@ -156,33 +184,31 @@ def model_floor(agent: MBPO, model_s: float, learning_steps: int) -> float:
     return share * model_s / learning_steps
 
 
-def update_floor(agent: MBPO, cfg: MBPOConfig, seed: int, per_step: float, sac: float, model: float,
-                 learning_steps: int, model_floor_s: float, record: str) -> None:  # fmt: skip
-    """The updates' floor (their matrix products alone at the run's sizes, timed in this
-    process) plus the model's, against the measured env step; appended to ``record``."""
+def update_floor(agent: MBPO, cfg: MBPOConfig, per_step: float, sac: float, model: float, ms_update: float,
+                 learning_steps: int, model_floor_s: float, products_ms: float, flop: float, samples: int,
+                 record: str) -> None:  # fmt: skip
+    """The updates' floor (their matrix products alone at the run's sizes, ``products_ms``
+    per update as timed through the protocol) plus the model's, against the measured env
+    step; appended to ``record``."""
     from records import append_rows
-    from sac_update import Learner, Products, batches, ms_per_update
 
     env = cfg.env
-    obs_dim, act_dim = agent.obs_dim, agent.act_dim
-    fresh = type(agent.learner)(obs_dim, act_dim, agent.config, seed)
-    products = Products(Learner(fresh, batches(20, seed, obs_dim, act_dim)))
-    ms_per_update(products, 10)
-    products_ms = float(np.median([ms_per_update(products, 10) for _ in range(5)]))
     g = cfg.gradient_steps
     updates_floor_s = g * products_ms / 1e3
     floor_s = updates_floor_s + model_floor_s
     ratio = per_step / floor_s
-    print(f"{env}: the updates' products alone {products_ms:.1f} ms, so {updates_floor_s:.3f} s per env "
-          f"step at G = {g}, {floor_s:.3f} s with the model's: the step is {ratio:.2f}x that floor "
-          f"({per_step / updates_floor_s:.2f}x the updates' alone)", flush=True)  # fmt: skip
+    print(f"{env}: the updates' products alone {products_ms:.2f} ms per update (timed {samples} times "
+          f"through the protocol; the updates ran {ms_update:.2f} ms, {ms_update / products_ms:.2f}x), so "
+          f"{updates_floor_s:.3f} s per env step at G = {g}, {floor_s:.3f} s with the model's: the step "
+          f"is {ratio:.2f}x that floor ({per_step / updates_floor_s:.2f}x the updates' alone)",
+          flush=True)  # fmt: skip
     speed = "; ".join(c.line(k) for k, c in agent.speed.items())
     row = dict(what=f"MBPO env step, {env}, speed protocol", figure=f"s per env step ({speed})",
                ms=f"{1e3 * per_step:.1f}", floor_ms=f"{1e3 * floor_s:.1f}", ratio=f"{ratio:.2f}",
-               gflops=f"{products.flop / products_ms / 1e6:.0f}")  # fmt: skip
+               gflops=f"{flop / products_ms / 1e6:.0f}")  # fmt: skip
     settings = (f"1 000 random steps, {learning_steps} at G = {g}; SAC updates {100 * sac:.0f}%, "
-                f"model {100 * model:.0f}%; floor: updates {1e3 * updates_floor_s:.1f} ms + model "
-                f"{1e3 * model_floor_s:.1f} ms")  # fmt: skip
+                f"model {100 * model:.0f}%; floor: updates {1e3 * updates_floor_s:.1f} ms (timed through "
+                f"the protocol) + model {1e3 * model_floor_s:.1f} ms")  # fmt: skip
     append_rows(record, [row], settings=settings, dtype="float32")
 
 

@@ -459,7 +459,10 @@ class TrajectorySampler(Rollout):
             noise = self._noise([(rows, x.shape[1])] * len(gens), gens, mix_mean, dim=0)
             return mix_mean + total_var.sqrt() * noise
         idx, valid, widths = self._groups(rows // self.num_particles, False, gens, x)
-        sample = self._grouped_step(x[idx], u[idx], widths, gens)
+        flat = idx.reshape(-1)  # index_select: the rows x[idx] takes, at a third of its cost
+        xg = x.index_select(0, flat).reshape(*idx.shape, x.shape[-1])
+        ug = u.index_select(0, flat).reshape(*idx.shape, u.shape[-1])
+        sample = self._grouped_step(xg, ug, widths, gens)
         nxt = torch.empty_like(x)
         nxt[idx[valid]] = sample[valid]
         return nxt
@@ -528,7 +531,7 @@ class TrajectorySampler(Rollout):
             u = acts[t]
             if grouped is not None:
                 sample = self._grouped_step(xg, ug[t], widths, gens)
-                nxt, xg = sample.reshape(-1, sample.shape[-1])[back], sample
+                nxt, xg = sample.reshape(-1, sample.shape[-1]).index_select(0, back), sample
             else:
                 nxt = self._step(x, u, gens)
             c = self.cost(x, u, nxt)

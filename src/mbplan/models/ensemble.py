@@ -122,8 +122,8 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
     def forward(self, x_norm: Tensor) -> tuple[Tensor, Tensor]:
         """Normalised mean and log-variance ``(E, B, out)`` from normalised ``(E, B, in)``."""
         h = x_norm
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+        last = len(self._pairs) - 1
+        for i, (w, b) in enumerate(self._pairs):
             h = torch.baddbmm(b, h, w)
             if i < last:
                 h = self.act(h)

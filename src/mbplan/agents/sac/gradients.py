@@ -95,7 +95,14 @@ def _q_backward(
             grads.append(d.sum(1, keepdim=True))
             grads.append(mm(inputs[i].transpose(1, 2), d))
         if i > 0:
-            d = relu_grad(mm(d, layers[i][0].transpose(1, 2)), inputs[i])
+            w_t = layers[i][0].transpose(1, 2)
+            if w_t.shape[1] == 1 and not torch.compiler.is_compiling():
+                # from the one-output layer the product is an outer one (K = 1): each entry is
+                # one multiplication, as the gemm makes it, at a sixth of its call's cost
+                back = d * w_t
+            else:
+                back = mm(d, w_t)
+            d = relu_grad(back, inputs[i])
     return grads[::-1], d
 
 

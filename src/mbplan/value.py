@@ -146,21 +146,13 @@ class ValueEnsemble(nn.Module):
             b = torch.empty(self.members, 1, d_out).uniform_(-bound, bound, generator=generator)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
-        # listed once: a ParameterList's indexing costs microseconds, twice a layer a pass
-        self._pairs = list(zip(self.weights, self.biases, strict=True))
-
-    def _apply(self, fn: Any, recurse: bool = True) -> Any:
-        """As ``nn.Module._apply`` (``to``, ``cuda``, ...), listing the layers again."""
-        out = super()._apply(fn, recurse)
-        self._pairs = list(zip(self.weights, self.biases, strict=True))
-        return out
 
     def forward(self, obs: Tensor) -> Tensor:
         """``(K, B)`` values of observations ``(B, no)`` (every member on the same rows) or
         ``(K, B, no)`` (member ``k`` on its own rows ``obs[k]``)."""
         x = obs.unsqueeze(0).expand(self.members, -1, -1) if obs.ndim == 2 else obs
-        n = len(self._pairs)
-        for i, (w, b) in enumerate(self._pairs):
+        n = len(self.weights)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = torch.baddbmm(b, x, w)
             if i < n - 1:
                 x = torch.relu(x)

@@ -122,8 +122,8 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
     def forward(self, x_norm: Tensor) -> tuple[Tensor, Tensor]:
         """Normalised mean and log-variance ``(E, B, out)`` from normalised ``(E, B, in)``."""
         h = x_norm
-        last = len(self._pairs) - 1
-        for i, (w, b) in enumerate(self._pairs):
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             h = torch.baddbmm(b, h, w)
             if i < last:
                 h = self.act(h)
@@ -159,7 +159,9 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
     def _inference_weights(self) -> list[tuple[Tensor, Tensor]]:
         """Each layer's ``(weight, bias)`` for :meth:`_infer`, which runs without autograd:
         the parameters themselves, listed once (a ``ParameterList``'s indexing costs
-        microseconds, eight times a forward), or their copies in ``inference_dtype``."""
+        microseconds, eight times a forward), or their copies in ``inference_dtype``.
+        :meth:`forward`, the path autograd and ``torch.func`` see, reads the
+        ``ParameterList``s as a module's forward does."""
         dtype = self.inference_dtype
         if dtype is None or dtype == self._pairs[0][0].dtype:
             return self._pairs

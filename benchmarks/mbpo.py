@@ -100,6 +100,9 @@ def speed(
     (:class:`sac_update.Products`) run and are timed, so a slower spell of a shared
     machine slows the floor as much as the steps beside it. That time is taken out of
     the protocol's wall clock."""
+    if record is not None and learning_steps < FLOOR_EVERY:
+        raise SystemExit(f"--speed-steps {learning_steps} is too few to time the floor beside "
+                         f"(it is timed every {FLOOR_EVERY} steps): give at least {FLOOR_EVERY}")  # fmt: skip
     starts = 1000
     every = math.gcd(starts, learning_steps)  # an evaluation row where learning starts and at the end
     cfg = MBPOConfig.for_env(env, total_steps=starts + learning_steps, seed=seed, learning_starts=starts,
@@ -145,9 +148,6 @@ def speed(
           f"({ms_update:.1f} ms per SAC update; SAC updates {100 * sac:.0f}%, model refits and "
           f"rollouts {100 * model:.0f}%, the rest {100 * (1 - sac - model):.0f}%)", flush=True)  # fmt: skip
     if record is not None and products is not None:
-        if not spent["samples"]:
-            raise SystemExit(f"--speed-steps {learning_steps} is too few to time the floor "
-                             f"(it is timed every {FLOOR_EVERY} steps)")  # fmt: skip
         model_floor_s = model_floor(agent, summary["model_s"] - float(start["model_s"]), learning_steps)
         products_ms = 1e3 * spent["floor"] / (spent["samples"] * g)
         update_floor(agent, cfg, per_step, sac, model, ms_update, learning_steps, model_floor_s,

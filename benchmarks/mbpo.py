@@ -147,7 +147,7 @@ def speed(
     print(f"{env}: {per_step:.3f} s per env step at G={g} over {learning_steps} learning steps "
           f"({ms_update:.1f} ms per SAC update; SAC updates {100 * sac:.0f}%, model refits and "
           f"rollouts {100 * model:.0f}%, the rest {100 * (1 - sac - model):.0f}%)", flush=True)  # fmt: skip
-    if record is not None and products is not None:
+    if products is not None:  # made where --record asks for the floor
         model_floor_s = model_floor(agent, summary["model_s"] - float(start["model_s"]), learning_steps)
         products_ms = 1e3 * spent["floor"] / (spent["samples"] * g)
         update_floor(agent, cfg, per_step, sac, model, ms_update, learning_steps, model_floor_s,

@@ -282,8 +282,10 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
 
     def _check_proposals(self, proposals: Tensor | None, horizon: int) -> Tensor | None:
         """Time-major ``(H, M, nu)`` clipped proposals, or None; a bad one is refused by name."""
-        if proposals is None:
-            return None
+        return None if proposals is None else self._checked_proposals(proposals, horizon)
+
+    def _checked_proposals(self, proposals: Tensor, horizon: int) -> Tensor:
+        """:meth:`_check_proposals` of proposals that are given."""
         p = torch.as_tensor(proposals, device=self.device, dtype=self.dtype)
         if p.ndim != 3 or p.shape[1] != horizon or p.shape[2] != self.nu or p.shape[0] < 1:
             raise ValueError(
@@ -308,8 +310,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 f"proposals of a batch must have shape (B={batch}, M, H={horizon}, nu={self.nu}), "
                 f"got {tuple(p.shape)}"
             )
-        checked = [self._check_proposals(q, horizon) for q in p.unbind(0)]
-        return [q for q in checked if q is not None]  # every one: none was None
+        return [self._checked_proposals(q, horizon) for q in p.unbind(0)]
 
     def with_proposals(self, samples: Tensor) -> tuple[Tensor, int]:
         """``samples (H, N, nu)`` with this plan's proposals appended as the last ``M``, and ``M``."""

@@ -54,7 +54,9 @@ def first_reaching(steps: list[int], returns: list[float], level: float, toleran
 def run_mbpo(env: str, steps: int, seed: int, out: Path, **overrides: Any) -> dict[str, Any]:
     cfg = MBPOConfig.for_env(env, total_steps=steps, seed=seed, **overrides)
     run_dir = out / f"mbpo_seed{seed}"
-    summary = MBPO(cfg, run_dir, quiet=True).train()
+    agent = MBPO(cfg, run_dir, quiet=True)
+    cfg = agent.config  # G and the speed settings as this machine settled them
+    summary = agent.train()
     with (run_dir / "progress.csv").open() as f:
         rows = list(csv.DictReader(f))
     # seconds per env step once learning runs: from the first evaluation after the

@@ -12,12 +12,21 @@ import pytest
 import torch
 
 from mbplan import speed
-from mbplan.agents.mbpo import MBPOConfig
+from mbplan.agents.mbpo import MBPO, MBPOConfig
 from mbplan.agents.pets import PETS, PETSConfig
 from mbplan.agents.sac import SACConfig
 from mbplan.runs import RunError
-from mbplan.speed import Choice, Compiled, choose_bfloat16, choose_compile, choose_particles, rollout_saving_s
+from mbplan.speed import (
+    Choice,
+    Compiled,
+    choose_bfloat16,
+    choose_compile,
+    choose_gradient_steps,
+    choose_particles,
+    rollout_saving_s,
+)
 
+from .agents.test_mbpo import SMALL
 from .agents.test_pets import TINY
 
 
@@ -180,6 +189,54 @@ def test_particles_auto_follow_what_the_device_multiplies(monkeypatch):
         20, "auto: AMX multiplies fast, the PETS paper's count"
     )
     assert choose_particles(3, members=5) == Choice(3, "as given")
+
+
+def test_mbpo_updates_auto_follow_what_the_device_multiplies(monkeypatch):
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
+    assert choose_gradient_steps(None, 20, 10) == Choice(
+        10, "auto: this CPU multiplies in float32, the task's 10 (--gradient-steps 20: MBPO's)"
+    )
+    assert choose_gradient_steps(None, 20, None) == Choice(20, "auto: MBPO's 20")
+    assert choose_gradient_steps(None, 20, 20) == Choice(20, "auto: MBPO's 20")
+    assert choose_gradient_steps(30, 20, 10) == Choice(30, "as given")
+    # the run's compile counts its updates at the G it takes
+    ip = MBPOConfig.for_env("InvertedPendulum-v5", total_steps=5000).speed()
+    assert ip["gradient_steps"].value == 10 and "45000 updates" in ip["compile"].why
+    assert MBPOConfig.for_env("InvertedPendulum-v5", total_steps=5000).updates() == 45000
+    assert MBPOConfig.for_env("Hopper-v5").speed()["gradient_steps"].value == 20
+    given = MBPOConfig.for_env("InvertedPendulum-v5", total_steps=5000, gradient_steps=20).speed()
+    assert given["gradient_steps"] == Choice(20, "as given") and "90000 updates" in given["compile"].why
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": "AMX")
+    assert choose_gradient_steps(None, 20, 10) == Choice(20, "auto: AMX multiplies fast, MBPO's 20")
+    assert MBPOConfig.for_env("InvertedPendulum-v5").speed()["gradient_steps"].value == 20
+
+
+def test_mbpo_updates_auto_are_taken_recorded_and_kept_on_resume(tmp_path, monkeypatch):
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": None)
+    small = {**SMALL, "total_steps": 150, "gradient_steps": None, "float32_gradient_steps": 3}
+    cfg = MBPOConfig(env="Pendulum-v1", **small)  # the task's G (30) left out: auto
+    first = MBPO(cfg, tmp_path / "run", quiet=True)
+    assert first.config.gradient_steps == 3
+    updates = []
+    real_update = first.learner.update
+    first.learner.update = lambda batch: (updates.append(len(batch)), real_update(batch))[1]  # type: ignore[method-assign]
+    first.train()
+    assert len(updates) == 3 * 51  # 3 updates on each learning step, steps 100 to 150
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["gradient_steps"] == 3
+    # resumed where the hardware multiplies fast: the run keeps its 3, whatever the float32 count
+    monkeypatch.setattr(speed, "bfloat16_hardware", lambda device="cpu": "AMX")
+    more = dataclasses.replace(cfg, total_steps=300, bfloat16=False, float32_gradient_steps=4)
+    assert MBPO(more, tmp_path / "other", quiet=True).config.gradient_steps == 20
+    resumed = MBPO(more, tmp_path / "run", quiet=True)
+    summary = resumed.train(resume=True)
+    assert resumed.config.gradient_steps == 3
+    assert summary["speed"]["gradient_steps"] == "gradient_steps: 3 (auto: as the run was started)"
+    assert summary["env_steps"] == 300
+    # given on resume, a different count is a changed setting
+    with pytest.raises(RunError, match="gradient_steps"):
+        MBPO(
+            dataclasses.replace(more, total_steps=450, gradient_steps=5), tmp_path / "run", quiet=True
+        ).train(resume=True)
 
 
 def test_pets_particles_auto_is_recorded_and_a_resume_keeps_them(tmp_path, monkeypatch):

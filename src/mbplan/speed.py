@@ -22,6 +22,9 @@ user are kept as they are (``--compile``, ``--no-compile``, ``--bfloat16``,
   ensemble's products are fast (native bfloat16, or a GPU), one per member where a CPU
   multiplies them in float32, which is 4x less arithmetic at the same return (measured on
   Pendulum and the cart-pole swing-up, BENCHMARKS.md).
+- **MBPO's updates per env step** (:func:`choose_gradient_steps`): MBPO's 20 where the
+  products are fast; on a CPU that multiplies in float32, the count a task names for it,
+  where its return was measured to hold (InvertedPendulum: the MBPO paper's own 10).
 
 :class:`Compiled` is the fallback at run time: a ``torch.compile`` that fails (a broken
 toolchain, an operator inductor cannot lower) runs the function eagerly from then on,
@@ -52,6 +55,7 @@ __all__ = [
     "choose_bfloat16",
     "choose_compile",
     "choose_particles",
+    "choose_gradient_steps",
     "compiler_missing",
     "rollout_saving_s",
     "sac_update_saving_s",
@@ -207,6 +211,35 @@ def choose_particles(value: int | None, members: int, device: str | torch.device
     fewer = min(PAPER_PARTICLES, members)
     why = f"auto: this CPU multiplies in float32, one per member (--particles {PAPER_PARTICLES}: the paper's)"
     return Choice(fewer, why)
+
+
+def choose_gradient_steps(
+    value: int | None, default: int, float32: int | None, device: str | torch.device = "cpu"
+) -> Choice[int]:
+    """MBPO's SAC updates per env step (G) as given, or (None) by what the device multiplies.
+
+    The updates' products are most of an MBPO step, so where a CPU multiplies them in
+    float32 they set its time: on a 2-core AVX2 EPYC, 20 updates of InvertedPendulum's
+    sizes take ~0.11 s per env step in products alone (BENCHMARKS.md). A task may name
+    a smaller G for such a CPU (``float32_gradient_steps``), where its return was
+    measured to hold at it; the run then takes that one. Elsewhere, and for a task that
+    names none, the run keeps ``default``.
+
+    Args:
+        value: the setting (None: auto).
+        default: MBPO's G where the products are fast.
+        float32: the task's G on a CPU without native bfloat16 (None: ``default`` there too).
+        device: where the run computes.
+    """
+    if value is not None:
+        return Choice(int(value), "as given")
+    hw = bfloat16_hardware(device)
+    if hw is not None or torch.device(device).type == "cuda":
+        return Choice(default, f"auto: {hw or 'the GPU'} multiplies fast, MBPO's {default}")
+    if float32 is None or float32 == default:
+        return Choice(default, f"auto: MBPO's {default}")
+    why = f"auto: this CPU multiplies in float32, the task's {float32} (--gradient-steps {default}: MBPO's)"
+    return Choice(int(float32), why)
 
 
 def choose_compile(

@@ -40,8 +40,8 @@ def test_rollout_schedule_is_linear_between_its_epochs():
 
 def test_defaults_come_from_the_paper_configs():
     hopper = MBPOConfig.for_env("Hopper-v5")
-    assert (hopper.gradient_steps, hopper.rollout_schedule, hopper.target_entropy) == (
-        20,
+    assert (hopper.gradient_steps_choice().value, hopper.rollout_schedule, hopper.target_entropy) == (
+        20,  # on any machine: Hopper names no other count for a float32 CPU
         (20, 150, 1, 15),
         -1.0,
     )
@@ -58,7 +58,10 @@ def test_defaults_come_from_the_paper_configs():
         4,
         200,
     )
-    assert MBPOConfig.for_env("InvertedPendulum-v5").gradient_steps == 20  # the paper: 10 (measured slower)
+    # auto: 20 where the products are fast; the paper's 10 where a CPU multiplies in float32
+    ip = MBPOConfig.for_env("InvertedPendulum-v5")
+    assert (ip.gradient_steps, ip.float32_gradient_steps) == (None, 10)
+    assert hopper.float32_gradient_steps is None
     pendulum = MBPOConfig.for_env("Pendulum-v1", gradient_steps=None)
     assert (pendulum.gradient_steps, pendulum.model_train_freq, pendulum.rollout_schedule) == (
         30,

@@ -45,14 +45,17 @@ from mbplan.models.ensemble import ensemble_dynamics, member_groups
 from mbplan.models.learned_task import REWARDS, refit, task_for
 from mbplan.runs import read_file
 from mbplan.settings import SettingError, setting
+from mbplan.speed import Choice, choose_gradient_steps
 from mbplan.tasks import Task, agent_settings, resolve_reward
 from mbplan.training import IMPROVEMENT, STOP_ON
 
 #: The per-env defaults live on each task (``Task.settings`` for ``"mbpo"``); why they are what
 #: they are. From the MBPO paper's configurations where it has the env
-#: (InvertedPendulum: 250-step epochs, k = 1, and G = 20, the issue's default, where
-#: the paper's config has 10: measured, 20 reaches the 1 000 ceiling after a median
-#: 1 750 env steps on 3 seeds against 2 250 with 10; Hopper: k from 1 to
+#: (InvertedPendulum: 250-step epochs, k = 1, and G = 20, where the paper's config has
+#: 10: measured, 20 reaches the 1 000 ceiling after a median 1 750 env steps on 3 seeds
+#: against 2 250 with 10; on a CPU that multiplies in float32 it takes the paper's 10,
+#: which halves the products that set the step's time there and holds the same return
+#: within 5 000 steps (BENCHMARKS.md, "The commands as typed"); Hopper: k from 1 to
 #: 15 over epochs 20-100, target entropy -1; HalfCheetah: k = 1, target entropy -3;
 #: 5 000 random steps first on the locomotion tasks). Pendulum is not in the paper: its
 #: episodes are 200 steps and it starts learning after one random episode; its smooth
@@ -76,6 +79,8 @@ from mbplan.training import IMPROVEMENT, STOP_ON
 #: holdout their figures were measured with. The rollout schedule counts epochs from
 #: the end of the random phase, as the paper's epoch counter does, and Hopper's is the
 #: paper's ``[20, 150, 1, 15]``.
+#: MBPO's G where the updates' products are fast (the paper's Hopper and HalfCheetah count).
+GRADIENT_STEPS = 20
 #: Rows per ensemble call during rollouts (bounds the forward's memory).
 ROLLOUT_CHUNK = 25_000
 
@@ -85,7 +90,12 @@ class MBPOConfig(SACConfig):
     """MBPO's settings: SAC's (see :class:`SACConfig`) and the model's.
 
     Attributes:
-        gradient_steps: G, SAC updates per env step.
+        gradient_steps: G, SAC updates per env step; unset (auto; None from Python): MBPO's
+            20, or ``float32_gradient_steps`` on a CPU that multiplies in float32
+            (mbplan.speed.choose_gradient_steps).
+        float32_gradient_steps: the G an auto run takes on a CPU without native
+            bfloat16, where its products run in float32 and set the step's time; a task
+            names it where its return was measured to hold there (None: 20 there too).
         model_train_freq: env steps between model refits and rollouts.
         epoch_length: env steps per epoch (the unit of the rollout schedule and of
             the model buffer's retention).
@@ -119,7 +129,8 @@ class MBPOConfig(SACConfig):
             bfloat16 natively (measured to learn as float32 does: BENCHMARKS.md).
     """
 
-    gradient_steps: int = setting(20, low=1)
+    gradient_steps: int | None = setting(None, low=1)  # type: ignore[assignment]
+    float32_gradient_steps: int | None = setting(None, low=1)
     model_train_freq: int = setting(250, low=1)
     epoch_length: int = setting(1000, low=1)
     rollout_batch_size: int = setting(100_000, low=1)
@@ -153,6 +164,21 @@ class MBPOConfig(SACConfig):
             )
         if self.learning_starts < 1:
             raise SettingError("learning_starts must be >= 1 for MBPO (real steps before its first model)")
+
+    def gradient_steps_choice(self) -> Choice[int]:
+        """G resolved for this device (:func:`~mbplan.speed.choose_gradient_steps`), and why."""
+        return choose_gradient_steps(
+            self.gradient_steps, GRADIENT_STEPS, self.float32_gradient_steps, self.device
+        )
+
+    def updates(self) -> int:
+        """As SAC's, at the G this device takes."""
+        return max(0, self.total_steps - self.learning_starts) * self.gradient_steps_choice().value
+
+    def speed(self) -> dict[str, Choice]:
+        """``gradient_steps`` resolved, then SAC's ``compile`` (its updates counted at that G)
+        and ``bfloat16``."""
+        return {"gradient_steps": self.gradient_steps_choice(), **super().speed()}
 
     @classmethod
     def for_env(cls, env: str | Task, **overrides: Any) -> MBPOConfig:
@@ -192,6 +218,10 @@ class MBPO(SAC, name="mbpo", config=MBPOConfig, label="MBPO"):
     def report(cls, summary: dict[str, Any]) -> str:
         return f"{super().report(summary)}, {summary['s_per_env_step']:.3f} s/env step"
 
+    # G left to auto keeps, on resume, what the run chose (on whatever CPU it started);
+    # the float32 count only feeds that choice, so it may differ from the checkpoint's
+    KEPT_CHOICES = (*SAC.KEPT_CHOICES, "gradient_steps")
+    FREE_SETTINGS = (*SAC.FREE_SETTINGS, "float32_gradient_steps")
     # settings older runs were made with before the setting existed
     LEGACY_SETTINGS = {
         **SAC.LEGACY_SETTINGS,
@@ -334,6 +364,7 @@ class MBPO(SAC, name="mbpo", config=MBPOConfig, label="MBPO"):
         # updates, and each buffer's generator yields the same indices drawn at once as
         # drawn batch by batch, so this is the same sampling with one gather, not 2 G.
         g, b = cfg.gradient_steps, cfg.batch_size
+        assert g is not None  # settled when the run was made
         n_real = int(round(b * cfg.real_ratio))
         if n_real >= b or len(self.model_buffer) == 0:
             batches = _blocks(self.buffer.sample(g * b), g)

@@ -255,6 +255,7 @@ class InvertedPendulumTask(MujocoTask):
             learning_starts=500,
             eval_every=250,
             rollout_schedule=(1, 15, 1, 1),
+            float32_gradient_steps=10,  # the paper's G for it: same return, half the products
             model_patience=25,
             model_stop_on="nll",
             model_min_improvement=0.0,

@@ -16,7 +16,7 @@ import sys
 from collections.abc import Callable, Iterator
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -41,9 +41,9 @@ class SAC(RunLoop, name="sac", config=SACConfig, label="SAC"):
     and ``task`` (found for ``config.env`` when None; a plain Gymnasium id needs none)."""
 
     help = "soft actor-critic (model-free baseline)"
-    FREE_SETTINGS = ("total_steps", "device", "compile", "video", "video_every")
+    FREE_SETTINGS: ClassVar[tuple[str, ...]] = ("total_steps", "device", "compile", "video", "video_every")
     LEGACY_SETTINGS = {"bfloat16": False, "gradients": "manual"}  # before they existed
-    KEPT_CHOICES = ("bfloat16",)
+    KEPT_CHOICES: ClassVar[tuple[str, ...]] = ("bfloat16",)
     bar_unit = "step"
 
     @classmethod
@@ -53,9 +53,9 @@ class SAC(RunLoop, name="sac", config=SACConfig, label="SAC"):
     def __init__(
         self, config: SACConfig, out: str | Path, quiet: bool = False, task: Task | None = None
     ) -> None:
-        # compile and bfloat16 left to auto are settled now, for this machine and this run
+        # compile and bfloat16 (and MBPO's G) left to auto are settled now, for this machine and this run
         speed = config.speed()
-        config = dataclasses.replace(config, compile=speed["compile"].value, bfloat16=speed["bfloat16"].value)
+        config = dataclasses.replace(config, **{name: choice.value for name, choice in speed.items()})
         super().__init__(config, out, quiet, speed)
         # SAC needs no torch cost: a plain Gymnasium id without a task is built by gym.make
         self.task = find_task(config.env) if task is None else task

@@ -20,13 +20,14 @@ share spent refitting the model and rolling it out.
 
 Run: ``python benchmarks/mbpo.py --env InvertedPendulum-v5 --steps 3000 --seeds 0 1 2
 --sac-results runs/bench_sac_ip/results.json [--level 1000] [--out runs/bench_mbpo]``;
-``--speed --env Hopper-v5`` only times 500 env steps at G = 20 after 1 000 random ones
-(a refit and 100 000-state rollouts every 250 steps), split into SAC updates, model
-work and the rest; ``--record FILE`` adds the floor (the updates' matrix products alone at
-the run's sizes, timed through the protocol after every 25 learning steps, plus the
-products' share of one more model round applied to the model's seconds) and appends both to a CSV
-(``benchmarks/records.py``). Runs go one after another; two at once on a 2-core machine only
-with ``OMP_NUM_THREADS=1`` each (two multi-threaded torch jobs slow each other ~40×).
+``--speed --env Hopper-v5`` only times 500 env steps at G = 20 (``--gradient-steps``:
+another G) after 1 000 random ones (a refit and 100 000-state rollouts every 250 steps),
+split into SAC updates, model work and the rest; ``--record FILE`` adds the floor (the
+updates' matrix products alone at the run's sizes, timed through the protocol after
+every 25 learning steps, plus the products' share of one more model round applied to the
+model's seconds) and appends both to a CSV (``benchmarks/records.py``). Runs go one
+after another; two at once on a 2-core machine only with ``OMP_NUM_THREADS=1`` each (two
+multi-threaded torch jobs slow each other ~40×).
 """
 
 from __future__ import annotations
@@ -92,8 +93,9 @@ def speed(
     compile: bool | None = False,
     bfloat16: bool | None = False,
     record: str | None = None,
+    gradient_steps: int = 20,
 ) -> None:
-    """Seconds per env step at G = 20 once learning runs, with where the time goes
+    """Seconds per env step at G = ``gradient_steps`` once learning runs, with where the time goes
     (``compile``: the SAC update compiled before the clock starts; ``bfloat16``:
     its hidden-to-hidden products in bfloat16).
 
@@ -108,7 +110,7 @@ def speed(
     starts = 1000
     every = math.gcd(starts, learning_steps)  # an evaluation row where learning starts and at the end
     cfg = MBPOConfig.for_env(env, total_steps=starts + learning_steps, seed=seed, learning_starts=starts,
-                             eval_every=every, eval_episodes=1, gradient_steps=20,
+                             eval_every=every, eval_episodes=1, gradient_steps=gradient_steps,
                              compile=compile, bfloat16=bfloat16)  # fmt: skip
     agent = MBPO(cfg, out / f"speed_{env}_seed{seed}", quiet=True)
     print(f"{env}: " + "; ".join(c.line(k) for k, c in agent.speed.items()), flush=True)
@@ -257,7 +259,11 @@ def main() -> None:
     p.add_argument("--level", type=float, help="the return to reach (default: SAC's final, per seed)")
     p.add_argument("--tolerance", type=float, default=0.05, help="relative slack below the level")
     p.add_argument("--out", type=Path, default=Path("runs/bench_mbpo"))
-    p.add_argument("--speed", action="store_true", help="only time env steps at G = 20 on --env")
+    p.add_argument(
+        "--speed",
+        action="store_true",
+        help="only time env steps on --env, at G = 20 unless --gradient-steps is given",
+    )
     p.add_argument("--speed-steps", type=int, default=500)
     p.add_argument("--compile", action="store_true", help="the SAC update compiled")
     p.add_argument(
@@ -277,6 +283,7 @@ def main() -> None:
             compile=None if args.defaults else args.compile,
             bfloat16=None if args.defaults else args.bfloat16,
             record=args.record,
+            gradient_steps=args.gradient_steps or 20,
         )
         return
     if args.sac_results is not None and args.sac_steps is not None:

@@ -183,6 +183,16 @@ def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> C
     return Choice(True, f"auto: {hw} runs bfloat16 products natively")
 
 
+def _fast_products(device: str | torch.device = "cpu") -> str | None:
+    """What makes ``device``'s products fast, for the particle and update counts: its native
+    bfloat16 (:func:`bfloat16_hardware`: ``"AMX"``, ...) or ``"the GPU"``; None on a CPU
+    that multiplies in float32."""
+    hw = bfloat16_hardware(device)
+    if hw is None and torch.device(device).type == "cuda":
+        return "the GPU"
+    return hw
+
+
 #: PETS's particles per sequence where the ensemble's products are fast (the PETS paper's).
 PAPER_PARTICLES = 20
 
@@ -205,9 +215,9 @@ def choose_particles(value: int | None, members: int, device: str | torch.device
     """
     if value is not None:
         return Choice(int(value), "as given")
-    hw = bfloat16_hardware(device)
-    if hw is not None or torch.device(device).type == "cuda":
-        return Choice(PAPER_PARTICLES, f"auto: {hw or 'the GPU'} multiplies fast, the PETS paper's count")
+    fast = _fast_products(device)
+    if fast is not None:
+        return Choice(PAPER_PARTICLES, f"auto: {fast} multiplies fast, the PETS paper's count")
     fewer = min(PAPER_PARTICLES, members)
     why = f"auto: this CPU multiplies in float32, one per member (--particles {PAPER_PARTICLES}: the paper's)"
     return Choice(fewer, why)
@@ -233,9 +243,9 @@ def choose_gradient_steps(
     """
     if value is not None:
         return Choice(int(value), "as given")
-    hw = bfloat16_hardware(device)
-    if hw is not None or torch.device(device).type == "cuda":
-        return Choice(default, f"auto: {hw or 'the GPU'} multiplies fast, MBPO's {default}")
+    fast = _fast_products(device)
+    if fast is not None:
+        return Choice(default, f"auto: {fast} multiplies fast, MBPO's {default}")
     if float32 is None or float32 == default:
         return Choice(default, f"auto: MBPO's {default}")
     why = f"auto: this CPU multiplies in float32, the task's {float32} (--gradient-steps {default}: MBPO's)"

@@ -199,6 +199,11 @@ def test_mbpo_updates_auto_follow_what_the_device_multiplies(monkeypatch):
     assert choose_gradient_steps(None, 20, None) == Choice(20, "auto: MBPO's 20")
     assert choose_gradient_steps(None, 20, 20) == Choice(20, "auto: MBPO's 20")
     assert choose_gradient_steps(30, 20, 10) == Choice(30, "as given")
+    # a GPU multiplies fast whatever its bfloat16 (the particles' rule too)
+    assert choose_gradient_steps(None, 20, 10, "cuda") == Choice(
+        20, "auto: the GPU multiplies fast, MBPO's 20"
+    )
+    assert choose_particles(None, members=5, device="cuda").value == 20
     # the run's compile counts its updates at the G it takes
     ip = MBPOConfig.for_env("InvertedPendulum-v5", total_steps=5000).speed()
     assert ip["gradient_steps"].value == 10 and "45000 updates" in ip["compile"].why

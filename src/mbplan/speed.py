@@ -183,14 +183,19 @@ def choose_bfloat16(value: bool | None, device: str | torch.device = "cpu") -> C
     return Choice(True, f"auto: {hw} runs bfloat16 products natively")
 
 
-def _fast_products(device: str | torch.device = "cpu") -> str | None:
-    """What makes ``device``'s products fast, for the particle and update counts: its native
-    bfloat16 (:func:`bfloat16_hardware`: ``"AMX"``, ...) or ``"the GPU"``; None on a CPU
-    that multiplies in float32."""
-    hw = bfloat16_hardware(device)
-    if hw is None and torch.device(device).type == "cuda":
-        return "the GPU"
-    return hw
+def _count_by_products(
+    value: int | None, fast: tuple[int, str], slow: tuple[int, str], device: str | torch.device
+) -> Choice[int]:
+    """A count as given, or (None) by what the device multiplies: ``fast = (count, whose)``
+    where its products are fast (native bfloat16, :func:`bfloat16_hardware`, or a GPU),
+    said as ``"auto: AMX multiplies fast, <whose>"``; ``slow = (count, why)`` on a CPU that
+    multiplies in float32. PETS's particles and MBPO's updates per env step are chosen so."""
+    if value is not None:
+        return Choice(int(value), "as given")
+    hw = bfloat16_hardware(device) or ("the GPU" if torch.device(device).type == "cuda" else None)
+    if hw is not None:
+        return Choice(fast[0], f"auto: {hw} multiplies fast, {fast[1]}")
+    return Choice(*slow)
 
 
 #: PETS's particles per sequence where the ensemble's products are fast (the PETS paper's).
@@ -213,14 +218,9 @@ def choose_particles(value: int | None, members: int, device: str | torch.device
         members: the ensemble's members E.
         device: where the run computes.
     """
-    if value is not None:
-        return Choice(int(value), "as given")
-    fast = _fast_products(device)
-    if fast is not None:
-        return Choice(PAPER_PARTICLES, f"auto: {fast} multiplies fast, the PETS paper's count")
-    fewer = min(PAPER_PARTICLES, members)
     why = f"auto: this CPU multiplies in float32, one per member (--particles {PAPER_PARTICLES}: the paper's)"
-    return Choice(fewer, why)
+    fast = (PAPER_PARTICLES, "the PETS paper's count")
+    return _count_by_products(value, fast, (min(PAPER_PARTICLES, members), why), device)
 
 
 def choose_gradient_steps(
@@ -241,15 +241,14 @@ def choose_gradient_steps(
         float32: the task's G on a CPU without native bfloat16 (None: ``default`` there too).
         device: where the run computes.
     """
-    if value is not None:
-        return Choice(int(value), "as given")
-    fast = _fast_products(device)
-    if fast is not None:
-        return Choice(default, f"auto: {fast} multiplies fast, MBPO's {default}")
     if float32 is None or float32 == default:
-        return Choice(default, f"auto: MBPO's {default}")
-    why = f"auto: this CPU multiplies in float32, the task's {float32} (--gradient-steps {default}: MBPO's)"
-    return Choice(int(float32), why)
+        slow = (default, f"auto: MBPO's {default}")
+    else:
+        why = (
+            f"auto: this CPU multiplies in float32, the task's {float32} (--gradient-steps {default}: MBPO's)"
+        )
+        slow = (int(float32), why)
+    return _count_by_products(value, (default, f"MBPO's {default}"), slow, device)
 
 
 def choose_compile(

@@ -171,9 +171,9 @@ class MBPOConfig(SACConfig):
             self.gradient_steps, GRADIENT_STEPS, self.float32_gradient_steps, self.device
         )
 
-    def updates(self) -> int:
-        """As SAC's, at the G this device takes."""
-        return max(0, self.total_steps - self.learning_starts) * self.gradient_steps_choice().value
+    def updates_per_step(self) -> int:
+        """The G this device takes (:meth:`gradient_steps_choice`)."""
+        return self.gradient_steps_choice().value
 
     def speed(self) -> dict[str, Choice]:
         """``gradient_steps`` resolved, then SAC's ``compile`` (its updates counted at that G)

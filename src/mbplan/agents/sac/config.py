@@ -82,8 +82,13 @@ class SACConfig:
             )
 
     def updates(self) -> int:
-        """The SAC updates the whole run takes (``gradient_steps`` per step after ``learning_starts``)."""
-        return max(0, self.total_steps - self.learning_starts) * self.gradient_steps
+        """The SAC updates the whole run takes: :meth:`updates_per_step` after each step
+        from ``learning_starts`` on."""
+        return max(0, self.total_steps - self.learning_starts) * self.updates_per_step()
+
+    def updates_per_step(self) -> int:
+        """The updates after each env step once learning runs: ``gradient_steps``."""
+        return self.gradient_steps
 
     def speed(self) -> dict[str, Choice]:
         """``compile`` and ``bfloat16`` resolved (:mod:`mbplan.speed`): what each is, and why."""

@@ -6,6 +6,10 @@
 beside it pytorch_mppi's ``MPPI.command`` over the same 10 episodes (same starts, N, H,
 λ, σ, and the same dynamics and cost callables). Per plan: the median over the run's
 plans; end to end: the process's wall time, imports and any compile included.
+``--rounds R`` then runs R - 1 more pairs of the two 10-episode runs, mbplan as typed
+and pytorch_mppi one right after the other, and reports each pair's ratio and their
+median: on a host whose speed drifts by half over minutes, a ratio of two runs taken
+minutes apart is partly the drift's.
 
 ``--readme``: every complete ``mbplan`` command in README.md's shell blocks (those
 without placeholders), run as written into a scratch ``--out``, with its wall time.
@@ -97,7 +101,20 @@ def peer_episodes(episodes: int) -> dict[str, Any]:
     )
 
 
-def mppi(scratch: Path) -> dict[str, Any]:
+def as_typed_10(scratch: Path, name: str) -> dict[str, Any]:
+    """``MPPI_CMD`` for 10 episodes as typed, one fresh process."""
+    r = run_cli([*MPPI_CMD, "--episodes", "10"], scratch / name)
+    s = r["summary"]
+    return dict(
+        process_s=r["process_s"],
+        plan_ms_median=s["plan_ms_median"],
+        first_plan_ms=s["first_plan_ms"],
+        returns=s["episode_returns"],
+        compile=s["speed"]["compile"],
+    )
+
+
+def mppi(scratch: Path, rounds: int = 1) -> dict[str, Any]:
     results: dict[str, Any] = {}
     for episodes in (1, 10):
         variants: list[tuple[str, list[str], dict[str, str]]] = [
@@ -135,6 +152,18 @@ def mppi(scratch: Path) -> dict[str, Any]:
     )
     ours = results["10 episodes, as typed"]
     print(f"per plan, as typed: {peer['plan_ms_median'] / ours['plan_ms_median']:.2f}x pytorch_mppi's rate")
+    pairs = [dict(ours_ms=ours["plan_ms_median"], peer_ms=peer["plan_ms_median"])]
+    for r in range(1, rounds):
+        mine, theirs = as_typed_10(scratch, f"mppi_round_{r}"), peer_episodes(10)
+        ms, peer_ms = mine["plan_ms_median"], theirs["plan_ms_median"]
+        print(f"round {r + 1}: as typed {ms:6.2f} ms, pytorch_mppi {peer_ms:6.2f} ms: {peer_ms / ms:.2f}x")
+        pairs.append(dict(ours_ms=ms, peer_ms=peer_ms))
+    for pair in pairs:
+        pair["ratio"] = pair["peer_ms"] / pair["ours_ms"]
+    if rounds > 1:
+        median = float(np.median([pair["ratio"] for pair in pairs]))
+        results["pairs"] = dict(rounds=pairs, median_ratio=median)
+        print(f"per plan, as typed, {rounds} pairs: median {median:.2f}x pytorch_mppi's rate", flush=True)
     return results
 
 
@@ -184,6 +213,9 @@ def readme(scratch: Path, skip: str | None) -> dict[str, Any]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--mppi", action="store_true", help="MPPI N=8192 H=40 as typed, against pytorch_mppi")
+    p.add_argument(
+        "--rounds", type=int, default=1, help="with --mppi: pairs of 10-episode runs (as typed, peer) to take"
+    )
     p.add_argument("--readme", action="store_true", help="every complete command of README.md")
     p.add_argument("--skip", default=None, help="with --readme: leave out the commands this regex finds")
     p.add_argument("--out", default=None, help="write the results as JSON here")
@@ -196,7 +228,7 @@ def main() -> None:
     results: dict[str, Any] = dict(machine=machine)
     with tempfile.TemporaryDirectory() as tmp:
         if args.mppi:
-            results["mppi"] = mppi(Path(tmp))
+            results["mppi"] = mppi(Path(tmp), args.rounds)
         if args.readme:
             results["readme"] = readme(Path(tmp), args.skip)
     if args.out:

@@ -26,6 +26,8 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from mbplan.fused_adam import FusedAdamStep
+
 #: The holdout scores early stopping can watch (:attr:`TrainConfig.stop_on`).
 STOP_ON = ("nll", "mse")
 #: How an epoch's holdout scores count as an improvement (:attr:`TrainConfig.improvement`).
@@ -113,10 +115,15 @@ class TrainingMetrics:
 
 
 def _holdout_scores(model: Any, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-member MSE and NLL ``(E,)`` on normalised holdout data ``(n, .)``."""
+    """Per-member MSE and NLL ``(E,)`` on normalised holdout data ``(n, .)``.
+
+    The forward is the prediction path's in the weights' own dtype: the same products
+    and activations as ``model(x)``, written into buffers kept between epochs instead
+    of a fresh ``(E, n, hidden)`` tensor per layer (a tenth of an epoch at MBPO's sizes
+    went to those)."""
     with torch.no_grad():
         xe = x.unsqueeze(0).expand(model.num_members, -1, -1)
-        mean, logvar = model(xe)
+        mean, logvar = model.forward_no_grad(xe)
         sq = (mean - y) ** 2
         mse = sq.mean(dim=(1, 2))
         if model.probabilistic:
@@ -170,11 +177,17 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
     else:
         member_rows = train_idx.unsqueeze(0).expand(e, -1)
     # fused: one kernel per step for all the members' tensors instead of a dozen small
-    # ops per tensor (~10% of an epoch at MBPO's sizes); the same Adam arithmetic
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
+    # ops per tensor (~10% of an epoch at MBPO's sizes); the same Adam arithmetic, called
+    # directly on the gradients autograd returns (Adam.step's bookkeeping and zeroing the
+    # .grad fields cost ~0.5 ms a batch), never flushing a moment: Adam.step's numbers
+    params = list(model.parameters())
+    opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
     if getattr(model, "optimizer_state", None) is not None:
         opt.load_state_dict(model.optimizer_state)
         opt.param_groups[0]["fused"] = True  # a state saved before fusing carries its own flag
+    if not model.probabilistic:  # the variance bounds are not in an MSE loss
+        params = [p for p in params if p is not model.max_logvar and p is not model.min_logvar]
+    adam = FusedAdamStep(opt, flush_every=None, params=params)
     metrics = TrainingMetrics()
     best_score, best_state, since_counted = math.inf, copy.deepcopy(model.state_dict()), 0
     counted = math.inf  # the score of the last improvement that reset patience
@@ -189,10 +202,11 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
         losses, mses = [], []
         for start in range(0, n_train, config.batch_size):
             idx = rows[:, start : start + config.batch_size]
-            loss, mse = model.loss(xn[idx], yn[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            flat = idx.reshape(-1)  # one gather per tensor (advanced indexing is ~4x slower)
+            loss, mse = model.loss(
+                xn.index_select(0, flat).view(*idx.shape, -1), yn.index_select(0, flat).view(*idx.shape, -1)
+            )
+            adam.apply(list(torch.autograd.grad(loss, params)))
             losses.append(float(loss.detach()) / e)
             mses.append(float(mse.mean()))
         model.eval()
@@ -236,7 +250,7 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
         final = model.state_dict()
         best_state = {k: v if _stacked(v, e) else final[k] for k, v in best_state.items()}
     model.load_state_dict(best_state)
-    model.optimizer_state = copy.deepcopy(opt.state_dict())
+    model.optimizer_state = copy.deepcopy(FusedAdamStep.state_dict(opt))  # a counter per parameter
     model.set_elites(best_member_mse)
     metrics.member_holdout_mse = best_member_mse.tolist()
     return metrics

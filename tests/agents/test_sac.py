@@ -141,6 +141,52 @@ def test_the_compiled_adam_arithmetic_steps_as_the_fused_kernel(decay, betas):
     assert not torch.allclose(stepped[1][0], init[0], atol=1e-3)  # it moved
 
 
+def test_adam_steps_without_flushes_are_adam_steps_to_the_bit():
+    # flush_every=None: torch's Adam.step, moments in the subnormal range included; params=:
+    # the others keep no state and do not move, as Adam.step leaves a parameter with no grad
+    from mbplan.fused_adam import FusedAdamStep
+
+    gen = torch.Generator().manual_seed(3)
+    init = [torch.randn(6, 4, generator=gen), torch.randn(4, generator=gen), torch.randn(2, generator=gen)]
+    mine = [torch.nn.Parameter(t.clone()) for t in init]
+    ref = [torch.nn.Parameter(t.clone()) for t in init]
+    opt = torch.optim.Adam(mine, lr=1e-3, fused=True)  # (weight decay: tests/models/test_training.py)
+    ref_opt = torch.optim.Adam(ref, lr=1e-3, fused=True)
+    adam = FusedAdamStep(opt, flush_every=None, params=mine[:2])
+    grads = [[torch.randn(t.shape, generator=gen) for t in init[:2]] for _ in range(3)]
+    grads += [[torch.zeros(6, 4), torch.zeros(4)]] * 900  # moments decaying into subnormals
+    with torch.no_grad():
+        for g in grads:
+            adam.apply(g)
+            for p, gp in zip(ref[:2], g, strict=True):
+                p.grad = gp
+            ref_opt.step()
+    for p, q in zip(mine, ref, strict=True):
+        assert torch.equal(p, q)
+    assert mine[2] not in opt.state and torch.equal(mine[2], init[2])
+    for p, q in zip(mine[:2], ref[:2], strict=True):
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(opt.state[p][key], ref_opt.state[q][key]), key
+    m = opt.state[mine[0]]["exp_avg"]
+    assert int(((m != 0) & (m.abs() < torch.finfo(m.dtype).tiny)).sum()) > 0  # they are there
+
+
+def test_the_actors_action_alone_is_forwards_action():
+    # SquashedGaussianActor.act: forward's actions to the bit, and the same draws taken
+    from mbplan.agents.sac import SquashedGaussianActor
+
+    actor = SquashedGaussianActor(3, 2, [16, 16], torch.Generator().manual_seed(0))
+    obs = torch.randn(5, 3, generator=torch.Generator().manual_seed(1)) * 3
+    for deterministic in (True, False):
+        g1, g2 = (torch.Generator().manual_seed(7) for _ in range(2))
+        with torch.no_grad():
+            want, _ = actor(obs, deterministic=deterministic, generator=g1)
+            got = actor.act(obs, deterministic=deterministic, generator=g2)
+        assert torch.equal(got, want)
+        assert torch.equal(g1.get_state(), g2.get_state())
+        assert deterministic or not torch.equal(got, actor.act(obs, generator=g2))  # it draws
+
+
 @pytest.mark.parametrize("compiled", [False, True])
 def test_adam_moments_do_not_linger_below_the_normal_range(compiled):
     # Gradients that fall to zero and stay there: torch's Adam leaves the first moment
@@ -294,8 +340,8 @@ def test_resuming_on_an_env_whose_state_cannot_be_restored_never_makes_up_a_tran
 def test_the_public_api_fallbacks_step_as_the_private_kernels(monkeypatch):
     # where a torch build lacks torch._fused_adam_ or aten.threshold_backward, the same
     # update runs on public tensor operations, to float rounding
-    import mbplan.agents.sac.fused_adam as fused_adam
     import mbplan.agents.sac.gradients as gradients
+    import mbplan.fused_adam as fused_adam
 
     cfg = SACConfig(hidden=(32, 32), learning_rate=1e-2)
     fast, slow = SACLearner(5, 2, cfg, seed=1), SACLearner(5, 2, cfg, seed=1)

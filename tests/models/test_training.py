@@ -1,5 +1,6 @@
 """`train_ensemble`'s edges, as its mutation session found them untested (docs/testing.md)."""
 
+import copy
 import math
 
 import pytest
@@ -14,7 +15,7 @@ def test_the_holdout_nll_is_the_gaussian_negative_log_likelihood_per_entry():
     class Fixed:
         num_members, probabilistic = 2, True
 
-        def __call__(self, xe):
+        def forward_no_grad(self, xe):
             mean = torch.stack([xe[0] * 0.5, xe[1] - 1.0])
             logvar = torch.stack([torch.full_like(xe[0], -1.0), torch.full_like(xe[1], 0.7)])
             return mean, logvar
@@ -58,6 +59,60 @@ def test_several_batches_an_epoch_and_a_second_fit_continuing_adam(capsys):
     ens.fit(x, y, epochs=2, patience=10, holdout_ratio=0.0, seed=0)
     assert int(next(iter(ens.optimizer_state["state"].values()))["step"]) == steps + 2 * 3
     assert capsys.readouterr().err == ""  # no progress bar unless asked for
+
+
+@pytest.mark.parametrize("probabilistic", [True, False])
+def test_a_fit_is_autograd_and_torchs_adam_step_to_the_bit(probabilistic):
+    # the loop written the plain way (advanced indexing, backward, Adam.step) from the same
+    # draws: the fit's weights and Adam state are the same bits; a deterministic ensemble's
+    # unused variance bounds get no state and no step, as Adam.step leaves them
+    x, y = interval_data(n=600)
+    ens = ProbabilisticEnsemble(1, 1, 3, hidden=16, depth=2, probabilistic=probabilistic, seed=0)
+    ref = copy.deepcopy(ens)
+    epochs, decay = 3, 1e-3
+    m = ens.fit(x, y, epochs=epochs, patience=10, holdout_ratio=0.0, weight_decay=decay, seed=4)
+    assert m.best_epoch == epochs - 1  # the last weights are the restored ones
+
+    g = torch.Generator().manual_seed(4)
+    n, e = x.shape[0], ref.num_members
+    train = torch.randperm(n, generator=g)
+    ref.set_normalizers(x[train], y[train])
+    xn, yn = (x - ref.x_mean) / ref.x_std, (y - ref.y_mean) / ref.y_std
+    member_rows = train[torch.randint(0, n, (e, n), generator=g)]
+    opt = torch.optim.Adam(ref.parameters(), lr=1e-3, weight_decay=decay, fused=True)
+    for _ in range(epochs):
+        rows = torch.gather(member_rows, 1, torch.argsort(torch.rand(e, n, generator=g), dim=1))
+        for start in range(0, n, 256):
+            idx = rows[:, start : start + 256]
+            loss, _ = ref.loss(xn[idx], yn[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    for (name, p), q in zip(ens.named_parameters(), ref.parameters(), strict=True):
+        assert torch.equal(p, q), name
+    want = opt.state_dict()["state"]
+    got = ens.optimizer_state["state"]
+    assert sorted(got) == sorted(want) and len(want) == (8 if probabilistic else 6)
+    for k, state in want.items():
+        for key, value in state.items():
+            assert torch.equal(got[k][key], value), (k, key)
+    first, second = sorted(got)[:2]
+    assert got[first]["step"] is not got[second]["step"]  # a counter of its own per parameter, as saved
+    if not probabilistic:
+        assert float(ens.max_logvar.max()) == 0.5 and float(ens.min_logvar.min()) == -10.0
+
+
+def test_the_holdout_forward_is_the_modules_own():
+    # the holdout is scored through the prediction path's reused buffers: the same bits as
+    # the module's forward under no_grad, probabilistic or not
+    for probabilistic in (True, False):
+        ens = ProbabilisticEnsemble(3, 2, 4, hidden=32, depth=3, probabilistic=probabilistic, seed=1)
+        xe = torch.randn(4, 50, 3, generator=torch.Generator().manual_seed(2))
+        with torch.no_grad():
+            want = ens(xe)
+        for _ in range(2):  # the second call writes into the first's buffers
+            got = ens.forward_no_grad(xe)
+            assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
 
 
 def test_names_built_at_run_time_choose_the_same_rules():

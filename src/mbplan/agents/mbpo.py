@@ -315,7 +315,7 @@ class MBPO(SAC, name="mbpo", config=MBPOConfig, label="MBPO"):
         state from that member's Gaussian. Returns actions in ``[-1, 1]``, next
         states, rewards and terminations.
         """
-        act, _ = self.learner.actor(obs, generator=self.learner.generator)
+        act = self.learner.actor.act(obs, generator=self.learner.generator)
         elites = torch.as_tensor(self.ensemble.elites, device=obs.device)
         e = self.ensemble.num_members
         member = elites[

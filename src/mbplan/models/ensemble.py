@@ -180,12 +180,21 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
             self._buffers_by_layer[layer] = buf
         return buf
 
-    def _infer(self, x_norm: Tensor) -> tuple[Tensor, Tensor]:
-        """:meth:`forward` without autograd, into reused buffers, in ``inference_dtype``.
+    @torch.no_grad()
+    def forward_no_grad(self, x_norm: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`forward`'s numbers without autograd, in the weights' own dtype, into the
+        buffers :meth:`predict` reuses (so the mean is overwritten by the next call)."""
+        return self._infer(x_norm, self._pairs)
+
+    def _infer(
+        self, x_norm: Tensor, weights: list[tuple[Tensor, Tensor]] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`forward` without autograd, into reused buffers, in ``inference_dtype``
+        (or with ``weights``' own).
 
         The mean it returns is a view of the last layer's buffer, which the next call
         overwrites: :meth:`predict` reads it at once."""
-        weights = self._inference_weights()
+        weights = self._inference_weights() if weights is None else weights
         h = x_norm.to(weights[0][0].dtype)
         act_ = INPLACE_ACTIVATIONS[self.activation]
         last = len(weights) - 1

@@ -6,7 +6,7 @@ done) (min_i Q'_i(s', a') - alpha log pi(a'|s'))``, the actor's loss ``alpha log
 - min_i Q_i(s, a)``, then ``Q' <- tau Q + (1 - tau) Q'``. Actions live in ``[-1, 1]``.
 
 :class:`SACLearner` writes the gradients out (:mod:`~mbplan.agents.sac.gradients`) and
-steps Adam through torch's fused kernel (:class:`~mbplan.agents.sac.fused_adam.FusedAdamStep`);
+steps Adam through torch's fused kernel (:class:`~mbplan.fused_adam.FusedAdamStep`);
 the whole update is one function of tensors (critics' pass and step, actor's pass and
 its and the temperature's step, the Polyak average), so ``compile`` hands it to
 ``torch.compile`` as one graph and ``bfloat16`` runs its hidden-to-hidden products in
@@ -28,10 +28,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from mbplan.agents.sac.config import SACConfig
-from mbplan.agents.sac.fused_adam import FusedAdamStep
 from mbplan.agents.sac.gradients import actor_grads, twin_q_grads, twin_q_input_grad
 from mbplan.agents.sac.networks import Squashed, SquashedGaussianActor, TwinQ
 from mbplan.buffer import TransitionBatch
+from mbplan.fused_adam import FusedAdamStep
 from mbplan.speed import Compiled
 
 
@@ -89,7 +89,7 @@ class SACLearner:
         """``(nu,)`` action in ``[-1, 1]`` for one observation."""
         with torch.no_grad():
             o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-            a, _ = self.actor(o, deterministic=deterministic, generator=self.generator)
+            a = self.actor.act(o, deterministic=deterministic, generator=self.generator)
         return a[0].cpu().numpy()
 
     @torch.no_grad()

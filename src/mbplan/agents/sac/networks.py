@@ -66,15 +66,20 @@ class Squashed(NamedTuple):
     log_prob: Tensor
 
 
+def _squashed_action(mu: Tensor, raw_log_std: Tensor, eps: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``log sigma`` (clamped), ``sigma`` and ``a = tanh(mu + sigma eps)``."""
+    log_std = raw_log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    std = log_std.exp()
+    return log_std, std, torch.tanh(torch.addcmul(mu, std, eps))
+
+
 def squash(mu: Tensor, raw_log_std: Tensor, eps: Tensor) -> Squashed:
     """``a = tanh(mu + sigma eps)`` and ``log pi(a)`` by the change of variables.
 
     ``log pi(a) = sum_j [log N(eps_j) - log sigma_j - log(1 - a_j^2 + 1e-6)]``; the
     1e-6 keeps the log finite as ``|a| -> 1``.
     """
-    log_std = raw_log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-    std = log_std.exp()
-    action = torch.tanh(torch.addcmul(mu, std, eps))
+    log_std, std, action = _squashed_action(mu, raw_log_std, eps)
     gauss = -0.5 * eps * eps - log_std - 0.5 * math.log(2 * math.pi)
     log_prob = (gauss - torch.log(1 - action * action + 1e-6)).sum(-1)
     return Squashed(raw_log_std, std, eps, action, log_prob)
@@ -113,13 +118,25 @@ class SquashedGaussianActor(nn.Module):
         self, obs: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:
         """Actions ``(B, nu)`` in ``[-1, 1]`` and their log-probabilities ``(B,)``."""
+        _, sq = self.forward_layers(obs, self._noise(obs, deterministic, generator))
+        return sq.action, sq.log_prob
+
+    def act(
+        self, obs: Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """The actions :meth:`forward` returns, ``(B, nu)``, the same numbers and draws,
+        without their log-probabilities: an action of one observation is ~35 small
+        operations, a third of them the log-density's."""
+        eps = self._noise(obs, deterministic, generator)
+        mu, raw_log_std = self._heads(self._body(obs)[-1], eps.shape[1])
+        return _squashed_action(mu, raw_log_std, eps)[2]
+
+    def _noise(self, obs: Tensor, deterministic: bool, generator: torch.Generator | None) -> Tensor:
+        """The policy's ``eps`` ``(B, nu)`` for ``obs``: zeros, or a draw from ``generator``."""
         shape = (obs.shape[0], self.mu.out_features)
         if deterministic:
-            eps = obs.new_zeros(shape)
-        else:
-            eps = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
-        _, sq = self.forward_layers(obs, eps)
-        return sq.action, sq.log_prob
+            return obs.new_zeros(shape)
+        return torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
 
     def head(self) -> tuple[Tensor, Tensor]:
         """The mean and log-std heads as one ``(2 nu, h)`` layer and its bias."""
@@ -129,6 +146,11 @@ class SquashedGaussianActor(nn.Module):
         """The squashed sample for inputs ``x`` ``(R, nx)`` and noise ``eps`` ``(R, nu)``,
         and each layer's input (``x``, then the ReLU outputs), which :meth:`grads`
         takes; ``low``: the hidden-to-hidden products in bfloat16."""
+        hs = self._body(x, low)
+        return hs, squash(*self._heads(hs[-1], eps.shape[1]), eps)
+
+    def _body(self, x: Tensor, low: bool = False) -> list[Tensor]:
+        """``x`` and each body layer's ReLU output (``low``: as :meth:`forward_layers`)."""
         hs = [x]
         h = x
         for i, lin in enumerate(self.body_layers()):
@@ -137,10 +159,13 @@ class SquashedGaussianActor(nn.Module):
             else:
                 h = torch.addmm(lin.bias, h, lin.weight.t()).relu_()
             hs.append(h)
+        return hs
+
+    def _heads(self, h: Tensor, nu: int) -> tuple[Tensor, Tensor]:
+        """The mean and the raw log-std ``(R, nu)`` from the last ReLU output ``h``."""
         w, b = self.head()
         out = torch.addmm(b, h, w.t())
-        nu = eps.shape[1]
-        return hs, squash(out[:, :nu], out[:, nu:], eps)
+        return out[:, :nu], out[:, nu:]
 
 
 class TwinQ(nn.Module):

@@ -40,6 +40,12 @@ class FusedAdamStep:
     Args:
         optimisers: ``torch.optim.Adam`` objects built with ``fused=True``, one
             parameter group each, with the same hyperparameters.
+        flush_every: eager steps between flushes of subnormal moments (see
+            :meth:`apply`); None: never, so every step is ``Adam.step``'s to the bit
+            (the ensembles' fits, whose SiLU gradients are never held at zero).
+        params: the parameters stepped, in the optimisers' order (None: all of them);
+            the others are left as ``Adam.step`` leaves a parameter without a gradient
+            (no state, no step): a deterministic ensemble's unused variance bounds.
 
     Raises:
         ValueError: for another optimiser, several groups or differing settings.
@@ -49,7 +55,12 @@ class FusedAdamStep:
     #: Eager steps between flushes of subnormal moments (see :meth:`apply`).
     FLUSH_EVERY = 64
 
-    def __init__(self, *optimisers: torch.optim.Optimizer) -> None:
+    def __init__(
+        self,
+        *optimisers: torch.optim.Optimizer,
+        flush_every: int | None = FLUSH_EVERY,
+        params: list[Tensor] | None = None,
+    ) -> None:
         groups = [o.param_groups for o in optimisers]
         if any(
             not isinstance(o, torch.optim.Adam) or len(g) != 1 or not g[0]["fused"]
@@ -60,6 +71,8 @@ class FusedAdamStep:
         if len(settings) != 1 or groups[0][0]["amsgrad"] or groups[0][0]["maximize"]:
             raise ValueError(f"FusedAdamStep needs one set of plain Adam settings, got {settings}")
         self.optimisers = optimisers
+        self.flush_every = flush_every
+        self._only = None if params is None else {id(p) for p in params}
         self.group = groups[0][0]
         self._lists: tuple[list[Tensor], ...] | None = None
         self._taken = 0  # steps so far, read from the counters by lists()
@@ -73,10 +86,11 @@ class FusedAdamStep:
 
         Moments that fall below the dtype's normal range are set to zero (every step
         under compile, where it is one more operation in the fused kernel; every
-        :attr:`FLUSH_EVERY` steps eagerly). A gradient that stays zero (a dead ReLU's
-        weights) decays its moments through the subnormal range, where x86 arithmetic
-        is ~100x slower: a tenth of SAC's moments were there after 6 000 MBPO updates,
-        making its update ~1.3x slower. At that size they change no step.
+        ``flush_every`` steps eagerly; never if ``flush_every`` is None). A gradient
+        that stays zero (a dead ReLU's weights) decays its moments through the
+        subnormal range, where x86 arithmetic is ~100x slower: a tenth of SAC's moments
+        were there after 6 000 MBPO updates, making its update ~1.3x slower. At that
+        size they change no step.
         """
         params, exp_avgs, exp_avg_sqs, steps = self.lists()
         g = self.group
@@ -92,7 +106,7 @@ class FusedAdamStep:
                 beta1=beta1, beta2=beta2, weight_decay=decay, eps=eps, maximize=False,
             )  # fmt: skip
             self._taken += 1
-            if self._taken % self.FLUSH_EVERY == 0:
+            if self.flush_every is not None and self._taken % self.flush_every == 0:
                 for t in (*exp_avgs, *exp_avg_sqs):
                     t.masked_fill_(t.abs() < torch.finfo(t.dtype).tiny, 0.0)
             return
@@ -106,9 +120,12 @@ class FusedAdamStep:
         for i, (p, grad, m, v) in enumerate(zip(params, grads, exp_avgs, exp_avg_sqs, strict=True)):
             if decay:
                 grad = grad + decay * p
-            tiny = torch.finfo(m.dtype).tiny
-            m.lerp_(grad, 1 - beta1).masked_fill_(m.abs() < tiny, 0.0)
-            v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2).masked_fill_(v < tiny, 0.0)
+            m.lerp_(grad, 1 - beta1)
+            v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            if self.flush_every is not None:
+                tiny = torch.finfo(m.dtype).tiny
+                m.masked_fill_(m.abs() < tiny, 0.0)
+                v.masked_fill_(v < tiny, 0.0)
             j = i if len(counters) > 1 else 0
             p.sub_(sizes[j] * m / (v.sqrt() / roots[j] + eps))
 
@@ -122,16 +139,21 @@ class FusedAdamStep:
         """
         if self._lists is not None:
             return self._lists
-        params = [p for o in self.optimisers for p in o.param_groups[0]["params"]]
-        for o in self.optimisers:
-            for p in o.param_groups[0]["params"]:
-                if p not in o.state:  # as Adam.step would create it on its first call
-                    o.state[p] = dict(
-                        step=torch.zeros((), dtype=torch.float32, device=p.device),
-                        exp_avg=torch.zeros_like(p, memory_format=torch.preserve_format),
-                        exp_avg_sq=torch.zeros_like(p, memory_format=torch.preserve_format),
-                    )
-        states = [o.state[p] for o in self.optimisers for p in o.param_groups[0]["params"]]
+        stepped = [
+            (o, p)
+            for o in self.optimisers
+            for p in o.param_groups[0]["params"]
+            if self._only is None or id(p) in self._only
+        ]
+        for o, p in stepped:
+            if p not in o.state:  # as Adam.step would create it on its first call
+                o.state[p] = dict(
+                    step=torch.zeros((), dtype=torch.float32, device=p.device),
+                    exp_avg=torch.zeros_like(p, memory_format=torch.preserve_format),
+                    exp_avg_sq=torch.zeros_like(p, memory_format=torch.preserve_format),
+                )
+        params = [p for _, p in stepped]
+        states = [o.state[p] for o, p in stepped]
         steps = [s["step"] for s in states]
         if len({float(t) for t in steps}) == 1:
             for s in states:

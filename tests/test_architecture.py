@@ -15,7 +15,7 @@ SRC = Path(__file__).resolve().parent.parent / "src"
 
 #: The layers, bottom first; each unit is a module or a package of ``mbplan``.
 LAYERS: list[set[str]] = [
-    {"types", "settings", "speed", "runs", "buffer", "training", "video"},  # shared parts
+    {"types", "settings", "speed", "runs", "buffer", "training", "fused_adam", "video"},  # shared parts
     {"tasks"},
     {"models", "plotting"},
     {"rollout", "planners", "value"},

@@ -99,7 +99,7 @@ def test_a_fit_is_autograd_and_torchs_adam_step_to_the_bit(probabilistic):
     first, second = sorted(got)[:2]
     assert got[first]["step"] is not got[second]["step"]  # a counter of its own per parameter, as saved
     if not probabilistic:
-        assert float(ens.max_logvar.max()) == 0.5 and float(ens.min_logvar.min()) == -10.0
+        assert float(ens.max_logvar.detach().max()) == 0.5 and float(ens.min_logvar.detach().min()) == -10.0
 
 
 def test_the_holdout_forward_is_the_modules_own():

@@ -101,9 +101,10 @@ def peer_episodes(episodes: int) -> dict[str, Any]:
     )
 
 
-def as_typed_10(scratch: Path, name: str) -> dict[str, Any]:
-    """``MPPI_CMD`` for 10 episodes as typed, one fresh process."""
-    r = run_cli([*MPPI_CMD, "--episodes", "10"], scratch / name)
+def plan_run(out: Path, episodes: int, flags: list[str], env: dict[str, str] | None = None) -> dict[str, Any]:
+    """``MPPI_CMD`` for ``episodes`` with ``flags``, one fresh process: its wall time,
+    median and first plan, returns and compile choice."""
+    r = run_cli([*MPPI_CMD, "--episodes", str(episodes), *flags], out, env)
     s = r["summary"]
     return dict(
         process_s=r["process_s"],
@@ -128,19 +129,11 @@ def mppi(scratch: Path, rounds: int = 1) -> dict[str, Any]:
             )
         for name, flags, env in variants:
             out = scratch / f"mppi_{episodes}_{re.sub(r'[^a-z]+', '_', name)}"
-            r = run_cli([*MPPI_CMD, "--episodes", str(episodes), *flags], out, env)
-            s = r["summary"]
-            results[f"{episodes} episodes, {name}"] = dict(
-                process_s=r["process_s"],
-                plan_ms_median=s["plan_ms_median"],
-                first_plan_ms=s["first_plan_ms"],
-                returns=s["episode_returns"],
-                compile=s["speed"]["compile"],
-            )
+            run = results[f"{episodes} episodes, {name}"] = plan_run(out, episodes, flags, env)
             print(
-                f"{episodes:2d} episodes, {name:20s}: {r['process_s']:6.1f} s end to end, "
-                f"{s['plan_ms_median']:6.2f} ms per plan (first {s['first_plan_ms']:7.0f} ms), "
-                f"mean return {np.mean(s['episode_returns']):7.1f}; {s['speed']['compile']}",
+                f"{episodes:2d} episodes, {name:20s}: {run['process_s']:6.1f} s end to end, "
+                f"{run['plan_ms_median']:6.2f} ms per plan (first {run['first_plan_ms']:7.0f} ms), "
+                f"mean return {np.mean(run['returns']):7.1f}; {run['compile']}",
                 flush=True,
             )
     peer = peer_episodes(10)
@@ -154,7 +147,7 @@ def mppi(scratch: Path, rounds: int = 1) -> dict[str, Any]:
     print(f"per plan, as typed: {peer['plan_ms_median'] / ours['plan_ms_median']:.2f}x pytorch_mppi's rate")
     pairs = [dict(ours_ms=ours["plan_ms_median"], peer_ms=peer["plan_ms_median"])]
     for r in range(1, rounds):
-        mine, theirs = as_typed_10(scratch, f"mppi_round_{r}"), peer_episodes(10)
+        mine, theirs = plan_run(scratch / f"mppi_round_{r}", 10, []), peer_episodes(10)
         ms, peer_ms = mine["plan_ms_median"], theirs["plan_ms_median"]
         print(f"round {r + 1}: as typed {ms:6.2f} ms, pytorch_mppi {peer_ms:6.2f} ms: {peer_ms / ms:.2f}x")
         pairs.append(dict(ours_ms=ms, peer_ms=peer_ms))

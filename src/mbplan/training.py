@@ -180,13 +180,12 @@ def train_ensemble(model: Any, x: Tensor, y: Tensor, config: TrainConfig) -> Tra
     # ops per tensor (~10% of an epoch at MBPO's sizes); the same Adam arithmetic, called
     # directly on the gradients autograd returns (Adam.step's bookkeeping and zeroing the
     # .grad fields cost ~0.5 ms a batch), never flushing a moment: Adam.step's numbers
-    params = list(model.parameters())
-    opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
     if getattr(model, "optimizer_state", None) is not None:
         opt.load_state_dict(model.optimizer_state)
         opt.param_groups[0]["fused"] = True  # a state saved before fusing carries its own flag
-    if not model.probabilistic:  # the variance bounds are not in an MSE loss
-        params = [p for p in params if p is not model.max_logvar and p is not model.min_logvar]
+    unused = () if model.probabilistic else (model.max_logvar, model.min_logvar)  # not in an MSE loss
+    params = [p for p in model.parameters() if all(p is not u for u in unused)]
     adam = FusedAdamStep(opt, flush_every=None, params=params)
     metrics = TrainingMetrics()
     best_score, best_state, since_counted = math.inf, copy.deepcopy(model.state_dict()), 0

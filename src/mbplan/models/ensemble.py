@@ -186,15 +186,13 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         buffers :meth:`predict` reuses (so the mean is overwritten by the next call)."""
         return self._infer(x_norm, self._pairs)
 
-    def _infer(
-        self, x_norm: Tensor, weights: list[tuple[Tensor, Tensor]] | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """:meth:`forward` without autograd, into reused buffers, in ``inference_dtype``
-        (or with ``weights``' own).
+    def _infer(self, x_norm: Tensor, weights: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+        """:meth:`forward` without autograd, into reused buffers, through ``weights`` (each
+        layer's ``(weight, bias)``, in their dtype: :meth:`_inference_weights`' for
+        :meth:`predict`, the parameters themselves for :meth:`forward_no_grad`).
 
         The mean it returns is a view of the last layer's buffer, which the next call
-        overwrites: :meth:`predict` reads it at once."""
-        weights = self._inference_weights() if weights is None else weights
+        overwrites: its caller reads it at once."""
         h = x_norm.to(weights[0][0].dtype)
         act_ = INPLACE_ACTIVATIONS[self.activation]
         last = len(weights) - 1
@@ -220,7 +218,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
             raise ValueError(f"inputs must have {self.in_dim} features, got {xe.shape[-1]}")
         y_std = self.y_std
         with torch.no_grad():
-            mean_n, logvar_n = self._infer((xe - self.x_mean) / self.x_std)
+            mean_n, logvar_n = self._infer((xe - self.x_mean) / self.x_std, self._inference_weights())
             mean = mean_n * y_std + self.y_mean  # a new tensor: the buffer's view is read here
             var = torch.exp(logvar_n) * y_std**2
         return mean, var

@@ -6,6 +6,7 @@ Every tensor is batch-first unless a name says otherwise (``time_major`` buffers
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -114,6 +115,20 @@ class PlanResult:
         return self.actions[0]
 
 
+def all_finite(t: Tensor) -> bool:
+    """Whether every entry of ``t`` is finite (no NaN, no inf); True for an empty tensor.
+
+    The largest magnitude is finite exactly when every entry is (a NaN propagates through
+    the max): one reduction and one read, where ``torch.isfinite(t).all()`` takes five
+    kernels, a few microseconds that every plan paid on its checks.
+    """
+    if t.is_complex():  # |z| of a finite z can overflow: test the parts
+        return bool(torch.isfinite(t).all())
+    if t.numel() == 0 or not t.is_floating_point():
+        return True
+    return float(t.abs().max()) < math.inf
+
+
 def as_tensor(x: object, *, device: torch.device | str | None, dtype: torch.dtype, name: str) -> Tensor:
     """Convert array-like input to a tensor, refusing NaN and inf with a named error.
 
@@ -127,6 +142,6 @@ def as_tensor(x: object, *, device: torch.device | str | None, dtype: torch.dtyp
         The tensor on ``device`` with ``dtype``.
     """
     t = torch.as_tensor(x, device=device, dtype=dtype)
-    if not torch.isfinite(t).all():
+    if not all_finite(t):
         raise ValueError(f"{name} holds NaN or inf: {t}")
     return t

@@ -1,5 +1,7 @@
 """Behaviour every planner shares: bounds, shapes, invalid costs, discrete spaces."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -406,3 +408,58 @@ def test_random_shooting_py_survivors_share_spread_defaults_and_discrete_law():
     spread = RandomShooting([-1.0], [1.0], num_samples=4000, sampling="gaussian", seed=0)
     drawn = spread.plan(objective, horizon=2, return_samples=True).samples[0]
     assert drawn.std().item() == pytest.approx(0.480, abs=0.01)
+
+
+def test_the_quick_checks_of_a_plan_give_what_isfinite_gave():
+    from mbplan.planners import Planner
+    from mbplan.types import all_finite
+
+    nan, inf = float("nan"), math.inf
+    cases = [
+        torch.tensor([]),
+        torch.tensor([1.0, -2.0]),
+        torch.tensor([1.0, nan]),
+        torch.tensor([-inf, 0.0]),
+        torch.tensor([3e38, -3e38]),  # finite, near the largest float32
+        torch.tensor([[1.0, 2.0], [inf, 3.0]], dtype=torch.float64),
+        torch.tensor([nan], dtype=torch.float16),
+        torch.tensor([1.0], dtype=torch.bfloat16),
+        torch.tensor([1, 2]),
+        torch.tensor([True]),
+        torch.tensor([3e38 + 3e38j]),  # finite parts, |z| past float32
+        torch.tensor([1.0 + 1j, complex(0.0, inf)]),
+    ]
+    for t in cases:
+        assert all_finite(t) == bool(torch.isfinite(t).all()), t
+
+    # an objective's -inf is as invalid as NaN and +inf: ranked last, counted, never the plan
+    def objective(actions):
+        c = actions.sum(dim=(1, 2))
+        c[actions[:, 0, 0] < 0] = -inf  # would win every argmin if it counted
+        return c
+
+    for cls in ALL:
+        res = cls([-1.0], [1.0], num_samples=64, seed=0).plan(objective, horizon=2)
+        assert res.iterations[0].num_invalid > 5 and float(res.actions[0, 0]) >= 0.0
+    # a state of a batch whose candidates are all invalid is named
+    with pytest.raises(PlanningError, match="state 1 of the batch"):
+        MPPI([-1.0], [1.0], 8, seed=0).plan_batch(
+            lambda a: torch.where(torch.arange(2)[:, None] == 1, nan, a.sum(dim=(2, 3))), horizon=2, batch=2
+        )
+    # costs whose sum overflows are all valid, their mean inf (as the plain mean gives)
+    big = Planner.stats(torch.tensor([1.5e308, 1.5e308], dtype=torch.float64), 1.0, torch.ones(2))
+    assert big.num_invalid == 0 and big.mean_cost == inf and big.best_cost == 1.5e308
+    # the rows of a batch are counted one by one: a valid row, one with an inf, one of NaN
+    rows = torch.tensor([[1.0, 3.0], [inf, 4.0], [nan, nan]])
+    got = Planner.batch_stats(rows, torch.zeros(3), torch.ones(2))
+    assert [s.num_invalid for s in got] == [0, 1, 2]
+    assert [s.mean_cost for s in got] == [2.0, 4.0, inf]
+    # a std of NaN, of inf, of 0, or one rounded to 0 in the planner's dtype is refused
+    for bad in (nan, inf, 0.0, 1e-50, [0.5, -1.0], [0.5, nan]):
+        with pytest.raises(ValueError, match="std must be positive and finite"):
+            MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=bad, seed=0).plan(objective2d, horizon=2)
+    assert MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=[0.5, 1e-30], seed=0).plan(objective2d, horizon=2)
+
+
+def objective2d(actions):
+    return actions.square().sum(dim=(1, 2))

@@ -220,7 +220,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
         with torch.no_grad():
             mean_n, logvar_n = self._infer((xe - self.x_mean) / self.x_std, self._inference_weights())
             mean = mean_n * y_std + self.y_mean  # a new tensor: the buffer's view is read here
-            var = torch.exp(logvar_n) * y_std**2
+            var = torch.exp(logvar_n) * y_std.square()
         return mean, var
 
     def load_state_dict(self, *args: Any, **kwargs: Any) -> Any:

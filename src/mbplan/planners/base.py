@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mbplan.types import IterationStats, Objective, PlanningError, PlanResult, state_generators
+from mbplan.types import IterationStats, Objective, PlanningError, PlanResult, all_finite, state_generators
 
 #: A planner's search for one state: yields time-major samples ``(H, N, nu)``, is sent
 #: their ``(N,)`` costs (invalid ones as ``inf``), returns the :class:`PlanResult`.
@@ -291,7 +291,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             raise ValueError(
                 f"proposals must have shape (M >= 1, H={horizon}, nu={self.nu}), got {tuple(p.shape)}"
             )
-        if not torch.isfinite(p).all():
+        if not all_finite(p):
             raise ValueError("proposals hold NaN or inf")
         p = self.clip(p)
         if self.discrete:
@@ -520,8 +520,8 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             raise PlanningError(
                 f"objective returned costs of shape {got}, expected ({b}, {n}) for actions (B, N, H, nu)"
             )
-        costs, valid = self._as_costs(costs)
-        dead = (~valid.any(dim=1)).nonzero().flatten().tolist()
+        costs = self._as_costs(costs)
+        dead = (costs.amin(dim=1) == math.inf).nonzero().flatten().tolist()
         if dead:
             raise PlanningError(
                 f"state {dead[0]} of the batch: all {n} candidate costs are NaN or inf (look for NaN "
@@ -540,7 +540,7 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             raise ValueError(f"warm_start must have shape (H, nu={self.nu}), got {tuple(w.shape)}")
         if horizon is not None and int(horizon) != w.shape[0]:
             raise ValueError(f"warm_start has {w.shape[0]} steps but horizon={horizon}")
-        if not torch.isfinite(w).all():
+        if not all_finite(w):
             raise ValueError("warm_start holds NaN or inf")
         return self.clip(w)
 
@@ -603,12 +603,10 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             return slot(shape[1]).uniform_(generator=g)
         return torch.rand(*shape, generator=g, device=self.device, dtype=self.dtype)
 
-    def _as_costs(self, costs: Tensor) -> tuple[Tensor, Tensor]:
-        """The objective's costs in the planner's dtype with NaN and inf as ``+inf``, and
-        which were valid."""
-        costs = costs.to(self.dtype)
-        valid = torch.isfinite(costs)
-        return torch.where(valid, costs, torch.full_like(costs, math.inf)), valid
+    def _as_costs(self, costs: Tensor) -> Tensor:
+        """The objective's costs in the planner's dtype with NaN and inf as ``+inf`` (so a
+        state has a valid candidate exactly where its least cost is below ``inf``)."""
+        return torch.nan_to_num(costs.to(self.dtype), nan=math.inf, posinf=math.inf, neginf=math.inf)
 
     def evaluate(self, objective: Objective, samples_tm: Tensor, rec: _Recorder) -> Tensor:
         """Score time-major samples ``(H, N, nu)``; NaN and inf costs become ``+inf``.
@@ -629,8 +627,8 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
                 f"objective returned costs of shape {tuple(costs.shape)}, expected ({n},) "
                 "for actions of shape (N, H, nu)"
             )
-        costs, valid = self._as_costs(costs)
-        if not bool(valid.any()):
+        costs = self._as_costs(costs)
+        if not float(costs.min()) < math.inf:
             raise PlanningError(
                 f"all {n} candidate costs are NaN or inf: the model or cost produced no "
                 "valid rollout (look for NaN states or an unbounded cost)"
@@ -643,19 +641,22 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
         costs: Tensor, elite_cost: Tensor | float, std: Tensor, ess: float | None = None
     ) -> IterationStats:
         """Summarise one iteration's costs (``inf`` marks invalid ones, as :meth:`evaluate` leaves them)."""
-        valid = costs < math.inf  # NaN compares False; one kernel where isfinite takes two
-        num_valid = int(valid.sum())
-        if num_valid == costs.numel():  # the usual case: no boolean gather
-            mean_cost = float(costs.mean())
-        else:
-            mean_cost = float(costs[valid].mean()) if num_valid else math.inf
+        n = costs.numel()
+        mean_cost = float(costs.mean())
+        if mean_cost < math.inf:  # the usual case: an inf (an invalid cost) would make it inf
+            num_valid = n
+        else:  # count them (or the finite sum overflowed); NaN compares False
+            valid = costs < math.inf
+            num_valid = int(valid.sum())
+            if num_valid < n:
+                mean_cost = float(costs[valid].mean()) if num_valid else math.inf
         return IterationStats(
             best_cost=float(costs.min()),
             mean_cost=mean_cost,
             elite_cost=float(elite_cost),
             std=float(std.mean()),
-            num_samples=int(costs.numel()),
-            num_invalid=int(costs.numel() - num_valid),
+            num_samples=n,
+            num_invalid=n - num_valid,
             ess=ess,
         )
 
@@ -665,13 +666,16 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
     ) -> list[IterationStats]:
         """:meth:`stats` of each state's row of ``costs (B, N)`` (``elite_cost``, ``ess``:
         ``(B,)``; ``std`` shared), reduced row by row as :meth:`stats` reduces one state."""
-        valid = costs < math.inf
-        num_valid = valid.sum(dim=1).tolist()
         n = costs.shape[1]
-        if all(v == n for v in num_valid):
-            means = costs.mean(dim=1).tolist()
-        else:
-            means = [float(costs[i][valid[i]].mean()) if v else math.inf for i, v in enumerate(num_valid)]
+        means = costs.mean(dim=1).tolist()
+        num_valid = [n] * len(means)
+        if not all(m < math.inf for m in means):  # some row has an invalid cost (or overflowed)
+            valid = costs < math.inf
+            num_valid = valid.sum(dim=1).tolist()
+            means = [
+                m if v == n else float(costs[i][valid[i]].mean()) if v else math.inf
+                for i, (m, v) in enumerate(zip(means, num_valid, strict=True))
+            ]
         best, elite, spread = costs.min(dim=1).values.tolist(), elite_cost.tolist(), float(std.mean())
         esses = ess.tolist() if ess is not None else [None] * len(best)
         return [
@@ -701,7 +705,10 @@ class Planner(ABC):  # noqa: B024 - a planner implements _search (or _plan)
             s = torch.as_tensor(std, device=self.device, dtype=self.dtype)
             if s.ndim > 1 or (s.ndim == 1 and s.numel() not in (1, self.nu)):
                 raise ValueError(f"std must be a scalar or have shape ({self.nu},), got {tuple(s.shape)}")
-            if (s <= 0).any() or not torch.isfinite(s).all():
+            # the least above 0 and the largest below inf (a NaN fails both): two reads of
+            # a (nu,) value, or one of a scalar, on every plan
+            low, high = (float(s), float(s)) if s.ndim == 0 else (float(s.min()), float(s.max()))
+            if not (low > 0 and high < math.inf):
                 raise ValueError(f"std must be positive and finite, got {s.tolist()}")
         return s.expand(horizon, self.nu).clone()
 

@@ -44,7 +44,7 @@ def cem_refit(samples: Tensor, costs: Tensor, num_elites: int) -> tuple[Tensor, 
     order = torch.argsort(costs, stable=True)[:num_elites]
     elites = samples[order]
     mean = elites.mean(dim=0)
-    var = ((elites - mean) ** 2).mean(dim=0)
+    var = (elites - mean).square().mean(dim=0)
     return mean, var
 
 
@@ -281,7 +281,7 @@ class CEM(Planner):
                 kept_origin = origin[order[:n_keep]] if n_keep > 0 else None
             elites = samples[:, order]
             elite_mean = elites.mean(dim=1)
-            elite_std = ((elites - elite_mean.unsqueeze(1)) ** 2).mean(dim=1).sqrt()
+            elite_std = (elites - elite_mean.unsqueeze(1)).square().mean(dim=1).sqrt()
             mean = self.alpha * mean + (1 - self.alpha) * elite_mean
             std = torch.clamp(self.alpha * std + (1 - self.alpha) * elite_std, min=self.min_std)
             if float(costs[order[0]]) < best_cost:

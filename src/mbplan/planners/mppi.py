@@ -123,7 +123,7 @@ class MPPI(Planner):
             w = mppi_weights(costs, self.temperature)  # row by row
             mean = torch.stack([torch.einsum("n,hnd->hd", w[i], samples[i]) for i in range(b)])
             elite = (w * torch.nan_to_num(costs, posinf=0.0)).sum(dim=1)
-            ess = 1.0 / (w**2).sum(dim=1)
+            ess = w.square().sum(dim=1).reciprocal()  # 1 / sum w^2, what 1.0 / t computes
             for i, st in enumerate(self.batch_stats(costs, elite, std, ess)):
                 best[i] = min(best[i], st.best_cost)
                 stats[i].append(st)
@@ -160,9 +160,10 @@ class MPPI(Planner):
             if m:
                 share = float(w[-m:].sum())
             mean = torch.einsum("n,hnd->hd", w, samples)
-            ess = float(1.0 / (w**2).sum())
-            best_cost = min(best_cost, float(costs.min()))
-            stats.append(self.stats(costs, (w * torch.nan_to_num(costs, posinf=0.0)).sum(), std, ess))
+            ess = float(w.square().sum().reciprocal())  # 1 / sum w^2, what 1.0 / t computes
+            st = self.stats(costs, (w * torch.nan_to_num(costs, posinf=0.0)).sum(), std, ess)
+            best_cost = min(best_cost, st.best_cost)
+            stats.append(st)
         return PlanResult(
             actions=self.clip(mean),
             cost=best_cost,

@@ -65,11 +65,12 @@ class CartPoleSwingUpTask(Task):
         m, big_m, l_, b, g = self.M_POLE, self.M_CART, self.LENGTH, self.FRICTION, self.G
         xd, th, thd = s[:, 1], s[:, 2], s[:, 3]
         sin, cos = torch.sin(th), torch.cos(th)
-        xdd = (2 * m * l_ * thd**2 * sin + 3 * m * g * sin * cos + 4 * force - 4 * b * xd) / (
-            4 * (big_m + m) - 3 * m * cos**2
+        thd2, cos2 = thd.square(), cos.square()  # what ** 2 computes, without its Python wrapper
+        xdd = (2 * m * l_ * thd2 * sin + 3 * m * g * sin * cos + 4 * force - 4 * b * xd) / (
+            4 * (big_m + m) - 3 * m * cos2
         )
-        thdd = (-3 * m * l_ * thd**2 * sin * cos - 6 * (big_m + m) * g * sin - 6 * (force - b * xd) * cos) / (
-            4 * l_ * (m + big_m) - 3 * m * l_ * cos**2
+        thdd = (-3 * m * l_ * thd2 * sin * cos - 6 * (big_m + m) * g * sin - 6 * (force - b * xd) * cos) / (
+            4 * l_ * (m + big_m) - 3 * m * l_ * cos2
         )
         return stack_columns([xd, xdd, thd, thdd])
 
@@ -96,7 +97,7 @@ class CartPoleSwingUpTask(Task):
         l_ = self.LENGTH
         dx = state[:, 0] + l_ * torch.sin(state[:, 2])
         dy = l_ + l_ * torch.cos(state[:, 2])
-        return dx**2 + dy**2
+        return dx.square() + dy.square()
 
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Saturating cost of the tip distance at ``next_state``, in [0, 1)."""

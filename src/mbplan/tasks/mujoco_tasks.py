@@ -115,7 +115,7 @@ class MujocoTask(Task):
 
 
 def _ctrl(action: Tensor, weight: float) -> Tensor:
-    return weight * (action**2).sum(dim=-1)
+    return weight * action.square().sum(dim=-1)
 
 
 class HalfCheetahTask(MujocoTask):
@@ -293,7 +293,7 @@ class InvertedPendulumTask(MujocoTask):
         not cure the drift: bringing the cart back means first tilting the pole the
         other way, which takes longer than a short window shows.
         """
-        return state[:, 0] ** 2 + (state[:, 1] / 0.2) ** 2
+        return state[:, 0].square() + (state[:, 1] / 0.2).square()
 
     def physics_cost_to_go(self, state: Tensor) -> Tensor:
         """:meth:`cost_to_go` of the physics state's ``(qpos, qvel)``."""

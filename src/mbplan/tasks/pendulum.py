@@ -79,4 +79,4 @@ class PendulumTask(Task):
     def cost(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Gymnasium's cost on the pre-step state; ``atan2`` already wraps to [-pi, pi]."""
         th = torch.atan2(state[:, 1], state[:, 0])
-        return th**2 + 0.1 * state[:, 2] ** 2 + 0.001 * action[:, 0] ** 2
+        return th.square() + 0.1 * state[:, 2].square() + 0.001 * action[:, 0].square()

@@ -77,3 +77,31 @@ def test_a_sessions_results_carry_to_a_fresh_session_of_the_same_file_only(tmp_p
         carry.load(third, carried)
     with use_db(third) as db:
         assert len(list(db.results)) == 0
+
+
+def test_a_session_since_a_commit_runs_the_changed_lines_mutants_only(tmp_path, monkeypatch):
+    since = _tool("mutation_since")
+    diff = "@@ -3,0 +4,2 @@\n+a\n+b\n@@ -9 +11 @@\n-x\n+y\n@@ -20,3 +22,0 @@\n"  # added, changed, deleted
+    assert since.changed_lines(diff) == {4, 5, 11}
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t"]
+    (tmp_path / "mod.py").write_text("def f(x):\n    return x + 1\n\n\ndef g(x):\n    return x * 2\n")
+    (tmp_path / "cr.toml").write_text(
+        '[cosmic-ray]\nmodule-path = "mod.py"\ntimeout = 10\nexcluded-modules = []\n'
+        'test-command = "true"\n\n[cosmic-ray.distributor]\nname = "local"\n'
+    )
+    monkeypatch.chdir(tmp_path)
+    for cmd in (["init", "-q"], ["add", "mod.py"], ["commit", "-q", "-m", "first"]):
+        subprocess.run([*git, *cmd], cwd=tmp_path, check=True, capture_output=True)
+    (tmp_path / "mod.py").write_text("def f(x):\n    return x + 1\n\n\ndef g(x):\n    return x * 3 - 1\n")
+    db = _session(tmp_path, "s.sqlite")
+    with use_db(db) as d:
+        lines = {item.job_id: item.mutations[0].start_pos[0] for item in d.work_items}
+    assert {2, 6} <= set(lines.values())  # mutants on both functions' lines, the unchanged one's too
+    assert since.main(db, "HEAD") == 0
+    with use_db(db) as d:
+        left = {item.job_id for item in d.pending_work_items}
+        skipped = {job for job, r in d.results if r.worker_outcome == WorkerOutcome.SKIPPED}
+    assert left and left == {job for job, line in lines.items() if line == 6}
+    assert skipped == set(lines) - left
+    with pytest.raises(SystemExit, match="no-such-rev"):
+        since.main(_session(tmp_path, "t.sqlite"), "no-such-rev")

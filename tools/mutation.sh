@@ -4,6 +4,9 @@
 #
 #   tools/mutation.sh MODULE TESTS [TIMEOUT_S]
 #   tools/mutation.sh src/mbplan/mpc.py "tests/test_mpc.py tests/test_mpc_simulator.py"
+#   SINCE=7893f8e tools/mutation.sh src/mbplan/training.py "tests/models/test_training.py"
+#
+# (SINCE: only the mutants of the lines changed since that commit; the others skipped)
 #
 # Prints cosmic-ray's report (each surviving mutant's diff) and the kill count; the
 # session database is kept in runs/mutation/ so a stopped run continues where it was,
@@ -51,6 +54,8 @@ if [ ! -f "$db" ]; then
   cosmic-ray init cosmic-ray.toml "$db"
   rm -rf "$source" && mkdir -p "$source/$(dirname "$module")" && cp "$module" "$source/$module"
   python3 "$root/tools/mutation_annotations.py" "$db"  # equivalent by construction: not run
+  # SINCE=REV: only the mutants of the lines changed since REV (tools/mutation_since.py)
+  if [ -n "${SINCE:-}" ]; then python3 "$root/tools/mutation_since.py" "$db" "$SINCE" "$root/$module"; fi
   # a session begun on another machine: its finished mutants, if made from this file
   if [ -f "$carried" ]; then python3 "$root/tools/mutation_carry.py" import "$db" "$carried"; fi
 fi

@@ -45,7 +45,8 @@ carried=$root/docs/mutation/$name.csv.gz
 source=$out/$name.source  # the module as the session began: what its carried results are of
 carry_out() {
   kill $server 2>/dev/null || true
-  [ -f "$db" ] && python3 "$root/tools/mutation_carry.py" export "$db" "$carried" "$source" || true
+  # (not a SINCE session's: its skips are not results a full session could carry on from)
+  [ -f "$db" ] && [ -z "${SINCE:-}" ] && python3 "$root/tools/mutation_carry.py" export "$db" "$carried" "$source" || true
 }
 trap carry_out EXIT
 trap 'exit 130' INT TERM  # so that a stopped run takes its server with it

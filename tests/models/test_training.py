@@ -61,13 +61,16 @@ def test_several_batches_an_epoch_and_a_second_fit_continuing_adam(capsys):
     assert capsys.readouterr().err == ""  # no progress bar unless asked for
 
 
-@pytest.mark.parametrize("probabilistic", [True, False])
-def test_a_fit_is_autograd_and_torchs_adam_step_to_the_bit(probabilistic):
+@pytest.mark.parametrize("probabilistic,dims", [(True, (1, 1)), (False, (1, 1)), (True, (3, 2))])
+def test_a_fit_is_autograd_and_torchs_adam_step_to_the_bit(probabilistic, dims):
     # the loop written the plain way (advanced indexing, backward, Adam.step) from the same
     # draws: the fit's weights and Adam state are the same bits; a deterministic ensemble's
     # unused variance bounds get no state and no step, as Adam.step leaves them
     x, y = interval_data(n=600)
-    ens = ProbabilisticEnsemble(1, 1, 3, hidden=16, depth=2, probabilistic=probabilistic, seed=0)
+    if dims != (1, 1):  # several inputs and targets: each batch's rows keep their features
+        x = torch.cat([x, x.square(), -x], dim=1)[:, : dims[0]]
+        y = torch.cat([y, 2 * y + x[:, :1]], dim=1)[:, : dims[1]]
+    ens = ProbabilisticEnsemble(*dims, 3, hidden=16, depth=2, probabilistic=probabilistic, seed=0)
     ref = copy.deepcopy(ens)
     epochs, decay = 3, 1e-3
     m = ens.fit(x, y, epochs=epochs, patience=10, holdout_ratio=0.0, weight_decay=decay, seed=4)

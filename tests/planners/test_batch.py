@@ -244,3 +244,120 @@ def test_mpc_refuses_a_batch_of_states_in_one_line_naming_batch_mpc():
     with pytest.raises(ValueError, match=refused):
         mpc.act(STATES)
     assert mpc.act(STATES[:1]).shape == (1,)  # one state in a row of one is still one state
+
+
+def test_every_malformed_batch_argument_is_named_and_every_wellformed_one_plans():
+    """The argument checks of plan_batch, each bound from both sides (the mutation run of
+    base.py found them untested one by one), past CPython's cached small ints too."""
+
+    def flat(a):
+        return a.sum(dim=(2, 3))
+
+    p = MPPI([-1.0], [1.0], 8, seed=0)
+    w = torch.zeros(3, 1)
+    # per-state warm starts: two lengths, a batch other than their count, none at all
+    for starts, kw in (([w, torch.zeros(4, 1)], {}), ([w, w], {"batch": 1}), ([w, w], {"batch": 3})):
+        with pytest.raises(ValueError, match="per-state warm starts"):
+            p.plan_batch(flat, starts, **kw)
+    with pytest.raises(ValueError, match="at least one state"):
+        p.plan_batch(flat, [], horizon=3)
+    assert p.plan_batch(flat, [w], batch=1).actions.shape == (1, 3, 1)  # one state is a batch
+    assert p.plan_batch(flat, [w, None], batch=2).actions.shape == (2, 3, 1)
+    # no warm start: a horizon and a batch of at least 1, each named when missing or below
+    for horizon, b in ((None, 2), (0, 2), (3, 0), (3, None), (-1, 2), (3, -1)):
+        with pytest.raises(ValueError, match="horizon and batch must be positive"):
+            p.plan_batch(flat, horizon=horizon, batch=b)
+    assert p.plan_batch(flat, horizon=1, batch=1).actions.shape == (1, 1, 1)
+    # a (B, H, nu) warm start: its rank, its width, no states, another horizon or batch
+    for ws in (torch.zeros(2, 3), torch.zeros(2, 3, 1, 1), torch.zeros(2, 3, 2), torch.zeros(0, 3, 1)):
+        with pytest.raises(ValueError, match=r"warm_start must have shape \(B, H, nu=1\)"):
+            p.plan_batch(flat, ws)
+    wide = MPPI([-1.0, -1.0], [1.0, 1.0], 8, seed=0)
+    with pytest.raises(ValueError, match=r"warm_start must have shape \(B, H, nu=2\)"):
+        wide.plan_batch(flat, torch.zeros(2, 3, 1))
+    for kw in ({"horizon": 2}, {"horizon": 4}, {"batch": 1}, {"batch": 3}):
+        with pytest.raises(ValueError, match=r"warm_start \(2, 3, 1\) differs from"):
+            p.plan_batch(flat, torch.zeros(2, 3, 1), **kw)
+    assert p.plan_batch(flat, torch.zeros(1, 3, 1), horizon=3, batch=1).actions.shape == (1, 3, 1)
+    # 300 states, a horizon and a width of 300: sizes compared by value, not identity
+    wide = MPPI([-1.0] * 300, [1.0] * 300, 4, seed=0)
+    extra = torch.zeros(2, 1, 2, 300)
+    got = wide.plan_batch(flat, torch.zeros(2, 2, 300), horizon=2, batch=2, proposals=extra)
+    assert got.actions.shape == (2, 2, 300)
+    extra = torch.zeros(300, 1, 2, 1)
+    got = p.plan_batch(flat, torch.zeros(300, 2, 1), horizon=2, batch=300, proposals=extra)
+    assert got.actions.shape == (300, 2, 1)
+    assert p.plan_batch(flat, torch.zeros(2, 300, 1), horizon=300, batch=2).actions.shape == (2, 300, 1)
+    assert p.plan_batch(flat, [w] * 300, batch=300).actions.shape == (300, 3, 1)
+    # proposals of a batch: their rank and their number of states, from both sides
+    for shape in ((2, 3, 1), (2, 1, 3, 1, 1), (1, 1, 3, 1), (3, 1, 3, 1)):
+        with pytest.raises(ValueError, match=r"proposals of a batch must have shape \(B=2"):
+            p.plan_batch(flat, horizon=3, batch=2, proposals=torch.zeros(shape))
+    # costs: one per state and candidate, a tensor; fewer or a list is refused by name
+    for wrong in (lambda a: flat(a)[:, :-1], lambda a: flat(a)[:-1], lambda a: flat(a)[None]):
+        with pytest.raises(PlanningError, match=r"objective returned costs of shape \("):
+            p.plan_batch(wrong, horizon=3, batch=2)
+    with pytest.raises(PlanningError, match="objective returned costs of shape list"):
+        p.plan_batch(lambda a: flat(a).tolist(), horizon=3, batch=2)
+
+
+def test_a_planners_batch_buffer_follows_the_batch_the_horizon_and_the_population():
+    """The buffer a batch draws into is remade whenever the batch, the horizon or the
+    population changes, in either direction: each state's plan stays its own unbatched
+    search's, bit for bit (N fills whole SIMD vectors)."""
+    # B, H, N: the population up and down at one batch and horizon, then the batch, the horizon
+    steps = [(2, 5, 64), (2, 5, 128), (2, 5, 32), (3, 5, 32), (1, 5, 32), (1, 4, 32), (1, 6, 32)]
+    batch = MPPI([-2.0], [2.0], 64, seed=0)
+    singles = [MPPI([-2.0], [2.0], 64, seed=STATE_SEED_STRIDE * b) for b in range(3)]
+    for b, h, n in steps:
+        batch.num_samples = n
+        got = batch.plan_batch(ROLL.objective(STATES[:b]), horizon=h, batch=b)
+        for i in range(b):
+            singles[i].num_samples = n
+            want = singles[i].plan(ROLL.objective(STATES[i]), horizon=h)
+            assert torch.equal(got.actions[i], want.actions), (b, h, n, i)
+
+
+def test_a_state_with_fewer_samples_is_padded_with_copies_of_its_last():
+    from mbplan.planners.base import _BatchBuffer, _pad
+
+    s = torch.arange(2 * 3 * 2, dtype=torch.float32).reshape(2, 3, 2)  # (H 2, m 3, nu 2)
+    padded = _pad(s, 10)
+    assert padded.shape == (2, 10, 2) and torch.equal(padded[:, :3], s)
+    assert torch.equal(padded[:, 3:], s[:, -1:].expand(-1, 7, -1))
+    buf = _BatchBuffer(2, 2, 2, torch.device("cpu"), torch.float32)
+    both = buf.gather([s, torch.zeros(2, 10, 2)])
+    assert both.shape == (2, 2, 10, 2) and torch.equal(both[0], padded) and not both[1].any()
+    assert buf.memory_of(4).shape == (2, 2, 4, 2) and buf.memory_of(3).shape == (2, 2, 3, 2)
+    drawn = [buf.slot(i)(3).normal_() for i in range(2)]
+    assert buf.gather(drawn) is buf.memory  # drawn in place: the buffer itself, not a copy
+    # samples of a slot's shape made elsewhere (a discrete space's are rounded from the
+    # uniforms drawn in place): what the objective sees are they, not the buffer
+    seen = []
+
+    def objective(a):
+        seen.append(a.clone())
+        return a.sum(dim=(2, 3))
+
+    RandomShooting([0], [2], 16, discrete=True, seed=0).plan_batch(objective, horizon=3, batch=2)
+    assert torch.equal(seen[0], seen[0].round()) and set(seen[0].unique().tolist()) == {0.0, 1.0, 2.0}
+    # a state whose horizon or width equals the most samples is still padded to them
+    for short, full in (((10, 3, 2), (10, 10, 2)), ((2, 3, 10), (2, 10, 10))):
+        got = _BatchBuffer(2, short[0], short[2], torch.device("cpu"), torch.float32).gather(
+            [torch.ones(short), torch.zeros(full)]
+        )
+        assert got.shape == (2, *full) and bool(got[0].eq(1).all())
+
+
+def test_mppis_control_cost_in_a_batch_is_each_states_own():
+    """With Williams et al.'s control cost MPPI plans a batch state by state (its term is
+    per state): each state's plan is its unbatched one's, for any positive weight."""
+    warm = torch.tensor([[[0.3], [-0.2], [0.1]], [[-0.5], [0.4], [0.2]]])
+    for gamma in (0.5, 2.0):
+        batch = MPPI([-2.0], [2.0], 64, control_cost_weight=gamma, seed=0)
+        singles = [
+            MPPI([-2.0], [2.0], 64, control_cost_weight=gamma, seed=STATE_SEED_STRIDE * b) for b in range(2)
+        ]
+        got = batch.plan_batch(ROLL.objective(STATES[:2]), warm)
+        for b, single in enumerate(singles):
+            assert torch.equal(got.actions[b], single.plan(ROLL.objective(STATES[b]), warm[b]).actions)

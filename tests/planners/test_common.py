@@ -441,10 +441,10 @@ def test_the_quick_checks_of_a_plan_give_what_isfinite_gave():
     for cls in ALL:
         res = cls([-1.0], [1.0], num_samples=64, seed=0).plan(objective, horizon=2)
         assert res.iterations[0].num_invalid > 5 and float(res.actions[0, 0]) >= 0.0
-    # a state of a batch whose candidates are all invalid is named
+    # the first state of a batch whose candidates are all invalid is named
     with pytest.raises(PlanningError, match="state 1 of the batch"):
         MPPI([-1.0], [1.0], 8, seed=0).plan_batch(
-            lambda a: torch.where(torch.arange(2)[:, None] == 1, nan, a.sum(dim=(2, 3))), horizon=2, batch=2
+            lambda a: torch.where(torch.arange(3)[:, None] >= 1, nan, a.sum(dim=(2, 3))), horizon=2, batch=3
         )
     # costs whose sum overflows are all valid, their mean inf (as the plain mean gives)
     big = Planner.stats(torch.tensor([1.5e308, 1.5e308], dtype=torch.float64), 1.0, torch.ones(2))
@@ -454,6 +454,12 @@ def test_the_quick_checks_of_a_plan_give_what_isfinite_gave():
     got = Planner.batch_stats(rows, torch.zeros(3), torch.ones(2))
     assert [s.num_invalid for s in got] == [0, 1, 2]
     assert [s.mean_cost for s in got] == [2.0, 4.0, inf]
+    for rows, invalid, means in (
+        (torch.tensor([[1.0, 3.0, 5.0], [inf, 4.0, 4.0]]), [0, 1], [3.0, 4.0]),  # an inf row alone
+        (torch.tensor([[1.0, 3.0, 5.0], [nan, 2.0, 2.0]]), [0, 1], [3.0, 2.0]),  # a NaN row alone
+    ):
+        got = Planner.batch_stats(rows, torch.zeros(2), torch.ones(2))
+        assert [s.num_invalid for s in got] == invalid and [s.mean_cost for s in got] == means
     # a std of NaN, of inf, of 0, or one rounded to 0 in the planner's dtype is refused
     for bad in (nan, inf, 0.0, 1e-50, [0.5, -1.0], [0.5, nan]):
         with pytest.raises(ValueError, match="std must be positive and finite"):

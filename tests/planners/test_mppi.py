@@ -161,3 +161,11 @@ def test_settings_and_refusals():
     ):
         with pytest.raises(ValueError, match=match):
             MPPI([-1.0], [1.0], **bad)
+
+
+def test_the_weights_subtract_the_least_cost_before_dividing_by_lambda():
+    """``(C - min C) / lambda``: large costs whose differences are small keep their weights,
+    where ``(C + min C) / lambda`` would round the differences away in float32."""
+    base = torch.tensor([0.0, 1.0, 2.0, 4.0])
+    w = mppi_weights(1e6 + base, 0.3)
+    assert torch.allclose(w, torch.softmax(-base / 0.3, dim=0), rtol=1e-5, atol=0)

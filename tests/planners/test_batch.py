@@ -280,9 +280,9 @@ def test_every_malformed_batch_argument_is_named_and_every_wellformed_one_plans(
             p.plan_batch(flat, torch.zeros(2, 3, 1), **kw)
     assert p.plan_batch(flat, torch.zeros(1, 3, 1), horizon=3, batch=1).actions.shape == (1, 3, 1)
     # 300 states, a horizon and a width of 300: sizes compared by value, not identity
-    wide = MPPI([-1.0] * 300, [1.0] * 300, 4, seed=0)
+    widest = MPPI([-1.0] * 300, [1.0] * 300, 4, seed=0)
     extra = torch.zeros(2, 1, 2, 300)
-    got = wide.plan_batch(flat, torch.zeros(2, 2, 300), horizon=2, batch=2, proposals=extra)
+    got = widest.plan_batch(flat, torch.zeros(2, 2, 300), horizon=2, batch=2, proposals=extra)
     assert got.actions.shape == (2, 2, 300)
     extra = torch.zeros(300, 1, 2, 1)
     got = p.plan_batch(flat, torch.zeros(300, 2, 1), horizon=2, batch=300, proposals=extra)

@@ -461,11 +461,9 @@ def test_the_quick_checks_of_a_plan_give_what_isfinite_gave():
         got = Planner.batch_stats(rows, torch.zeros(2), torch.ones(2))
         assert [s.num_invalid for s in got] == invalid and [s.mean_cost for s in got] == means
     # a std of NaN, of inf, of 0, or one rounded to 0 in the planner's dtype is refused
+    at_zero = quadratic_objective(torch.zeros(2, 2))
     for bad in (nan, inf, 0.0, 1e-50, [0.5, -1.0], [0.5, nan]):
         with pytest.raises(ValueError, match="std must be positive and finite"):
-            MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=bad, seed=0).plan(objective2d, horizon=2)
-    assert MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=[0.5, 1e-30], seed=0).plan(objective2d, horizon=2)
-
-
-def objective2d(actions):
-    return actions.square().sum(dim=(1, 2))
+            MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=bad, seed=0).plan(at_zero, horizon=2)
+    tiny = MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=[0.5, 1e-30], seed=0).plan(at_zero, horizon=2)
+    assert tiny.std[0].tolist() == pytest.approx([0.5, 1e-30], rel=1e-6)  # small but positive: kept

@@ -308,6 +308,10 @@ def rollout_states(dynamics: Dynamics, state: Tensor, actions: Tensor) -> Tensor
 
 PROPAGATIONS = ("mean", "ts1", "tsinf", "expectation")
 
+#: The most state entries (steps x rows x nx) whose step costs :class:`TrajectorySampler`
+#: asks in one call: 16 MiB of float32 states, the whole horizon at PETS's sizes.
+COST_BLOCK_ELEMENTS = 1 << 22
+
 
 #: Rows grouped by member: ``idx (E, per)``, ``valid (E, per)`` and each state's width of ``per``.
 _Groups = tuple[Tensor, Tensor, list[int]]
@@ -347,6 +351,14 @@ class TrajectorySampler(Rollout):
         max_rows: the most particle rows (``B x N x P``) a batched call propagates at
             once; a larger batch is propagated a few states at a time, each state still
             drawing from its own generator, so the costs are the same.
+        cost_blocks: ask ``cost`` and ``terminated`` once for a block of steps, on all
+            their rows together (up to :data:`COST_BLOCK_ELEMENTS` state entries: the
+            whole horizon at PETS's sizes) and, under TS-inf, in the order the rows are
+            grouped by member: a few kernels in place of a few per step, and no gather
+            back to row order per step. Each row's cost must depend on that row alone
+            (as :data:`~mbplan.types.StepCost`'s do). False: once per step, on the rows
+            in their order, for a cost whose numbers move in the last bit with how many
+            rows it is given at once, as a network's products may (a learned reward).
     """
 
     def __init__(
@@ -363,8 +375,10 @@ class TrajectorySampler(Rollout):
         generator: torch.Generator | None = None,
         discount: float = 1.0,
         max_rows: int = 1 << 20,
+        cost_blocks: bool = True,
     ) -> None:
         self.discount = check_discount(discount)
+        self.cost_blocks = bool(cost_blocks)
         if int(max_rows) < 1:
             raise ValueError(f"max_rows must be at least 1, got {max_rows}")
         self.max_rows = int(max_rows)
@@ -507,44 +521,71 @@ class TrajectorySampler(Rollout):
         return self._particle_costs(state.reshape(1, -1), actions[None], [self.generator])[0]
 
     def _particle_costs(self, states: Tensor, actions: Tensor, gens: list[torch.Generator]) -> Tensor:
-        """``(B, N, P)`` particle costs of actions ``(B, N, H, nu)`` from states ``(B, nx)``."""
+        """``(B, N, P)`` particle costs of actions ``(B, N, H, nu)`` from states ``(B, nx)``.
+
+        The states are propagated step by step; with ``cost_blocks`` the step cost and
+        the termination are asked once per block of steps (see the class), on the rows
+        as the propagation holds them, and gathered back to row order once a block."""
         b, n, h, nu = actions.shape
         p = self.num_particles
         rows = b * n * p
         x = states.to(actions.dtype)
         x = x.expand(rows, -1) if b == 1 else x.repeat_interleave(n * p, dim=0)
+        nx = x.shape[-1]
         # (H, B * N * P, nu): state-major, then sequence, then particle
         acts = actions.permute(2, 0, 1, 3).repeat_interleave(p, dim=2).reshape(h, rows, nu)
-        total = torch.zeros(rows, device=actions.device, dtype=actions.dtype)
-        alive = torch.ones(rows, device=actions.device, dtype=torch.bool)
         # TS-inf's member assignment, and so its grouping, holds for the whole horizon:
-        # the particles stay grouped from step to step (one gather of all the actions,
-        # one of the start, and one per step back to row order for the cost), each
-        # row's arithmetic the same as grouping it anew every step
+        # the particles stay grouped from step to step (one gather of the start and of
+        # all the actions), the costs are taken on the grouped rows and gathered back to
+        # row order once per block, each row's arithmetic the same as grouping it anew
+        # every step
         grouped = self._groups(n, True, gens, x) if self.propagation == "tsinf" else None
+        back: Tensor | None = None
         if grouped is not None:
             idx, valid, widths = grouped
-            xg, ug = x[idx], acts[:, idx]  # (E, per, nx), (H, E, per, nu)
+            cur, us = x[idx].reshape(-1, nx), acts[:, idx].reshape(h, -1, nu)  # (E per, .): the layout
             back = torch.empty(rows, dtype=torch.long, device=idx.device)  # row -> its grouped place
             back[idx[valid]] = torch.arange(idx.numel(), device=idx.device).reshape(idx.shape)[valid]
-        for t in range(h):
-            u = acts[t]
-            if grouped is not None:
-                sample = self._grouped_step(xg, ug[t], widths, gens)
-                nxt, xg = sample.reshape(-1, sample.shape[-1]).index_select(0, back), sample
+        else:
+            cur, us = x, acts
+        total = torch.zeros(rows, device=actions.device, dtype=actions.dtype)
+        alive = torch.ones(rows, device=actions.device, dtype=torch.bool)
+        # steps per cost call; one (on the rows in their order) where the cost asked so
+        block = max(1, COST_BLOCK_ELEMENTS // max(1, cur.shape[0] * nx)) if self.cost_blocks else 1
+        x_rows = x  # without blocks: the last state in row order
+        for t0 in range(0, h, block):
+            t1 = min(h, t0 + block)
+            seq = [cur]
+            for t in range(t0, t1):
+                if grouped is not None:
+                    cur = self._grouped_step(cur.reshape(*idx.shape, nx), us[t].reshape(*idx.shape, nu),
+                                             widths, gens).reshape(-1, nx)  # fmt: skip
+                else:
+                    cur = self._step(cur, us[t], gens)
+                seq.append(cur)
+            if self.cost_blocks:
+                path = torch.stack(seq)  # (k + 1, L, nx): the block's states, its start first
+                nxt = path[1:].reshape(-1, nx)  # one tensor for the cost and the termination
+                c = self.cost(path[:-1].reshape(-1, nx), us[t0:t1].reshape(-1, nu), nxt).reshape(t1 - t0, -1)
+                done = None if self.terminated is None else self.terminated(nxt).reshape(t1 - t0, -1)
+                if back is not None:
+                    c = c.index_select(1, back)
+                    done = None if done is None else done.index_select(1, back)
             else:
-                nxt = self._step(x, u, gens)
-            c = self.cost(x, u, nxt)
-            if self.discount != 1.0:
-                c = c * self.discount**t
-            if self.terminated is None:  # every particle stays alive: no selection to make
-                total = total + c
-            else:
-                total = total + torch.where(alive, c, torch.zeros_like(c))
-                alive = alive & ~self.terminated(nxt)
-            x = nxt
+                nxt = cur if back is None else cur.index_select(0, back)
+                c = self.cost(x_rows, acts[t0], nxt)[None]
+                done = None if self.terminated is None else self.terminated(nxt)[None]
+                x_rows = nxt
+            for j in range(t1 - t0):
+                cj = c[j] if self.discount == 1.0 else c[j] * self.discount ** (t0 + j)
+                if done is None:  # every particle stays alive: no selection to make
+                    total = total + cj
+                else:
+                    total = total + torch.where(alive, cj, torch.zeros_like(cj))
+                    alive = alive & ~done[j]
         if self.terminal_cost is not None:
-            v = self.terminal_cost(x) * self.discount**h
+            last = cur if back is None else cur.index_select(0, back)
+            v = self.terminal_cost(last) * self.discount**h
             total = total + (v if self.terminated is None else torch.where(alive, v, torch.zeros_like(v)))
         return total.reshape(b, n, p)
 

@@ -161,14 +161,21 @@ def test_a_planned_step_runs_the_termination_classifier_once_and_costs_the_same(
     calls = []
     forward = task.done_model.forward
     task.done_model.forward = lambda z: (calls.append(len(z)), forward(z))[1]
-    sampler = TrajectorySampler(ens, task.cost, terminated=task.terminated, num_particles=3, seed=0)
+    start = torch.as_tensor(s[0])
     actions = torch.rand(10, 6, 1, generator=torch.Generator().manual_seed(1)) * 6 - 3
-    costs = sampler.particle_costs(torch.as_tensor(s[0]), actions)
-    assert calls == [30] * 6  # one classification of the 10 x 3 particles per step, not two
-    # the same costs as a task that classifies twice
-    twice = TrajectorySampler(ens, task.cost, terminated=lambda x: forward_done(task, x), num_particles=3,
-                              seed=0)  # fmt: skip
-    assert torch.equal(twice.particle_costs(torch.as_tensor(s[0]), actions), costs)
+    for blocks in (False, True):
+        calls.clear()
+        sampler = TrajectorySampler(ens, task.cost, terminated=task.terminated, num_particles=3, seed=0,
+                                    cost_blocks=blocks)  # fmt: skip
+        costs = sampler.particle_costs(start, actions)
+        if blocks:  # one classification of every step's rows (grouped by member, padded), not two
+            assert len(calls) == 1 and calls[0] % 6 == 0 and calls[0] >= 6 * 30
+        else:  # one classification of the 10 x 3 particles per step, not two
+            assert calls == [30] * 6
+        # the same costs as a task that classifies twice
+        twice = TrajectorySampler(ens, task.cost, terminated=lambda x: forward_done(task, x), num_particles=3,
+                                  seed=0, cost_blocks=blocks)  # fmt: skip
+        assert torch.equal(twice.particle_costs(start, actions), costs)
     # an in-place change of the tensor since the cost is not answered from the kept one
     x = torch.as_tensor(n[:20]).clone()
     stale = forward_done(task, x)

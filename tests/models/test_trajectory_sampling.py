@@ -379,3 +379,49 @@ def test_a_batch_too_large_for_one_pass_is_propagated_a_few_states_at_a_time():
         whole(states[0], actions)
     with pytest.raises(ValueError, match="max_rows"):
         TrajectorySampler(whole.model, whole.cost, max_rows=0)
+
+
+@pytest.mark.parametrize("propagation, particles, elites", CASES)
+@pytest.mark.parametrize("discount", [1.0, 0.9])
+def test_costs_asked_a_block_of_steps_at_once_are_the_step_by_step_costs(
+    monkeypatch, propagation, particles, elites, discount
+):
+    """The step cost and the termination asked for the whole horizon in one call, for a
+    few steps at a time, or one step at a time (the rows in their order): the same
+    costs to the last bit, with termination, a terminal cost and a discount, for one
+    state and for a batch; a cost call is the block's steps, every row of each."""
+    import math
+
+    import mbplan.rollout as rollout
+
+    g = torch.Generator().manual_seed(4)
+    state, actions = torch.randn(3, 3, generator=g), torch.rand(3, 6, 8, 1, generator=g) * 4 - 2
+    calls: dict[str, list[int]] = {}
+
+    def sampled(name, blocks, elements):
+        monkeypatch.setattr(rollout, "COST_BLOCK_ELEMENTS", elements)
+        s = _ensemble_sampler(propagation, particles, 3, elites)
+        s.cost_blocks, s.discount, cost = blocks, discount, s.cost
+        key = [name]
+        s.cost = lambda x, u, nxt: (calls.setdefault(key[0], []).append(x.shape[0]), cost(x, u, nxt))[1]
+        one = s(state[0], actions[0])
+        key[0] = name + " batch"
+        return one, s(state, actions), s.last_particle_stds
+
+    want = sampled("steps", False, 1 << 22)
+    rows = 6 * particles  # N x P of one state
+    assert calls["steps"] == [rows] * 8 and calls["steps batch"] == [3 * rows] * 8  # the rows in order
+    layout = 0  # the rows as the propagation holds them: under TS-inf grouped by member, padded
+    for name, steps in (("horizon", 8), ("threes", 3), ("ones", 1)):
+        elements = 1 << 22 if name == "horizon" else steps * layout * 3
+        got = sampled(name, True, elements)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]) and got[2] == want[2]
+        single, batch = calls[name], calls[name + " batch"]
+        if name == "horizon":
+            assert len(single) == 1 and single[0] % 8 == 0
+            layout = single[0] // 8
+            assert layout == rows if propagation != "tsinf" else layout >= rows
+        assert single == [layout * k for k in (steps,) * (8 // steps) + ((8 % steps,) if 8 % steps else ())]
+        batch_layout, block = sum(batch) // 8, max(1, elements // (sum(batch) // 8 * 3))
+        assert sum(batch) == 8 * batch_layout and batch_layout >= 3 * rows
+        assert len(batch) == math.ceil(8 / block) and set(batch[:-1]) <= {block * batch_layout}

@@ -425,7 +425,7 @@ class TrajectorySampler(Rollout):
         ``gens[b]``, the blocks joined along ``dim``."""
         blocks = [torch.randn(s, generator=g, dtype=like.dtype) for s, g in zip(shapes, gens, strict=True)]
         noise = blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=dim)
-        return noise.to(like.device)
+        return noise if noise.device == like.device else noise.to(like.device)
 
     def _members(self, n: int, fixed: bool, generator: torch.Generator) -> Tensor:
         """Member (index into the elites) of each of one state's ``n * P`` particle rows.

@@ -115,6 +115,12 @@ class PlanResult:
         return self.actions[0]
 
 
+def in_dtype(t: Tensor, dtype: torch.dtype) -> Tensor:
+    """``t.to(dtype)``, without the call where ``t`` is already in it (the same tensor
+    either way; a no-op ``to`` costs about a microsecond, a few a forward on the hot paths)."""
+    return t if t.dtype == dtype else t.to(dtype)
+
+
 def all_finite(t: Tensor) -> bool:
     """Whether every entry of ``t`` is finite (no NaN, no inf); True for an empty tensor.
 

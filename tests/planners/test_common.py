@@ -467,3 +467,13 @@ def test_the_quick_checks_of_a_plan_give_what_isfinite_gave():
             MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=bad, seed=0).plan(at_zero, horizon=2)
     tiny = MPPI([-1.0, -1.0], [1.0, 1.0], 8, noise_std=[0.5, 1e-30], seed=0).plan(at_zero, horizon=2)
     assert tiny.std[0].tolist() == pytest.approx([0.5, 1e-30], rel=1e-6)  # small but positive: kept
+
+
+def test_in_dtype_is_the_tensor_itself_in_its_dtype_and_to_in_another():
+    from mbplan.types import in_dtype
+
+    t = torch.arange(6, dtype=torch.float32).reshape(2, 3)
+    assert in_dtype(t, torch.float32) is t  # no copy, no new view
+    for dtype in (torch.float64, torch.bfloat16, torch.int64):
+        got = in_dtype(t, dtype)
+        assert got.dtype == dtype and torch.equal(got, t.to(dtype))

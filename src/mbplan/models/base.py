@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mbplan.types import in_dtype
+
 
 def decompose_uncertainty(mean: Tensor, var: Tensor) -> tuple[Tensor, Tensor]:
     """Aleatoric and epistemic variance of an ensemble's predictions.
@@ -137,7 +139,7 @@ class DynamicsModel:
                 f"action must have {self.action_dim} entries in its last dimension, got {tuple(action.shape)}"
             )
         feats = state if self.preprocess is None else self.preprocess(state)
-        return torch.cat([feats, action.to(feats.dtype)], dim=-1)
+        return torch.cat([feats, in_dtype(action, feats.dtype)], dim=-1)
 
     def fit(self, obs: Any, action: Any, next_obs: Any, **kwargs: Any) -> Any:
         """Fit on transitions (arrays or tensors, batch-first); kwargs go to the regressor."""
@@ -158,7 +160,7 @@ class DynamicsModel:
         """
         mean, var = self.regressor.predict(self.inputs(state, action))
         base = state if state.ndim == 3 else state.unsqueeze(0)
-        return mean + base.to(mean.dtype), var
+        return mean + in_dtype(base, mean.dtype), var
 
     def __call__(self, state: Tensor, action: Tensor) -> Tensor:
         """Deterministic next state ``(B, nx)``: the mean over elite members."""

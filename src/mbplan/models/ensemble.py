@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbplan.models.base import DynamicsModel, Regressor, check_xy
+from mbplan.types import in_dtype
 
 ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 #: In-place versions, used by the inference path, which writes into reused buffers.
@@ -193,7 +194,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
 
         The mean it returns is a view of the last layer's buffer, which the next call
         overwrites: its caller reads it at once."""
-        h = x_norm.to(weights[0][0].dtype)
+        h = in_dtype(x_norm, weights[0][0].dtype)
         act_ = INPLACE_ACTIVATIONS[self.activation]
         last = len(weights) - 1
         for i, (w, b) in enumerate(weights):
@@ -202,7 +203,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
             if i < last:
                 act_(out)
             h = out
-        h = h.to(self.max_logvar.dtype)
+        h = in_dtype(h, self.max_logvar.dtype)
         if not self.probabilistic:
             return h, torch.full_like(h, -math.inf)
         raw = h[..., self.out_dim :]
@@ -213,7 +214,7 @@ class ProbabilisticEnsemble(nn.Module, Regressor):
 
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Denormalised mean and variance ``(E, B, out)``; no gradient."""
-        xe = self._as_members(x.to(self.x_mean.dtype))
+        xe = self._as_members(in_dtype(x, self.x_mean.dtype))
         if xe.shape[-1] != self.in_dim:
             raise ValueError(f"inputs must have {self.in_dim} features, got {xe.shape[-1]}")
         y_std = self.y_std

@@ -56,6 +56,14 @@ def _shape_of(value: Any) -> Any:
     return tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
 
 
+def _per_row(out: Any, rows: int, what: str) -> Tensor:
+    """``out`` if it is a ``(rows,)`` tensor, else a one-line error naming what came back."""
+    if not isinstance(out, Tensor) or out.shape != (rows,):
+        got = _shape_of(out)
+        raise ValueError(f"the {what} returned {got} for a batch of {rows} rows, expected ({rows},)")
+    return out
+
+
 def check_batch(states: Tensor, actions: Tensor) -> None:
     """Refuse a batch whose states are not ``(B, nx)`` for actions ``(B, N, H, nu)``, naming both."""
     if states.ndim != 2 or states.shape[0] != actions.shape[0]:
@@ -566,15 +574,20 @@ class TrajectorySampler(Rollout):
             if self.cost_blocks:
                 path = torch.stack(seq)  # (k + 1, L, nx): the block's states, its start first
                 nxt = path[1:].reshape(-1, nx)  # one tensor for the cost and the termination
-                c = self.cost(path[:-1].reshape(-1, nx), us[t0:t1].reshape(-1, nu), nxt).reshape(t1 - t0, -1)
-                done = None if self.terminated is None else self.terminated(nxt).reshape(t1 - t0, -1)
+                c = _per_row(self.cost(path[:-1].reshape(-1, nx), us[t0:t1].reshape(-1, nu), nxt),
+                             nxt.shape[0], "step cost").reshape(t1 - t0, -1)  # fmt: skip
+                done = None
+                if self.terminated is not None:
+                    done = _per_row(self.terminated(nxt), nxt.shape[0], "termination").reshape(t1 - t0, -1)
                 if back is not None:
                     c = c.index_select(1, back)
                     done = None if done is None else done.index_select(1, back)
             else:
                 nxt = cur if back is None else cur.index_select(0, back)
-                c = self.cost(x_rows, acts[t0], nxt)[None]
-                done = None if self.terminated is None else self.terminated(nxt)[None]
+                c = _per_row(self.cost(x_rows, acts[t0], nxt), rows, "step cost")[None]
+                done = None
+                if self.terminated is not None:
+                    done = _per_row(self.terminated(nxt), rows, "termination")[None]
                 x_rows = nxt
             for j in range(t1 - t0):
                 cj = c[j] if self.discount == 1.0 else c[j] * self.discount ** (t0 + j)

@@ -425,3 +425,23 @@ def test_costs_asked_a_block_of_steps_at_once_are_the_step_by_step_costs(
         batch_layout, block = sum(batch) // 8, max(1, elements // (sum(batch) // 8 * 3))
         assert sum(batch) == 8 * batch_layout and batch_layout >= 3 * rows
         assert len(batch) == math.ceil(8 / block) and set(batch[:-1]) <= {block * batch_layout}
+
+
+@pytest.mark.parametrize("blocks", [True, False])
+def test_a_step_cost_or_termination_of_the_wrong_shape_is_named_in_one_line(blocks):
+    sampler = _ensemble_sampler("tsinf", 5, 0)
+    sampler.cost_blocks = blocks
+    state, actions = torch.zeros(3), torch.zeros(4, 6, 1)
+    rows = r"\d+ rows, expected \(\d+,\)"
+    sampler.cost = lambda x, u, nxt: x.sum()  # a scalar for the batch
+    with pytest.raises(ValueError, match=rf"^the step cost returned \(\) for a batch of {rows}$"):
+        sampler(state, actions)
+    sampler.cost = lambda x, u, nxt: x[:, :1]  # (B, 1)
+    with pytest.raises(ValueError, match=rf"^the step cost returned \(\d+, 1\) for a batch of {rows}$"):
+        sampler(state, actions)
+    sampler.cost = lambda x, u, nxt: x[:, 0]
+    sampler.terminated = lambda nxt: bool(nxt[0, 0] > 0)
+    with pytest.raises(ValueError, match=rf"^the termination returned bool for a batch of {rows}$"):
+        sampler(state, actions)
+    sampler.terminated = lambda nxt: nxt[:, 0] > 10.0
+    assert sampler(state, actions).shape == (4,)

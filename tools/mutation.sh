@@ -58,7 +58,9 @@ if [ ! -f "$db" ]; then
   # SINCE=REV: only the mutants of the lines changed since REV (tools/mutation_since.py)
   if [ -n "${SINCE:-}" ]; then python3 "$root/tools/mutation_since.py" "$db" "$SINCE" "$root/$module"; fi
   # a session begun on another machine: its finished mutants, if made from this file
-  if [ -f "$carried" ]; then python3 "$root/tools/mutation_carry.py" import "$db" "$carried"; fi
+  # (not into a SINCE session: the carried file is a whole session's, most often of an
+  # older version of the module, the one whose changed lines the SINCE session re-checks)
+  if [ -f "$carried" ] && [ -z "${SINCE:-}" ]; then python3 "$root/tools/mutation_carry.py" import "$db" "$carried"; fi
 fi
 cosmic-ray baseline cosmic-ray.toml
 cosmic-ray exec cosmic-ray.toml "$db"

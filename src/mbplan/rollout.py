@@ -510,6 +510,8 @@ class TrajectorySampler(Rollout):
         state ``(nx,)``; ``(B, N, P)`` for actions ``(B, N, H, nu)`` from states
         ``(B, nx)``, state ``b``'s particles drawn from its own generator
         (:meth:`state_generators`), so its costs do not depend on the other states."""
+        if actions.ndim in (3, 4) and actions.shape[-3] == 0:
+            raise ValueError(f"actions {tuple(actions.shape)} hold no sequence (N = 0): nothing to cost")
         if actions.ndim == 4:
             check_batch(state, actions)
             b, n = actions.shape[:2]

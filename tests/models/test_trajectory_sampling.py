@@ -445,3 +445,25 @@ def test_a_step_cost_or_termination_of_the_wrong_shape_is_named_in_one_line(bloc
         sampler(state, actions)
     sampler.terminated = lambda nxt: nxt[:, 0] > 10.0
     assert sampler(state, actions).shape == (4,)
+
+
+def test_by_default_a_calls_steps_are_asked_together_while_they_fit_in_the_block():
+    """The steps' states are held for one cost call up to 2^22 entries (16 MiB of float32):
+    a call of N rows x H 5 x nx 1 asks the cost once while 5 N <= 2^22, and in blocks of
+    the steps that fit past it."""
+    fits = (1 << 22) // 5  # rows of a plan call whose 5 steps fit in one block
+    for n, want in ((fits, [fits * 5]), (fits + 1, [(fits + 1) * 4, fits + 1])):
+        s = sampler([1.0, 2.0], [0.0, 0.0], "mean", particles=1)
+        calls: list[int] = []
+        s.cost = lambda x, u, nxt, calls=calls: (calls.append(x.shape[0]), torch.zeros(x.shape[0]))[1]
+        costs = s(torch.zeros(1), torch.zeros(n, 5, 1))
+        assert calls == want and costs.shape == (n,)
+        assert s.terminal_cost is not None and torch.all(costs == 7.5)  # 5 steps of the members' mean, 1.5
+
+
+def test_a_call_with_no_sequence_is_refused_in_one_line():
+    s = _ensemble_sampler("tsinf", 5, 0)
+    one, batch = (torch.zeros(3), torch.zeros(0, 6, 1)), (torch.zeros(2, 3), torch.zeros(2, 0, 6, 1))
+    for state, actions in (one, batch):
+        with pytest.raises(ValueError, match=r"^actions \((2, )?0, 6, 1\) hold no sequence \(N = 0\)"):
+            s(state, actions)

@@ -56,11 +56,12 @@ def _shape_of(value: Any) -> Any:
     return tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
 
 
-def _per_row(out: Any, rows: int, what: str) -> Tensor:
-    """``out`` if it is a ``(rows,)`` tensor, else a one-line error naming what came back."""
+def _per_row(out: Any, rows: int, what: str, unit: str = "rows") -> Tensor:
+    """``out`` if it is a ``(rows,)`` tensor, else a one-line error naming what came back
+    (``what``: the function; ``unit``: what its batch's rows are)."""
     if not isinstance(out, Tensor) or out.shape != (rows,):
         got = _shape_of(out)
-        raise ValueError(f"the {what} returned {got} for a batch of {rows} rows, expected ({rows},)")
+        raise ValueError(f"the {what} returned {got} for a batch of {rows} {unit}, expected ({rows},)")
     return out
 
 
@@ -137,15 +138,10 @@ class RolloutCost(Rollout):
                 f"the dynamics took states (2, {nx}) and actions (2, {nu}) and returned {_shape_of(nxt)}: "
                 f"a state must come out as it went in (is the measured state of size {nx} the model's?)"
             )
-        c = self.cost(x, u, nxt)
-        if not isinstance(c, Tensor) or c.shape != (2,):
-            raise ValueError(f"the step cost returned {_shape_of(c)} for a batch of 2 steps, expected (2,)")
+        _per_row(self.cost(x, u, nxt), 2, "step cost", "steps")
         for name, fn in (("terminal cost", self.terminal_cost), ("termination", self.terminated)):
             if fn is not None:
-                out = fn(nxt)
-                if not isinstance(out, Tensor) or out.shape != (2,):
-                    got = _shape_of(out)
-                    raise ValueError(f"the {name} returned {got} for a batch of 2 states, expected (2,)")
+                _per_row(fn(nxt), 2, name, "states")
         self._checked.add(key)
 
     def _total(self, state: Tensor, actions: Tensor) -> Tensor:
@@ -366,7 +362,8 @@ class TrajectorySampler(Rollout):
             back to row order per step. Each row's cost must depend on that row alone
             (as :data:`~mbplan.types.StepCost`'s do). False: once per step, on the rows
             in their order, for a cost whose numbers move in the last bit with how many
-            rows it is given at once, as a network's products may (a learned reward).
+            rows it is given at once, as a network's products may (a learned reward; a
+            task says which it is by :attr:`~mbplan.tasks.base.Task.cost_blocks`).
     """
 
     def __init__(
@@ -573,24 +570,22 @@ class TrajectorySampler(Rollout):
                 else:
                     cur = self._step(cur, us[t], gens)
                 seq.append(cur)
+            order = back  # how the rows the cost is asked on go back to row order (None: they are in it)
             if self.cost_blocks:
                 path = torch.stack(seq)  # (k + 1, L, nx): the block's states, its start first
-                nxt = path[1:].reshape(-1, nx)  # one tensor for the cost and the termination
-                c = _per_row(self.cost(path[:-1].reshape(-1, nx), us[t0:t1].reshape(-1, nu), nxt),
-                             nxt.shape[0], "step cost").reshape(t1 - t0, -1)  # fmt: skip
-                done = None
-                if self.terminated is not None:
-                    done = _per_row(self.terminated(nxt), nxt.shape[0], "termination").reshape(t1 - t0, -1)
-                if back is not None:
-                    c = c.index_select(1, back)
-                    done = None if done is None else done.index_select(1, back)
-            else:
+                prev, u, nxt = path[:-1].reshape(-1, nx), us[t0:t1].reshape(-1, nu), path[1:].reshape(-1, nx)
+            else:  # the one step, on the rows in their order
                 nxt = cur if back is None else cur.index_select(0, back)
-                c = _per_row(self.cost(x_rows, acts[t0], nxt), rows, "step cost")[None]
-                done = None
-                if self.terminated is not None:
-                    done = _per_row(self.terminated(nxt), rows, "termination")[None]
-                x_rows = nxt
+                prev, u, order, x_rows = x_rows, acts[t0], None, nxt
+            # one tensor for the cost and the termination (a learned task keeps the one's
+            # classification for the other)
+            c = _per_row(self.cost(prev, u, nxt), nxt.shape[0], "step cost").reshape(t1 - t0, -1)
+            done = None
+            if self.terminated is not None:
+                done = _per_row(self.terminated(nxt), nxt.shape[0], "termination").reshape(t1 - t0, -1)
+            if order is not None:
+                c = c.index_select(1, order)
+                done = None if done is None else done.index_select(1, order)
             for j in range(t1 - t0):
                 cj = c[j] if self.discount == 1.0 else c[j] * self.discount ** (t0 + j)
                 if done is None:  # every particle stays alive: no selection to make

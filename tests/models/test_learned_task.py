@@ -79,6 +79,12 @@ TINY = dict(population=40, iterations=2, particles=4, horizon=5, ensemble_size=2
 def test_pets_with_a_learned_reward_reports_it_and_resumes_exactly(tmp_path):
     straight = PETS(PETSConfig.for_env("Pendulum-v1", episodes=3, **TINY), tmp_path / "a", quiet=True).train()
     assert "reward_r2" in straight and np.isfinite(straight["reward_r2"])
+    # the learned reward is asked step by step (a network may round otherwise with more
+    # rows at once); a task's own torch cost a block of steps at a time
+    for reward, blocks in (("learned", False), ("task", True)):
+        agent = PETS(PETSConfig.for_env("Pendulum-v1", episodes=1, **{**TINY, "reward": reward}),
+                     tmp_path / reward, quiet=True)  # fmt: skip
+        assert agent.task.cost_blocks is blocks and agent.mpc.rollout.cost_blocks is blocks
     rows = (tmp_path / "a" / "progress.csv").read_text().splitlines()
     assert rows[0].endswith("reward_r2,done_accuracy,done_recall") and len(rows) == 4
     PETS(PETSConfig.for_env("Pendulum-v1", episodes=2, **TINY), tmp_path / "b", quiet=True).train()

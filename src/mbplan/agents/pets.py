@@ -34,7 +34,7 @@ from mbplan.agents.evaluation import Episode, play_episode, play_vector
 from mbplan.agents.loop import RunLoop
 from mbplan.buffer import ReplayBuffer
 from mbplan.models.ensemble import ensemble_dynamics
-from mbplan.models.learned_task import REWARDS, LearnedTask, refit, task_for
+from mbplan.models.learned_task import REWARDS, refit, task_for
 from mbplan.mpc import MPC, BatchMPC
 from mbplan.planners import PLANNERS, Planner, make_planner
 from mbplan.rollout import PROPAGATIONS, TrajectorySampler
@@ -354,9 +354,7 @@ class PETS(RunLoop, name="pets", config=PETSConfig, label="PETS"):
             risk=config.risk,
             terminated=self.task.terminated if self.task.can_terminate else None,
             seed=config.seed,
-            # a learned reward is a network, whose products may round otherwise with more
-            # rows at once: asked step by step, its numbers stay the same
-            cost_blocks=not isinstance(self.task, LearnedTask),
+            cost_blocks=self.task.cost_blocks,
         )
         return planner, sampler
 

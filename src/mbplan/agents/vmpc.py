@@ -353,6 +353,7 @@ class ValueMPC(SAC, name="vmpc", config=ValueMPCConfig):
                 terminated=task.terminated if task.can_terminate else None,
                 seed=sampler_seed,
                 discount=cfg.gamma,
+                cost_blocks=task.cost_blocks,
             )
             step = self.dyn
         proposals = None

@@ -96,6 +96,7 @@ class LearnedTask(Task):
     """
 
     learned = True
+    cost_blocks = False  # networks: asked step by step, their numbers stay the same
 
     def __init__(
         self,

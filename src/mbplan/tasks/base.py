@@ -128,6 +128,10 @@ class Task(ABC):
     #: The few quantities ``trajectory.png`` draws, with units (:class:`Signal`); every
     #: observation entry goes to ``trajectory.csv`` whatever is drawn.
     signals: ClassVar[Sequence[Signal]] = ()
+    #: Whether :meth:`cost` and :meth:`terminated` may be asked for many steps' rows at
+    #: once with the same numbers (``TrajectorySampler(cost_blocks=...)``): a pure-torch,
+    #: row-by-row cost may; a network's products may round otherwise with more rows.
+    cost_blocks: ClassVar[bool] = True
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
